@@ -1,0 +1,520 @@
+"""Functional EKF-SLAM: pure step kernels and one ``lax.scan`` driver.
+
+Belief layout: ``mean = [x, y, phi, vx, vy, m1x, m1y, ..., mNx, mNy]`` of fixed capacity
+``n = 5 + 2 * N_max``, with an ``active`` mask over landmark slots. Rows and columns of inactive
+slots are kept exactly zero, which is what lets every update skip them at no extra cost.
+
+Costs: :func:`predict` is O(n) (pose block and pose-map cross-covariances only); the
+navigation and sonar updates are O(n^2) (thin, sparse Jacobians; one write of P per update);
+landmark initialisation is O(n).
+
+Typical use::
+
+    params = default_params()
+    belief0 = init_belief(initial_pose, initial_std, n_max=64)
+    final, out = run_filter(params, belief0, inputs)      # jitted; vmap/grad compose
+"""
+
+from __future__ import annotations
+
+from enum import IntFlag
+from functools import partial
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxslam import models
+from jaxslam.association import Assoc, associate, gate
+
+# ---------------------------------------------------------------------------------------------
+# Pytrees
+
+
+class RESULTS(IntFlag):
+    """Status bits of a belief (sticky over a run): 0 means nothing went wrong."""
+
+    SUCCESSFUL = 0
+    UPDATE_FAILED = 1  # innovation covariance not positive definite / non-finite gain: skipped
+    LANDMARK_OVERFLOW = 2  # a return would have started a landmark but all N_max slots are used
+    RETURN_OVERFLOW = 4  # a step had more returns than M_max (counted by the gridder)
+
+
+class NoiseParams(NamedTuple):
+    """Standard deviations of the noise of eqs. (2)-(4). Process sigmas are per sqrt(second)."""
+
+    q_xy: Float[Array, "2"]  # Q^N: position random walk [m / sqrt(s)]
+    q_phi: Float[Array, ""]  # Q^L heading [rad / sqrt(s)]
+    q_v: Float[Array, "2"]  # Q^L body velocities [m/s / sqrt(s)]
+    r_range: Float[Array, ""]  # R^N [m]
+    r_bearing: Float[Array, ""]  # R^N [rad]
+    r_heading: Float[Array, ""]  # R^L compass [rad]
+    r_vel: Float[Array, "2"]  # R^L DVL [m/s]
+
+
+class FilterParams(NamedTuple):
+    """Everything the filter reads that may be traced (swept, tuned, differentiated)."""
+
+    noise: NoiseParams
+    gate_prob: Float[Array, ""]  # fuse a return when D^2 < chi2_2(gate_prob)
+    new_landmark_prob: Float[Array, ""]  # start a landmark when D^2 > chi2_2(this) for all
+
+
+class Counters(NamedTuple):
+    """Cumulative counts over a run."""
+
+    fused: Int[Array, ""]
+    new: Int[Array, ""]
+    rejected: Int[Array, ""]
+    invalid: Int[Array, ""]  # non-finite readings skipped (sonar, compass, DVL)
+    landmark_overflow: Int[Array, ""]
+    return_overflow: Int[Array, ""]
+    failed_updates: Int[Array, ""]
+
+
+class Belief(NamedTuple):
+    mean: Float[Array, "n"]
+    cov: Float[Array, "n n"]
+    active: Bool[Array, "N"]
+    label: Int[Array, "N"]  # true id of the return that started the slot (scoring only; -1)
+    first_seen_t: Float[Array, "N"]
+    first_seen_pose: Float[Array, "N 3"]
+    obs_count: Int[Array, "N"]
+    t: Float[Array, ""]  # time since the start of the run [s]
+    status: Int[Array, ""]  # RESULTS bits
+    counts: Counters
+
+    @property
+    def n_max(self) -> int:
+        return self.active.shape[-1]
+
+    @property
+    def pose(self) -> Float[Array, "5"]:
+        return self.mean[..., : models.POSE_DIM]
+
+    @property
+    def landmarks(self) -> Float[Array, "N 2"]:
+        return self.mean[..., models.POSE_DIM :].reshape(*self.mean.shape[:-1], self.n_max, 2)
+
+
+class StepInputs(NamedTuple):
+    """One grid step (a leading time axis when passed to :func:`run_filter`).
+
+    The step covers ``(t - dt, t]``: predict with ``control`` over ``dt``, then apply every
+    reading stamped in the interval. Several readings of one nav sensor in a step are averaged
+    by the gridder and their count is given, so the filter uses variance ``r**2 / count``.
+    Padding steps have ``dt = 0`` and no readings: they leave the belief unchanged.
+    """
+
+    dt: Float[Array, ""]
+    control: Float[Array, "3"]
+    compass: Float[Array, ""]
+    compass_count: Int[Array, ""]
+    dvl: Float[Array, "2"]
+    dvl_count: Int[Array, ""]
+    sonar: Float[Array, "M 2"]  # [range, bearing]
+    sonar_valid: Bool[Array, "M"]
+    sonar_id: Int[Array, "M"]  # true identity, used only by association="known"; -1 unknown
+    sonar_overflow: Int[Array, ""]  # returns of this step that did not fit into M slots
+
+
+class StepOutputs(NamedTuple):
+    t: Float[Array, ""]
+    pose: Float[Array, "5"]
+    pose_cov: Float[Array, "5 5"]
+    assoc_slot: Int[Array, "M"]  # landmark slot fused with or started, else -1
+    assoc_kind: Int[Array, "M"]  # Assoc codes
+    nis_nav: Float[Array, ""]
+    dof_nav: Int[Array, ""]
+    nis_sonar: Float[Array, ""]
+    dof_sonar: Int[Array, ""]
+    loglik: Float[Array, ""]  # innovation log-likelihood of this step's updates
+    n_landmarks: Int[Array, ""]
+    status: Int[Array, ""]
+
+
+# ---------------------------------------------------------------------------------------------
+# Construction
+
+
+def default_noise(dtype=None) -> NoiseParams:
+    """Noise levels matching the simulator's nominal sensors (see ``jaxslam.sim``)."""
+    f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
+    return NoiseParams(
+        q_xy=f([0.01, 0.01]),
+        q_phi=f(0.001),
+        q_v=f([0.005, 0.005]),
+        r_range=f(0.5),
+        r_bearing=f(np.deg2rad(1.0)),
+        r_heading=f(np.deg2rad(1.0)),
+        r_vel=f([0.02, 0.02]),
+    )
+
+
+def default_params(dtype=None) -> FilterParams:
+    f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
+    return FilterParams(default_noise(dtype), gate_prob=f(0.99), new_landmark_prob=f(0.9999))
+
+
+def init_belief(
+    initial_pose: Float[Array, "5"],
+    initial_std: Float[Array, "5"],
+    n_max: int,
+    dtype=None,
+) -> Belief:
+    """A belief with no landmarks. ``initial_pose`` is ``[x, y, phi, vx, vy]`` (or the first 3)."""
+    pose = jnp.asarray(initial_pose, dtype=dtype)
+    dtype = pose.dtype
+    std = jnp.asarray(initial_std, dtype=dtype)
+    if pose.shape == (3,):
+        pose = jnp.concatenate([pose, jnp.zeros(2, dtype)])
+    if std.shape == (3,):
+        std = jnp.concatenate([std, jnp.zeros(2, dtype)])
+    if pose.shape != (5,) or std.shape != (5,):
+        raise ValueError(f"initial pose/std must have 3 or 5 entries, got {pose.shape}, {std.shape}")
+    n = models.POSE_DIM + 2 * n_max
+    mean = jnp.zeros(n, dtype).at[:5].set(pose)
+    cov = jnp.zeros((n, n), dtype).at[:5, :5].set(jnp.diag(std * std))
+    zero = jnp.zeros((), jnp.int32)
+    return Belief(
+        mean=mean,
+        cov=cov,
+        active=jnp.zeros(n_max, bool),
+        label=jnp.full(n_max, -1, jnp.int32),
+        first_seen_t=jnp.zeros(n_max, dtype),
+        first_seen_pose=jnp.zeros((n_max, 3), dtype),
+        obs_count=jnp.zeros(n_max, jnp.int32),
+        t=jnp.zeros((), dtype),
+        status=zero,
+        counts=Counters(*([zero] * len(Counters._fields))),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Kernels
+
+
+def _wrap_heading(mean: Array) -> Array:
+    return mean.at[2].set(models.wrap_angle(mean[2]))
+
+
+def predict(noise: NoiseParams, belief: Belief, control: Array, dt: Array) -> Belief:
+    """Eq. (2): propagate the pose; touches the pose block and pose-map cross-covariances only."""
+    pose = belief.mean[:5]
+    f = models.motion_jacobian(pose, control, dt)
+    q = models.process_noise_cov(noise.q_xy, noise.q_phi, noise.q_v, dt)
+    cov = belief.cov
+    p_pp = f @ cov[:5, :5] @ f.T + q
+    p_pm = f @ cov[:5, 5:]
+    cov = cov.at[:5, :5].set(0.5 * (p_pp + p_pp.T)).at[:5, 5:].set(p_pm).at[5:, :5].set(p_pm.T)
+    mean = _wrap_heading(belief.mean.at[:5].set(models.motion(pose, control, dt)))
+    return belief._replace(mean=mean, cov=cov, t=belief.t + dt)
+
+
+class _Update(NamedTuple):
+    mean: Array
+    cov: Array
+    nis: Array
+    logdet: Array
+    ok: Array
+
+
+def sparse_joseph_update(
+    mean: Float[Array, "n"],
+    cov: Float[Array, "n n"],
+    h_val: Float[Array, "R C"],
+    h_idx: Int[Array, "R C"],
+    innovation: Float[Array, "R"],
+    r_diag: Float[Array, "R"],
+    mask: Bool[Array, "R"],
+) -> _Update:
+    """Joint EKF update with a sparse Jacobian given row-wise as (values, column indices).
+
+    Row r of H is ``sum_c h_val[r, c] * e_{h_idx[r, c]}``. Masked rows are neutralised exactly
+    (zero Jacobian row, zero innovation, unit noise), so shapes stay fixed. The covariance uses
+    the Joseph form written with thin factors, ``P - K W - W'K' + K S K'`` with ``W = H P``,
+    as ``P - B - B'`` with ``B = K (W - S K'/2)``: symmetric by construction, one O(R n^2)
+    product, never an n x n inverse. If S is not positive definite the update is skipped.
+    """
+    h_val = jnp.where(mask[:, None], h_val, 0.0)
+    innovation = jnp.where(mask, innovation, 0.0)
+    r_diag = jnp.where(mask, r_diag, 1.0)
+    w = jnp.einsum("rc,rcn->rn", h_val, cov[h_idx])  # H P, gathering only the touched rows
+    s = jnp.einsum("rsc,sc->rs", w[:, h_idx], h_val) + jnp.diag(r_diag)
+    s = 0.5 * (s + s.T)
+    chol = jnp.linalg.cholesky(s)
+    kt = jax.scipy.linalg.cho_solve((chol, True), w)  # K' = S^-1 H P
+    # A failed factorisation zeroes the thin factors, so P is left exactly as it was without
+    # an extra n x n select pass.
+    ok = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(kt))
+    kt = jnp.where(ok, kt, 0.0)
+    a = jnp.where(ok, w, 0.0) - 0.5 * (jnp.where(ok, s, 0.0) @ kt)
+    b = kt.T @ a
+    new_cov = cov - b - b.T
+    new_mean = _wrap_heading(mean + kt.T @ jnp.where(ok, innovation, 0.0))
+    white = jax.scipy.linalg.solve_triangular(chol, innovation, lower=True)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diag(chol))))
+    return _Update(new_mean, new_cov, jnp.sum(white * white), logdet, ok)
+
+
+def _apply(belief: Belief, upd: _Update, any_rows: Array) -> tuple[Belief, Array, Array]:
+    """Accept an update if it is finite; otherwise keep the last good belief and flag it."""
+    accept = upd.ok
+    mean = jnp.where(accept, upd.mean, belief.mean)
+    cov = upd.cov  # already unchanged when not accepted
+    failed = any_rows & ~accept
+    status = belief.status | jnp.where(failed, RESULTS.UPDATE_FAILED, 0).astype(jnp.int32)
+    counts = belief.counts._replace(failed_updates=belief.counts.failed_updates + failed)
+    nis = jnp.where(accept, upd.nis, 0.0)
+    logdet = jnp.where(accept, upd.logdet, 0.0)
+    return belief._replace(mean=mean, cov=cov, status=status, counts=counts), nis, logdet
+
+
+def _gaussian_loglik(nis: Array, logdet: Array, dof: Array) -> Array:
+    return -0.5 * (nis + logdet + dof * jnp.log(2 * jnp.pi))
+
+
+def _skipped(mean, cov) -> _Update:
+    zero = jnp.zeros((), mean.dtype)
+    return _Update(mean, cov, zero, zero, jnp.asarray(True))
+
+
+def update_nav(
+    noise: NoiseParams,
+    belief: Belief,
+    compass: Array,
+    compass_count: Array,
+    dvl: Array,
+    dvl_count: Array,
+) -> tuple[Belief, Array, Array, Array]:
+    """Eq. (4) with whatever parts are present; returns (belief, nis, dof, loglik)."""
+    z = jnp.concatenate([compass[None], dvl])
+    present = jnp.stack([compass_count > 0, dvl_count > 0, dvl_count > 0])
+    finite = jnp.isfinite(z)
+    mask = present & finite
+    invalid = jnp.sum(present[0] & ~finite[0]) + jnp.any(present[1:] & ~finite[1:])
+    counts = jnp.maximum(jnp.stack([compass_count, dvl_count, dvl_count]), 1).astype(z.dtype)
+    r = jnp.concatenate([noise.r_heading[None], noise.r_vel])
+    r_diag = r * r / counts
+    z = jnp.where(mask, z, 0.0)
+    innovation = models.nav_residual(z, models.nav(belief.mean[:5]))
+    h_idx = jnp.arange(2, 5)[:, None]
+    h_val = jnp.ones((3, 1), z.dtype)
+    any_rows = jnp.any(mask)
+    upd = jax.lax.cond(
+        any_rows,
+        lambda: sparse_joseph_update(
+            belief.mean, belief.cov, h_val, h_idx, innovation, r_diag, mask
+        ),
+        lambda: _skipped(belief.mean, belief.cov),
+    )
+    belief, nis, logdet = _apply(belief, upd, any_rows)
+    belief = belief._replace(
+        counts=belief.counts._replace(invalid=belief.counts.invalid + invalid.astype(jnp.int32))
+    )
+    dof = jnp.sum(mask).astype(jnp.int32)
+    return belief, nis, dof, jnp.where(any_rows, _gaussian_loglik(nis, logdet, dof), 0.0)
+
+
+def update_sonar(
+    noise: NoiseParams, belief: Belief, gating, slot: Array, fuse: Array, z: Array
+) -> tuple[Belief, Array, Array, Array]:
+    """Eq. (3) for all returns fused this step, jointly; returns (belief, nis, dof, loglik)."""
+    m = z.shape[0]
+    s = jnp.clip(slot, 0, belief.n_max - 1)
+    h_pose = gating.h_pose[s]  # (M, 2, 3)
+    h_lm = gating.h_landmark[s]  # (M, 2, 2)
+    h_val = jnp.concatenate([h_pose, h_lm], axis=2).reshape(2 * m, 5)
+    lm_cols = models.POSE_DIM + 2 * s[:, None] + jnp.arange(2)[None, :]  # (M, 2)
+    cols = jnp.concatenate([jnp.broadcast_to(jnp.arange(3)[None, :], (m, 3)), lm_cols], axis=1)
+    h_idx = jnp.repeat(cols, 2, axis=0)  # same columns for the range and the bearing row
+    innovation = gating.innovation[jnp.arange(m), s].reshape(2 * m)
+    r_diag = jnp.tile(jnp.stack([noise.r_range**2, noise.r_bearing**2]), m)
+    mask = jnp.repeat(fuse, 2)
+    any_rows = jnp.any(fuse)
+    upd = jax.lax.cond(
+        any_rows,
+        lambda: sparse_joseph_update(
+            belief.mean, belief.cov, h_val, h_idx, innovation, r_diag, mask
+        ),
+        lambda: _skipped(belief.mean, belief.cov),
+    )
+    belief, nis, logdet = _apply(belief, upd, any_rows)
+    dof = 2 * jnp.sum(fuse).astype(jnp.int32)
+    return belief, nis, dof, jnp.where(any_rows, _gaussian_loglik(nis, logdet, dof), 0.0)
+
+
+def add_landmarks(
+    noise: NoiseParams, belief: Belief, z: Array, new: Array, ids: Array
+) -> tuple[Belief, Array, Array]:
+    """Initialise a landmark for every return flagged ``new`` (inverse sonar model).
+
+    New landmarks take the lowest free slots in return order. Cross-covariances with the pose,
+    the map and the other landmarks started in the same step are ``Gx P[xy phi, :]``; the own
+    block adds ``Gz R Gz'``. Returns (belief, slot per return or -1, overflow mask).
+    """
+    m = z.shape[0]
+    n_max = belief.n_max
+    n = belief.mean.shape[0]
+    free = jnp.nonzero(~belief.active, size=m, fill_value=n_max)[0]
+    rank = jnp.cumsum(new) - 1
+    slot = jnp.where(new, free[jnp.clip(rank, 0, m - 1)], n_max)
+    overflow = new & (slot >= n_max)
+    placed = new & ~overflow
+    slot = jnp.where(placed, slot, n_max)  # n_max = out of range: scatters drop it
+
+    pose3 = belief.mean[0:3]
+    lm = jax.vmap(models.inverse_sonar, (None, 0))(pose3, z)
+    g_x, g_z = jax.vmap(models.inverse_sonar_jacobians, (None, 0))(pose3, z)
+    r_n = jnp.diag(jnp.stack([noise.r_range**2, noise.r_bearing**2]))
+    rows = jnp.where(
+        placed[:, None], models.POSE_DIM + 2 * slot[:, None] + jnp.arange(2)[None, :], n
+    ).reshape(2 * m)
+    cross = jnp.einsum("mip,pn->min", g_x, belief.cov[0:3, :]).reshape(2 * m, n)
+    block = jnp.einsum("aip,pq,bjq->aibj", g_x, belief.cov[0:3, 0:3], g_x)
+    own = jnp.einsum("mik,kl,mjl->mij", g_z, r_n, g_z)
+    block = block + jnp.eye(m, dtype=z.dtype)[:, None, :, None] * own[:, :, None, :]
+    block = block.reshape(2 * m, 2 * m)
+    block = 0.5 * (block + block.T)
+
+    cov = belief.cov.at[rows, :].set(cross, mode="drop")
+    cov = cov.at[:, rows].set(cross.T, mode="drop")
+    cov = cov.at[rows[:, None], rows[None, :]].set(block, mode="drop")
+    mean = belief.mean.at[rows].set(lm.reshape(2 * m), mode="drop")
+    first_pose = jnp.broadcast_to(pose3[None, :], (m, 3))
+    belief = belief._replace(
+        mean=mean,
+        cov=cov,
+        active=belief.active.at[slot].set(True, mode="drop"),
+        label=belief.label.at[slot].set(ids, mode="drop"),
+        first_seen_t=belief.first_seen_t.at[slot].set(belief.t, mode="drop"),
+        first_seen_pose=belief.first_seen_pose.at[slot].set(first_pose, mode="drop"),
+        obs_count=belief.obs_count.at[slot].set(1, mode="drop"),
+    )
+    return belief, jnp.where(placed, slot, -1), overflow
+
+
+def step(
+    params: FilterParams, belief: Belief, inputs: StepInputs, *, association: str = "nn"
+) -> tuple[Belief, StepOutputs]:
+    """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks."""
+    noise = params.noise
+    belief = predict(noise, belief, inputs.control, inputs.dt)
+    belief, nis_nav, dof_nav, ll_nav = update_nav(
+        noise, belief, inputs.compass, inputs.compass_count, inputs.dvl, inputs.dvl_count
+    )
+    z = inputs.sonar
+    gating = gate(belief.mean, belief.cov, belief.active, z, noise.r_range, noise.r_bearing)
+    assoc = associate(
+        association,
+        gating,
+        z,
+        inputs.sonar_valid,
+        inputs.sonar_id,
+        belief.active,
+        belief.label,
+        params.gate_prob,
+        params.new_landmark_prob,
+    )
+    fuse = assoc.kind == Assoc.FUSED
+    belief, nis_sonar, dof_sonar, ll_sonar = update_sonar(noise, belief, gating, assoc.slot, fuse, z)
+    belief = belief._replace(obs_count=belief.obs_count.at[assoc.slot].add(fuse, mode="drop"))
+    new = assoc.kind == Assoc.NEW
+    z_safe = jnp.where(new[:, None], z, 1.0)  # keep NaNs of skipped returns out of the math
+    belief, new_slot, overflow = add_landmarks(noise, belief, z_safe, new, inputs.sonar_id)
+    kind = jnp.where(overflow, Assoc.OVERFLOW, assoc.kind).astype(jnp.int32)
+    slot = jnp.where(fuse, assoc.slot, new_slot)
+
+    c = belief.counts
+
+    def n_kind(k):
+        return jnp.sum(kind == k).astype(jnp.int32)
+
+    n_overflow = n_kind(Assoc.OVERFLOW)
+    counts = c._replace(
+        fused=c.fused + n_kind(Assoc.FUSED),
+        new=c.new + n_kind(Assoc.NEW),
+        rejected=c.rejected + n_kind(Assoc.REJECTED),
+        invalid=c.invalid + n_kind(Assoc.INVALID),
+        landmark_overflow=c.landmark_overflow + n_overflow,
+        return_overflow=c.return_overflow + inputs.sonar_overflow.astype(jnp.int32),
+    )
+    status = (
+        belief.status
+        | jnp.where(n_overflow > 0, RESULTS.LANDMARK_OVERFLOW, 0)
+        | jnp.where(inputs.sonar_overflow > 0, RESULTS.RETURN_OVERFLOW, 0)
+    ).astype(jnp.int32)
+    belief = belief._replace(counts=counts, status=status)
+    out = StepOutputs(
+        t=belief.t,
+        pose=belief.mean[:5],
+        pose_cov=belief.cov[:5, :5],
+        assoc_slot=slot.astype(jnp.int32),
+        assoc_kind=kind,
+        nis_nav=nis_nav,
+        dof_nav=dof_nav,
+        nis_sonar=nis_sonar,
+        dof_sonar=dof_sonar,
+        loglik=ll_nav + ll_sonar,
+        n_landmarks=jnp.sum(belief.active).astype(jnp.int32),
+        status=belief.status,
+    )
+    return belief, out
+
+
+def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
+    n = belief.mean.shape[-1]
+    if belief.cov.shape[-2:] != (n, n) or n != models.POSE_DIM + 2 * belief.active.shape[-1]:
+        raise ValueError(
+            f"belief shapes disagree: mean {belief.mean.shape}, cov {belief.cov.shape}, "
+            f"active {belief.active.shape}"
+        )
+    t = inputs.dt.shape
+    m = inputs.sonar.shape[1:2]
+    expect = {
+        "control": t + (3,),
+        "compass": t,
+        "compass_count": t,
+        "dvl": t + (2,),
+        "dvl_count": t,
+        "sonar": t + m + (2,),
+        "sonar_valid": t + m,
+        "sonar_id": t + m,
+        "sonar_overflow": t,
+    }
+    for name, shape in expect.items():
+        got = getattr(inputs, name).shape
+        if got != shape:
+            raise ValueError(f"StepInputs.{name} has shape {got}, expected {shape} (T={t})")
+
+
+@partial(jax.jit, static_argnames=("association", "throw"))
+def run_filter(
+    params: FilterParams,
+    belief0: Belief,
+    inputs: StepInputs,
+    *,
+    association: str = "nn",
+    throw: bool = False,
+) -> tuple[Belief, StepOutputs]:
+    """Run the EKF-SLAM over a whole mission: ``lax.scan(partial(step, params), belief0, inputs)``.
+
+    ``inputs`` carries a leading time axis. Returns the final belief and per-step outputs.
+    Errors inside the run are reported in ``belief.status`` (:class:`RESULTS`); with
+    ``throw=True`` a non-zero status raises instead.
+    """
+    if inputs.dt.ndim != 1:
+        raise ValueError(f"inputs need one leading time axis; dt has shape {inputs.dt.shape}")
+    _check_shapes(belief0, inputs)
+    final, out = jax.lax.scan(partial(step, params, association=association), belief0, inputs)
+    if throw:
+        final = eqx.error_if(final, final.status != 0, "jaxslam: filter status is not SUCCESSFUL")
+    return final, out
+
+
+def no_sonar(inputs: StepInputs) -> StepInputs:
+    """The same inputs with every sonar return removed: the filter then dead-reckons."""
+    return inputs._replace(sonar_valid=jnp.zeros_like(inputs.sonar_valid))

@@ -1,0 +1,112 @@
+"""The paper's AUV models: motion (eq. 2), sonar (eq. 3), compass + DVL (eq. 4).
+
+Pure functions of single (unbatched) arrays; vmap them for batches. Jacobians come from
+``jax.jacfwd`` (see :func:`motion_jacobian`, :func:`sonar_jacobians`,
+:func:`inverse_sonar_jacobians`).
+
+Conventions: pose ``[x, y, phi, vx, vy]`` with ``(vx, vy)`` in the body frame and ``phi``
+counter-clockwise from the world x axis; controls ``[ax, ay, w]`` (body accelerations and yaw
+rate from the IMU); sonar ``[range, bearing]`` with bearing relative to the heading,
+counter-clockwise positive.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+POSE_DIM = 5
+LANDMARK_DIM = 2
+SONAR_DIM = 2
+NAV_DIM = 3
+
+
+def wrap_angle(a: Array) -> Array:
+    """Wrap angles to [-pi, pi)."""
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def safe_norm(d: Float[Array, "... 2"]) -> Float[Array, "..."]:
+    """Euclidean norm whose gradient stays finite at zero (double-where guard)."""
+    sq = jnp.sum(d * d, axis=-1)
+    positive = sq > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
+
+
+def safe_arctan2(y: Array, x: Array) -> Array:
+    """arctan2 whose gradient stays finite at the origin."""
+    origin = (x == 0) & (y == 0)
+    return jnp.where(origin, 0.0, jnp.arctan2(jnp.where(origin, 0.0, y), jnp.where(origin, 1.0, x)))
+
+
+def motion(pose: Float[Array, "5"], control: Float[Array, "3"], dt: Float[Array, ""]) -> Array:
+    """Eq. (2) without its noise terms: the pose after ``dt`` seconds under ``control``."""
+    x, y, phi, vx, vy = pose
+    ax, ay, w = control
+    sx = vx * dt + 0.5 * ax * dt * dt
+    sy = vy * dt + 0.5 * ay * dt * dt
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    return jnp.stack([x + sx * c - sy * s, y + sx * s + sy * c, phi + w * dt, vx + ax * dt, vy + ay * dt])
+
+
+def motion_jacobian(pose: Array, control: Array, dt: Array) -> Float[Array, "5 5"]:
+    """d motion / d pose."""
+    return jax.jacfwd(motion)(pose, control, dt)
+
+
+def process_noise_cov(
+    q_xy: Float[Array, "2"], q_phi: Float[Array, ""], q_v: Float[Array, "2"], dt: Array
+) -> Float[Array, "5 5"]:
+    """Q = blockdiag(Q^N, Q^L) for one step of ``dt`` seconds.
+
+    The sigmas are densities per sqrt(second), so the per-step covariance of eq. (2) is
+    ``sigma**2 * dt`` and a setting means the same thing on any time grid.
+    """
+    sig = jnp.concatenate([q_xy, q_phi[None], q_v])
+    return jnp.diag(sig * sig * dt)
+
+
+def sonar(pose: Float[Array, "3"], landmark: Float[Array, "2"]) -> Float[Array, "2"]:
+    """Eq. (3): range and bearing (wrapped) from pose ``[x, y, phi]`` to a point landmark."""
+    d = landmark - pose[:2]
+    bearing = safe_arctan2(d[1], d[0]) - pose[2]
+    return jnp.stack([safe_norm(d), wrap_angle(bearing)])
+
+
+def sonar_jacobians(
+    pose: Float[Array, "3"], landmark: Float[Array, "2"]
+) -> tuple[Float[Array, "2 3"], Float[Array, "2 2"]]:
+    """(d sonar / d [x, y, phi], d sonar / d landmark)."""
+    return jax.jacfwd(sonar, argnums=(0, 1))(pose, landmark)
+
+
+def inverse_sonar(pose: Float[Array, "3"], z: Float[Array, "2"]) -> Float[Array, "2"]:
+    """The landmark position that would produce return ``z = [range, bearing]`` from ``pose``."""
+    r, b = z
+    a = pose[2] + b
+    return jnp.stack([pose[0] + r * jnp.cos(a), pose[1] + r * jnp.sin(a)])
+
+
+def inverse_sonar_jacobians(
+    pose: Float[Array, "3"], z: Float[Array, "2"]
+) -> tuple[Float[Array, "2 3"], Float[Array, "2 2"]]:
+    """(d inverse_sonar / d [x, y, phi], d inverse_sonar / d [range, bearing])."""
+    return jax.jacfwd(inverse_sonar, argnums=(0, 1))(pose, z)
+
+
+def nav(pose: Float[Array, "5"]) -> Float[Array, "3"]:
+    """Eq. (4): compass heading and DVL body velocities ``[phi, vx, vy]``."""
+    return pose[2:5]
+
+
+def nav_residual(z: Float[Array, "3"], predicted: Float[Array, "3"]) -> Float[Array, "3"]:
+    """Innovation of eq. (4) with the heading part wrapped to [-pi, pi)."""
+    r = z - predicted
+    return r.at[0].set(wrap_angle(r[0]))
+
+
+def sonar_residual(z: Float[Array, "... 2"], predicted: Float[Array, "... 2"]) -> Array:
+    """Innovation of eq. (3) with the bearing part wrapped to [-pi, pi)."""
+    r = z - predicted
+    return r.at[..., 1].set(wrap_angle(r[..., 1]))

@@ -1,0 +1,6 @@
+"""Test-wide JAX settings: float64 and strict rank promotion (the library never sets them)."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -1,0 +1,250 @@
+"""Independent dense numpy float64 reference for the EKF-SLAM model (paper eqs. 2, 3, 4).
+
+Plain Python loops, dense matrices and hand-derived analytic Jacobians; the state vector
+grows as landmarks are added. Nothing here depends on jax or on the library under test.
+"""
+
+import numpy as np
+
+TWO_PI = 2.0 * np.pi
+
+
+def wrap_angle(a):
+    """Wrap an angle (scalar or array) into [-pi, pi)."""
+    return ((a + np.pi) % TWO_PI) - np.pi
+
+
+def predict_pose(pose, dt, ax, ay, w):
+    """Eq. (2) with zero noise; returns the new pose (phi wrapped) and its 5x5 Jacobian F."""
+    x, y, phi, vx, vy = (float(v) for v in pose)
+    c, s = np.cos(phi), np.sin(phi)
+    a = vx * dt + 0.5 * ax * dt * dt
+    b = vy * dt + 0.5 * ay * dt * dt
+    new = np.array(
+        [
+            x + a * c - b * s,
+            y + a * s + b * c,
+            wrap_angle(phi + w * dt),
+            vx + ax * dt,
+            vy + ay * dt,
+        ]
+    )
+    F = np.eye(5)
+    F[0, 2] = -a * s - b * c
+    F[0, 3] = dt * c
+    F[0, 4] = -dt * s
+    F[1, 2] = a * c - b * s
+    F[1, 3] = dt * s
+    F[1, 4] = dt * c
+    return new, F
+
+
+def range_bearing(pose, lm):
+    """Eq. (3): predicted [range, wrapped bearing] and the 2x3 / 2x2 Jacobians w.r.t.
+    (x, y, phi) and (mx, my)."""
+    dx = float(lm[0]) - float(pose[0])
+    dy = float(lm[1]) - float(pose[1])
+    q = dx * dx + dy * dy
+    r = np.sqrt(q)
+    h = np.array([r, wrap_angle(np.arctan2(dy, dx) - float(pose[2]))])
+    Hp = np.array([[-dx / r, -dy / r, 0.0], [dy / q, -dx / q, -1.0]])
+    Hm = np.array([[dx / r, dy / r], [-dy / q, dx / q]])
+    return h, Hp, Hm
+
+
+def init_landmark(pose, r, b):
+    """Inverse observation: landmark position and Jacobians Gx (2x3, pose) and Gz (2x2, r/b)."""
+    x, y, phi = float(pose[0]), float(pose[1]), float(pose[2])
+    c, s = np.cos(phi + b), np.sin(phi + b)
+    lm = np.array([x + r * c, y + r * s])
+    Gx = np.array([[1.0, 0.0, -r * s], [0.0, 1.0, r * c]])
+    Gz = np.array([[c, -r * s], [s, r * c]])
+    return lm, Gx, Gz
+
+
+def _ekf_update(x, P, nu, H, R):
+    """Dense EKF update in Joseph form; returns (x, P, loglik contribution)."""
+    S = H @ P @ H.T + R
+    S_inv = np.linalg.inv(S)
+    K = P @ H.T @ S_inv
+    I_KH = np.eye(len(x)) - K @ H
+    P = I_KH @ P @ I_KH.T + K @ R @ K.T
+    x = x + K @ nu
+    x[2] = wrap_angle(x[2])
+    _, logdet = np.linalg.slogdet(TWO_PI * S)
+    ll = -0.5 * (float(nu @ S_inv @ nu) + float(logdet))
+    return x, P, ll
+
+
+def run_reference(
+    x0,
+    P0,
+    dt,
+    u,
+    compass,
+    compass_count,
+    dvl,
+    dvl_count,
+    sonar_range,
+    sonar_bearing,
+    sonar_id,
+    sonar_valid,
+    noise,
+):
+    """Returns a list (length T) of dicts {"x": mean (5+2L,), "P": cov, "loglik": float,
+    "landmark_ids": list of true ids in state order}, one per step after that step's updates."""
+    x = np.array(x0, dtype=np.float64).copy()
+    P = np.array(P0, dtype=np.float64).copy()
+    dt = np.asarray(dt, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    compass = np.asarray(compass, dtype=np.float64)
+    compass_count = np.asarray(compass_count)
+    dvl = np.asarray(dvl, dtype=np.float64)
+    dvl_count = np.asarray(dvl_count)
+    sonar_range = np.asarray(sonar_range, dtype=np.float64)
+    sonar_bearing = np.asarray(sonar_bearing, dtype=np.float64)
+    sonar_id = np.asarray(sonar_id)
+    sonar_valid = np.asarray(sonar_valid, dtype=bool)
+
+    q_xy = np.asarray(noise["q_xy"], dtype=np.float64)
+    q_v = np.asarray(noise["q_v"], dtype=np.float64)
+    q_phi = float(noise["q_phi"])
+    r_range = float(noise["r_range"])
+    r_bearing = float(noise["r_bearing"])
+    r_heading = float(noise["r_heading"])
+    r_vel = np.asarray(noise["r_vel"], dtype=np.float64)
+    q_density = np.array([q_xy[0] ** 2, q_xy[1] ** 2, q_phi**2, q_v[0] ** 2, q_v[1] ** 2])
+    R_rb = np.diag([r_range**2, r_bearing**2])
+
+    landmark_ids = []
+    out = []
+    T = dt.shape[0]
+    M = sonar_range.shape[1] if sonar_range.ndim == 2 else 0
+    for k in range(T):
+        loglik = 0.0
+        n = len(x)
+
+        # 1. Predict (landmarks are static).
+        dtk = float(dt[k])
+        pose_new, F = predict_pose(x[:5], dtk, float(u[k, 0]), float(u[k, 1]), float(u[k, 2]))
+        F_full = np.eye(n)
+        F_full[:5, :5] = F
+        Q_full = np.zeros((n, n))
+        Q_full[:5, :5] = np.diag(q_density * dtk)
+        P = F_full @ P @ F_full.T + Q_full
+        x = x.copy()
+        x[:5] = pose_new
+
+        # 2. Navigation update (compass heading, DVL body velocities), eq. (4).
+        cc = int(compass_count[k])
+        vc = int(dvl_count[k])
+        if cc > 0 or vc > 0:
+            z_parts, h_parts, rows, r_diag = [], [], [], []
+            wrap_mask = []
+            if cc > 0:
+                z_parts.append(float(compass[k]))
+                h_parts.append(x[2])
+                rows.append(2)
+                r_diag.append(r_heading**2 / cc)
+                wrap_mask.append(True)
+            if vc > 0:
+                for j in range(2):
+                    z_parts.append(float(dvl[k, j]))
+                    h_parts.append(x[3 + j])
+                    rows.append(3 + j)
+                    r_diag.append(r_vel[j] ** 2 / vc)
+                    wrap_mask.append(False)
+            nu = np.array(z_parts) - np.array(h_parts)
+            for i, wrap in enumerate(wrap_mask):
+                if wrap:
+                    nu[i] = wrap_angle(nu[i])
+            H = np.zeros((len(rows), n))
+            for i, col in enumerate(rows):
+                H[i, col] = 1.0
+            x, P, ll = _ekf_update(x, P, nu, H, np.diag(r_diag))
+            loglik += ll
+
+        # 3. Sonar: known association against the map at the start of this phase.
+        in_map = set(landmark_ids)
+        associated, new = [], []
+        claimed = set()
+        for m in range(M):
+            if not sonar_valid[k, m]:
+                continue
+            lid = int(sonar_id[k, m])
+            if lid < 0:
+                continue
+            if lid in in_map:
+                associated.append(m)
+            elif lid not in claimed:
+                claimed.add(lid)
+                new.append(m)
+
+        # 3a. Joint update with all associated returns.
+        if associated:
+            na = len(associated)
+            H = np.zeros((2 * na, n))
+            nu = np.zeros(2 * na)
+            R = np.zeros((2 * na, 2 * na))
+            for i, m in enumerate(associated):
+                j = landmark_ids.index(int(sonar_id[k, m]))
+                c0 = 5 + 2 * j
+                h, Hp, Hm = range_bearing(x[:3], x[c0 : c0 + 2])
+                H[2 * i : 2 * i + 2, 0:3] = Hp
+                H[2 * i : 2 * i + 2, c0 : c0 + 2] = Hm
+                nu[2 * i] = float(sonar_range[k, m]) - h[0]
+                nu[2 * i + 1] = wrap_angle(float(sonar_bearing[k, m]) - h[1])
+                R[2 * i : 2 * i + 2, 2 * i : 2 * i + 2] = R_rb
+            x, P, ll = _ekf_update(x, P, nu, H, R)
+            loglik += ll
+
+        # 3b. Initialize new landmarks one at a time from the updated state.
+        for m in new:
+            lm, Gx, Gz = init_landmark(x[:3], float(sonar_range[k, m]), float(sonar_bearing[k, m]))
+            nn = len(x)
+            P_la = Gx @ P[0:3, :]
+            P_ll = Gx @ P[0:3, 0:3] @ Gx.T + Gz @ R_rb @ Gz.T
+            P_new = np.zeros((nn + 2, nn + 2))
+            P_new[:nn, :nn] = P
+            P_new[nn:, :nn] = P_la
+            P_new[:nn, nn:] = P_la.T
+            P_new[nn:, nn:] = P_ll
+            P = P_new
+            x = np.concatenate([x, lm])
+            landmark_ids.append(int(sonar_id[k, m]))
+            n = len(x)
+
+        out.append(
+            {
+                "x": x.copy(),
+                "P": P.copy(),
+                "loglik": float(loglik),
+                "landmark_ids": list(landmark_ids),
+            }
+        )
+    return out
+
+
+def kalman_filter(x0, P0, F, Q, H, R, zs):
+    """Plain linear Kalman filter (predict then update, P = (I - K H) P) over measurements zs.
+
+    Returns (means, covs): lists with the mean and covariance after each update.
+    """
+    x = np.array(x0, dtype=np.float64).copy()
+    P = np.array(P0, dtype=np.float64).copy()
+    F = np.asarray(F, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    H = np.asarray(H, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
+    eye = np.eye(len(x))
+    means, covs = [], []
+    for z in zs:
+        x = F @ x
+        P = F @ P @ F.T + Q
+        S = H @ P @ H.T + R
+        K = P @ H.T @ np.linalg.inv(S)
+        x = x + K @ (np.asarray(z, dtype=np.float64) - H @ x)
+        P = (eye - K @ H) @ P
+        means.append(x.copy())
+        covs.append(P.copy())
+    return means, covs
