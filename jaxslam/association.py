@@ -50,9 +50,9 @@ class Gating(NamedTuple):
 
 
 class Association(NamedTuple):
-    slot: Int[Array, "M"]  # landmark slot fused with (FUSED), else -1
-    kind: Int[Array, "M"]  # an :class:`Assoc` code
-    d2: Float[Array, "M"]  # squared Mahalanobis distance to the chosen / nearest landmark
+    slot: Int[Array, " M"]  # landmark slot fused with (FUSED), else -1
+    kind: Int[Array, " M"]  # an :class:`Assoc` code
+    d2: Float[Array, " M"]  # squared Mahalanobis distance to the chosen / nearest landmark
 
 
 def chi2_2dof(prob: Array) -> Array:
@@ -69,14 +69,14 @@ def landmark_blocks(cov: Float[Array, "n n"], n_max: int):
 
 
 def gate(
-    mean: Float[Array, "n"],
+    mean: Float[Array, " n"],
     cov: Float[Array, "n n"],
-    active: Bool[Array, "N"],
+    active: Bool[Array, " N"],
     z: Float[Array, "M 2"],
     r_range: Float[Array, ""],
     r_bearing: Float[Array, ""],
 ) -> Gating:
-    """Innovations, their covariances S and D^2 = v' S^-1 v (eq. 5) for all return-landmark pairs."""
+    """Innovations, covariances S and D^2 = v' S^-1 v (eq. 5) of all return-landmark pairs."""
     n_max = active.shape[0]
     pose3 = mean[0:3]
     landmarks = mean[models.POSE_DIM :].reshape(n_max, 2)
@@ -131,10 +131,10 @@ def associate(
     method: str,
     gating: Gating,
     z: Float[Array, "M 2"],
-    valid: Bool[Array, "M"],
-    ids: Int[Array, "M"],
-    active: Bool[Array, "N"],
-    labels: Int[Array, "N"],
+    valid: Bool[Array, " M"],
+    ids: Int[Array, " M"],
+    active: Bool[Array, " N"],
+    labels: Int[Array, " N"],
     gate_prob: Float[Array, ""],
     new_landmark_prob: Float[Array, ""],
 ) -> Association:

@@ -46,13 +46,13 @@ class RESULTS(IntFlag):
 class NoiseParams(NamedTuple):
     """Standard deviations of the noise of eqs. (2)-(4). Process sigmas are per sqrt(second)."""
 
-    q_xy: Float[Array, "2"]  # Q^N: position random walk [m / sqrt(s)]
+    q_xy: Float[Array, " 2"]  # Q^N: position random walk [m / sqrt(s)]
     q_phi: Float[Array, ""]  # Q^L heading [rad / sqrt(s)]
-    q_v: Float[Array, "2"]  # Q^L body velocities [m/s / sqrt(s)]
+    q_v: Float[Array, " 2"]  # Q^L body velocities [m/s / sqrt(s)]
     r_range: Float[Array, ""]  # R^N [m]
     r_bearing: Float[Array, ""]  # R^N [rad]
     r_heading: Float[Array, ""]  # R^L compass [rad]
-    r_vel: Float[Array, "2"]  # R^L DVL [m/s]
+    r_vel: Float[Array, " 2"]  # R^L DVL [m/s]
 
 
 class FilterParams(NamedTuple):
@@ -76,13 +76,13 @@ class Counters(NamedTuple):
 
 
 class Belief(NamedTuple):
-    mean: Float[Array, "n"]
+    mean: Float[Array, " n"]
     cov: Float[Array, "n n"]
-    active: Bool[Array, "N"]
-    label: Int[Array, "N"]  # true id of the return that started the slot (scoring only; -1)
-    first_seen_t: Float[Array, "N"]
+    active: Bool[Array, " N"]
+    label: Int[Array, " N"]  # true id of the return that started the slot (scoring only; -1)
+    first_seen_t: Float[Array, " N"]
     first_seen_pose: Float[Array, "N 3"]
-    obs_count: Int[Array, "N"]
+    obs_count: Int[Array, " N"]
     t: Float[Array, ""]  # time since the start of the run [s]
     status: Int[Array, ""]  # RESULTS bits
     counts: Counters
@@ -92,7 +92,7 @@ class Belief(NamedTuple):
         return self.active.shape[-1]
 
     @property
-    def pose(self) -> Float[Array, "5"]:
+    def pose(self) -> Float[Array, " 5"]:
         return self.mean[..., : models.POSE_DIM]
 
     @property
@@ -110,23 +110,23 @@ class StepInputs(NamedTuple):
     """
 
     dt: Float[Array, ""]
-    control: Float[Array, "3"]
+    control: Float[Array, " 3"]
     compass: Float[Array, ""]
     compass_count: Int[Array, ""]
-    dvl: Float[Array, "2"]
+    dvl: Float[Array, " 2"]
     dvl_count: Int[Array, ""]
     sonar: Float[Array, "M 2"]  # [range, bearing]
-    sonar_valid: Bool[Array, "M"]
-    sonar_id: Int[Array, "M"]  # true identity, used only by association="known"; -1 unknown
+    sonar_valid: Bool[Array, " M"]
+    sonar_id: Int[Array, " M"]  # true identity, used only by association="known"; -1 unknown
     sonar_overflow: Int[Array, ""]  # returns of this step that did not fit into M slots
 
 
 class StepOutputs(NamedTuple):
     t: Float[Array, ""]
-    pose: Float[Array, "5"]
+    pose: Float[Array, " 5"]
     pose_cov: Float[Array, "5 5"]
-    assoc_slot: Int[Array, "M"]  # landmark slot fused with or started, else -1
-    assoc_kind: Int[Array, "M"]  # Assoc codes
+    assoc_slot: Int[Array, " M"]  # landmark slot fused with or started, else -1
+    assoc_kind: Int[Array, " M"]  # Assoc codes
     nis_nav: Float[Array, ""]
     dof_nav: Int[Array, ""]
     nis_sonar: Float[Array, ""]
@@ -160,8 +160,8 @@ def default_params(dtype=None) -> FilterParams:
 
 
 def init_belief(
-    initial_pose: Float[Array, "5"],
-    initial_std: Float[Array, "5"],
+    initial_pose: Float[Array, " 5"],
+    initial_std: Float[Array, " 5"],
     n_max: int,
     dtype=None,
 ) -> Belief:
@@ -174,7 +174,9 @@ def init_belief(
     if std.shape == (3,):
         std = jnp.concatenate([std, jnp.zeros(2, dtype)])
     if pose.shape != (5,) or std.shape != (5,):
-        raise ValueError(f"initial pose/std must have 3 or 5 entries, got {pose.shape}, {std.shape}")
+        raise ValueError(
+            f"initial pose/std must have 3 or 5 entries, got {pose.shape}, {std.shape}"
+        )
     n = models.POSE_DIM + 2 * n_max
     mean = jnp.zeros(n, dtype).at[:5].set(pose)
     cov = jnp.zeros((n, n), dtype).at[:5, :5].set(jnp.diag(std * std))
@@ -223,13 +225,13 @@ class _Update(NamedTuple):
 
 
 def sparse_joseph_update(
-    mean: Float[Array, "n"],
+    mean: Float[Array, " n"],
     cov: Float[Array, "n n"],
     h_val: Float[Array, "R C"],
     h_idx: Int[Array, "R C"],
-    innovation: Float[Array, "R"],
-    r_diag: Float[Array, "R"],
-    mask: Bool[Array, "R"],
+    innovation: Float[Array, " R"],
+    r_diag: Float[Array, " R"],
+    mask: Bool[Array, " R"],
 ) -> _Update:
     """Joint EKF update with a sparse Jacobian given row-wise as (values, column indices).
 
@@ -420,7 +422,9 @@ def step(
         params.new_landmark_prob,
     )
     fuse = assoc.kind == Assoc.FUSED
-    belief, nis_sonar, dof_sonar, ll_sonar = update_sonar(noise, belief, gating, assoc.slot, fuse, z)
+    belief, nis_sonar, dof_sonar, ll_sonar = update_sonar(
+        noise, belief, gating, assoc.slot, fuse, z
+    )
     belief = belief._replace(obs_count=belief.obs_count.at[assoc.slot].add(fuse, mode="drop"))
     new = assoc.kind == Assoc.NEW
     z_safe = jnp.where(new[:, None], z, 1.0)  # keep NaNs of skipped returns out of the math

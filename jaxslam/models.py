@@ -27,7 +27,7 @@ def wrap_angle(a: Array) -> Array:
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
-def safe_norm(d: Float[Array, "... 2"]) -> Float[Array, "..."]:
+def safe_norm(d: Float[Array, "... 2"]) -> Float[Array, " ..."]:
     """Euclidean norm whose gradient stays finite at zero (double-where guard)."""
     sq = jnp.sum(d * d, axis=-1)
     positive = sq > 0
@@ -40,24 +40,26 @@ def safe_arctan2(y: Array, x: Array) -> Array:
     return jnp.where(origin, 0.0, jnp.arctan2(jnp.where(origin, 0.0, y), jnp.where(origin, 1.0, x)))
 
 
-def motion(pose: Float[Array, "5"], control: Float[Array, "3"], dt: Float[Array, ""]) -> Array:
+def motion(pose: Float[Array, " 5"], control: Float[Array, " 3"], dt: Float[Array, ""]) -> Array:
     """Eq. (2) without its noise terms: the pose after ``dt`` seconds under ``control``."""
     x, y, phi, vx, vy = pose
     ax, ay, w = control
     sx = vx * dt + 0.5 * ax * dt * dt
     sy = vy * dt + 0.5 * ay * dt * dt
     c, s = jnp.cos(phi), jnp.sin(phi)
-    return jnp.stack([x + sx * c - sy * s, y + sx * s + sy * c, phi + w * dt, vx + ax * dt, vy + ay * dt])
+    return jnp.stack(
+        [x + sx * c - sy * s, y + sx * s + sy * c, phi + w * dt, vx + ax * dt, vy + ay * dt]
+    )
 
 
-def motion_jacobian(pose: Array, control: Array, dt: Array) -> Float[Array, "5 5"]:
+def motion_jacobian(pose: Array, control: Array, dt: Array) -> Float[Array, " ..."]:
     """d motion / d pose."""
     return jax.jacfwd(motion)(pose, control, dt)
 
 
 def process_noise_cov(
-    q_xy: Float[Array, "2"], q_phi: Float[Array, ""], q_v: Float[Array, "2"], dt: Array
-) -> Float[Array, "5 5"]:
+    q_xy: Float[Array, " 2"], q_phi: Float[Array, ""], q_v: Float[Array, " 2"], dt: Array
+) -> Float[Array, " ..."]:
     """Q = blockdiag(Q^N, Q^L) for one step of ``dt`` seconds.
 
     The sigmas are densities per sqrt(second), so the per-step covariance of eq. (2) is
@@ -67,7 +69,7 @@ def process_noise_cov(
     return jnp.diag(sig * sig * dt)
 
 
-def sonar(pose: Float[Array, "3"], landmark: Float[Array, "2"]) -> Float[Array, "2"]:
+def sonar(pose: Float[Array, " 3"], landmark: Float[Array, " 2"]) -> Float[Array, " 2"]:
     """Eq. (3): range and bearing (wrapped) from pose ``[x, y, phi]`` to a point landmark."""
     d = landmark - pose[:2]
     bearing = safe_arctan2(d[1], d[0]) - pose[2]
@@ -75,13 +77,13 @@ def sonar(pose: Float[Array, "3"], landmark: Float[Array, "2"]) -> Float[Array, 
 
 
 def sonar_jacobians(
-    pose: Float[Array, "3"], landmark: Float[Array, "2"]
+    pose: Float[Array, " 3"], landmark: Float[Array, " 2"]
 ) -> tuple[Float[Array, "2 3"], Float[Array, "2 2"]]:
     """(d sonar / d [x, y, phi], d sonar / d landmark)."""
     return jax.jacfwd(sonar, argnums=(0, 1))(pose, landmark)
 
 
-def inverse_sonar(pose: Float[Array, "3"], z: Float[Array, "2"]) -> Float[Array, "2"]:
+def inverse_sonar(pose: Float[Array, " 3"], z: Float[Array, " 2"]) -> Float[Array, " 2"]:
     """The landmark position that would produce return ``z = [range, bearing]`` from ``pose``."""
     r, b = z
     a = pose[2] + b
@@ -89,18 +91,18 @@ def inverse_sonar(pose: Float[Array, "3"], z: Float[Array, "2"]) -> Float[Array,
 
 
 def inverse_sonar_jacobians(
-    pose: Float[Array, "3"], z: Float[Array, "2"]
+    pose: Float[Array, " 3"], z: Float[Array, " 2"]
 ) -> tuple[Float[Array, "2 3"], Float[Array, "2 2"]]:
     """(d inverse_sonar / d [x, y, phi], d inverse_sonar / d [range, bearing])."""
     return jax.jacfwd(inverse_sonar, argnums=(0, 1))(pose, z)
 
 
-def nav(pose: Float[Array, "5"]) -> Float[Array, "3"]:
+def nav(pose: Float[Array, " 5"]) -> Float[Array, " 3"]:
     """Eq. (4): compass heading and DVL body velocities ``[phi, vx, vy]``."""
     return pose[2:5]
 
 
-def nav_residual(z: Float[Array, "3"], predicted: Float[Array, "3"]) -> Float[Array, "3"]:
+def nav_residual(z: Float[Array, " 3"], predicted: Float[Array, " 3"]) -> Float[Array, " 3"]:
     """Innovation of eq. (4) with the heading part wrapped to [-pi, pi)."""
     r = z - predicted
     return r.at[0].set(wrap_angle(r[0]))

@@ -25,6 +25,7 @@ from jaxtyping import Array, Float
 
 from jaxslam import models
 from jaxslam.filter import StepInputs
+from jaxslam.io import MissionLog
 
 # Segments: ("straight", length_m) or ("turn", angle_deg (ccw positive), radius_m).
 _SCENARIOS: dict[str, tuple] = {
@@ -197,11 +198,11 @@ class SimMission(NamedTuple):
     """One simulated mission (a leading batch axis when vmapped)."""
 
     inputs: StepInputs  # (T, ...) the filter's inputs (IMU, compass, DVL, sonar)
-    t: Float[Array, "T"]  # end time of each step
+    t: Float[Array, " T"]  # end time of each step
     true_pose: Float[Array, "T 5"]  # truth at the end of each step
-    initial_pose: Float[Array, "5"]
+    initial_pose: Float[Array, " 5"]
     landmarks: Float[Array, "L 2"]
-    compass_bias: Float[Array, "T"]  # realistic mode: the bias drawn (0 otherwise)
+    compass_bias: Float[Array, " T"]  # realistic mode: the bias drawn (0 otherwise)
     dvl_scale: Float[Array, ""]
 
 
@@ -215,6 +216,11 @@ def _beam_angle(t: Array, fov: float, rate: float) -> Array:
     period = 4 * fov / rate
     phase = (t % period) / period
     return fov * (4 * jnp.abs(phase - 0.5) - 1)
+
+
+def _ticks(k: Array, dt: float, rate: float) -> Array:
+    """Number of sensor ticks j / rate (j >= 1) in (0, k * dt], robust to rounding."""
+    return jnp.floor(k * (dt * rate) + 1e-9)
 
 
 def simulate(key: Array, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
@@ -238,8 +244,6 @@ def simulate(key: Array, scenario: str, config: SimConfig = SimConfig()) -> SimM
     rate = math.radians(config.sonar_scan_rate_deg)
     half_beam = 0.5 * math.radians(config.sonar_beam_deg)
     dt = config.dt
-    compass_every = max(1, int(round(1.0 / (config.compass_rate * dt))))
-    dvl_every = max(1, int(round(1.0 / (config.dvl_rate * dt))))
 
     # Realistic-mode sensor errors.
     bias_steps = jax.random.normal(k_bias, (n_steps + 1,), dtype)
@@ -267,13 +271,14 @@ def simulate(key: Array, scenario: str, config: SimConfig = SimConfig()) -> SimM
             ]
         )
         # compass / DVL
-        has_compass = ((k + 1) % compass_every) == 0
+        # A sensor at rate f fires in every step whose interval contains a tick j / f.
+        has_compass = _ticks(k + 1, dt, config.compass_rate) > _ticks(k, dt, config.compass_rate)
         heading = models.wrap_angle(
             truth[2]
             + bias[k]
             + math.radians(config.sigma_compass_deg) * jax.random.normal(ks[3], (), dtype)
         )
-        has_dvl = ((k + 1) % dvl_every) == 0
+        has_dvl = _ticks(k + 1, dt, config.dvl_rate) > _ticks(k, dt, config.dvl_rate)
         dvl = scale * truth[3:5] + config.sigma_dvl * jax.random.normal(ks[4], (2,), dtype)
         # sonar: the beam sweeps [lo, hi] during the step
         t_start = k * dt
@@ -289,8 +294,11 @@ def simulate(key: Array, scenario: str, config: SimConfig = SimConfig()) -> SimM
             & (rb[:, 1] <= hi)
             & jax.random.bernoulli(ks[5], config.p_detect, (n_lm,))
         )
-        noise = jax.random.normal(ks[6], (n_lm, 2), dtype) * jnp.asarray(
-            [config.sigma_range, math.radians(config.sigma_bearing_deg)], dtype
+        noise = (
+            jax.random.normal(ks[6], (n_lm, 2), dtype)
+            * jnp.asarray([config.sigma_range, math.radians(config.sigma_bearing_deg)], dtype)[
+                None, :
+            ]
         )
         z_lm = rb + noise
         z_lm = z_lm.at[:, 1].set(models.wrap_angle(z_lm[:, 1]))
@@ -339,11 +347,12 @@ def simulate(key: Array, scenario: str, config: SimConfig = SimConfig()) -> SimM
 simulate_jit = jax.jit(simulate, static_argnames=("scenario", "config"))
 
 
+_simulate_batch = jax.jit(jax.vmap(simulate, (0, None, None)), static_argnums=(1, 2))
+
+
 def simulate_batch(keys: Array, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
-    """``B`` missions from ``B`` keys in one compiled call."""
-    return jax.jit(jax.vmap(simulate, (0, None, None)), static_argnums=(1, 2))(
-        keys, scenario, config
-    )
+    """``B`` missions from ``B`` keys in one compiled call (cached per scenario and config)."""
+    return _simulate_batch(keys, scenario, config)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -399,8 +408,10 @@ def mission_loop_truth(mission: SimMission, config: SimConfig = SimConfig()) -> 
     """Loop truth of one (unbatched) simulated mission."""
     inputs = jax.tree.map(np.asarray, mission.inputs)
     pose = np.asarray(mission.true_pose)
-    steps = np.linalg.norm(np.diff(np.concatenate([np.asarray(mission.initial_pose)[None, :2],
-                                                    pose[:, :2]]), axis=0), axis=1)
+    steps = np.linalg.norm(
+        np.diff(np.concatenate([np.asarray(mission.initial_pose)[None, :2], pose[:, :2]]), axis=0),
+        axis=1,
+    )
     s = np.cumsum(steps)
     k, j = np.nonzero(inputs.sonar_valid)
     return loop_events(
@@ -411,4 +422,72 @@ def mission_loop_truth(mission: SimMission, config: SimConfig = SimConfig()) -> 
         config.r_gt,
         config.l_min,
         config.loop_gap,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Mission logs
+
+
+def mission_to_log(
+    mission: SimMission, scenario: str, seed: int, config: SimConfig = SimConfig()
+) -> MissionLog:
+    """A simulated mission as a mission log (sensor files plus truth), on the same grid."""
+    inp = jax.tree.map(np.asarray, mission.inputs)
+    t = np.asarray(mission.t, np.float64)
+    t_imu = t - config.dt
+    pose0 = np.asarray(mission.initial_pose, np.float64)
+    truth = np.concatenate([pose0[None], np.asarray(mission.true_pose, np.float64)])
+    t_truth = np.concatenate([[0.0], t])
+    c = inp.compass_count > 0
+    d = inp.dvl_count > 0
+    k, j = np.nonzero(inp.sonar_valid)
+    lt = mission_loop_truth(mission, config)
+    lms = np.asarray(mission.landmarks, np.float64)
+    meta = {
+        "name": f"{scenario}_seed{seed}" + ("_realistic" if config.realistic else ""),
+        "initial_pose": pose0[:3].tolist(),
+        "initial_velocity": pose0[3:5].tolist(),
+        "initial_pose_std": [0.1, 0.1, math.radians(1.0)],
+        "source": "jaxslam simulate",
+        "scenario": scenario,
+        "seed": seed,
+        "sensors": {
+            "sonar_fov_deg": config.sonar_fov_deg,
+            "sonar_min_range": config.sonar_min_range,
+            "sonar_max_range": config.sonar_max_range,
+            "compass_rate": config.compass_rate,
+            "dvl_rate": config.dvl_rate,
+            "imu_rate": 1.0 / config.dt,
+        },
+        "simulator": dataclasses.asdict(config),
+    }
+    return MissionLog(
+        name=meta["name"],
+        meta=meta,
+        initial_pose=pose0[:3],
+        imu={
+            "t": t_imu,
+            "ax": inp.control[:, 0].astype(np.float64),
+            "ay": inp.control[:, 1].astype(np.float64),
+            "wz": inp.control[:, 2].astype(np.float64),
+        },
+        compass={"t": t[c], "heading": inp.compass[c].astype(np.float64)},
+        dvl={"t": t[d], "vx": inp.dvl[d, 0].astype(np.float64), "vy": inp.dvl[d, 1]},
+        sonar={
+            "t": t[k],
+            "range": inp.sonar[k, j, 0].astype(np.float64),
+            "bearing": inp.sonar[k, j, 1].astype(np.float64),
+            "landmark_id": inp.sonar_id[k, j].astype(np.int64),
+        },
+        groundtruth={
+            "t": t_truth,
+            "x": truth[:, 0],
+            "y": truth[:, 1],
+            "heading": truth[:, 2],
+            "vx": truth[:, 3],
+            "vy": truth[:, 4],
+        },
+        landmarks={"id": np.arange(lms.shape[0], dtype=np.int64), "x": lms[:, 0], "y": lms[:, 1]},
+        loops_gt={"start": lt.events[:, 0], "end": lt.events[:, 1]},
     )

@@ -1,0 +1,317 @@
+"""Command line: ``jaxslam simulate`` and ``jaxslam run``.
+
+Bad input ends with one line on stderr (``jaxslam: error: ...``) and exit status 2; output
+directories are written to a temporary sibling and renamed into place, so a failed run never
+leaves a half-written result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shutil
+import sys
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from jaxslam import config as config_mod
+from jaxslam.association import Assoc
+from jaxslam.io import LogFormatError
+
+_EPILOG_CONFIG = "CONFIG is a JSON file; defaults and units:\n" + json.dumps(
+    {k: v for k, v in config_mod.DEFAULTS.items() if k != "sim"}, indent=1
+)
+
+
+class CliError(Exception):
+    pass
+
+
+@contextmanager
+def atomic_dir(target: Path):
+    """Yield a temporary directory that replaces ``target`` only if the block succeeds."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if target.exists():
+        old = target.with_name(f".{target.name}.old.{os.getpid()}")
+        os.replace(target, old)
+    os.replace(tmp, target)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _enable_x64(cfg: dict) -> None:
+    import jax
+
+    if cfg["filter"]["dtype"] == "float64":
+        jax.config.update("jax_enable_x64", True)
+
+
+# ---------------------------------------------------------------------------------------------
+# simulate
+
+
+def cmd_simulate(args) -> None:
+    import jax
+
+    from jaxslam import io, sim
+
+    cfg = config_mod.load(args.config)
+    jax.config.update("jax_enable_x64", True)  # logs are float64 text
+    sc = config_mod.sim_config(cfg, realistic=args.realistic or cfg["sim"]["realistic"])
+    if args.scenario not in sim.SCENARIOS:
+        raise CliError(
+            f"unknown scenario '{args.scenario}' (choose from {', '.join(sim.SCENARIOS)})"
+        )
+    mission = sim.simulate_jit(jax.random.key(args.seed), args.scenario, sc)
+    log = sim.mission_to_log(mission, args.scenario, args.seed, sc)
+    out = Path(args.out)
+    io.write_log(out, log, overwrite=True)
+    n_ret = len(log.sonar["t"])
+    print(
+        f"wrote {out}: {args.scenario}, seed {args.seed}, {len(log.imu['t'])} IMU samples, "
+        f"{n_ret} sonar returns, {len(log.landmarks['id'])} landmarks, "
+        f"{len(log.loops_gt['start'])} true loop events"
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# run
+
+
+def _write_csv(path: Path, header: list[str], rows) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def _fmt(a) -> list[str]:
+    return [repr(float(v)) for v in a]
+
+
+def write_result(out_dir: Path, result, cfg: dict) -> dict:
+    """Write one log's outputs into ``out_dir`` (already a fresh directory); return the report."""
+    from jaxslam import metrics, plotting
+
+    log, info, o, fin = result.log, result.info, result.outputs, result.final
+    t = np.concatenate([[info.t0], info.t])
+    pose0 = np.zeros(5)
+    pose0[:3] = log.initial_pose
+    pose = np.concatenate([pose0[None], o.pose.astype(float)])
+    cov0 = np.zeros((1, 5, 5))
+    pose_cov = np.concatenate([cov0, o.pose_cov.astype(float)])
+    dr_pose = np.concatenate([pose0[None], result.dead_reckoning.pose.astype(float)])
+
+    half = pose[:, 2] / 2
+    with open(out_dir / "trajectory.tum", "w") as fh:
+        fh.write("# t x y z qx qy qz qw\n")
+        for ti, p, h in zip(t, pose, half, strict=True):
+            fh.write(f"{ti!r} {p[0]!r} {p[1]!r} 0 0 0 {np.sin(h)!r} {np.cos(h)!r}\n")
+    _write_csv(
+        out_dir / "trajectory_cov.csv",
+        ["t", "xx", "xy", "yy", "phiphi"],
+        (
+            [repr(float(ti)), *_fmt([c[0, 0], c[0, 1], c[1, 1], c[2, 2]])]
+            for ti, c in zip(t, pose_cov, strict=True)
+        ),
+    )
+    active = np.flatnonzero(fin.active)
+    lm_xy = fin.mean[5:].reshape(-1, 2)[active].astype(float)
+    idx = 5 + 2 * active[:, None] + np.arange(2)[None, :]
+    lm_cov = fin.cov[idx[:, :, None], idx[:, None, :]].astype(float)
+    _write_csv(
+        out_dir / "map.csv",
+        ["id", "x", "y", "cov_xx", "cov_xy", "cov_yy"],
+        (
+            [int(j), *_fmt([*xy, c[0, 0], c[0, 1], c[1, 1]])]
+            for j, xy, c in zip(active, lm_xy, lm_cov, strict=True)
+        ),
+    )
+    _write_csv(
+        out_dir / "loops.csv",
+        ["t", "x", "y", "landmark", "loop_start_t", "loop_start_x", "loop_start_y", "deviation"],
+        [],
+    )
+    # associations.csv: one row per sonar return of the log, in file order.
+    kinds = {int(k): k.name.lower() for k in Assoc}
+    n_sonar = 0 if log.sonar is None else len(log.sonar["t"])
+    status = np.full(n_sonar, "invalid", dtype=object)
+    map_id = np.full(n_sonar, -1, np.int64)
+    steps_, slots = np.nonzero(info.sonar_row[: result.steps] >= 0)
+    rows = info.sonar_row[steps_, slots]
+    kind = o.assoc_kind[steps_, slots]
+    status[rows] = [kinds[int(k)] for k in kind]
+    map_id[rows] = np.where(kind == Assoc.FUSED, o.assoc_slot[steps_, slots], -1)
+    map_id[rows] = np.where(kind == Assoc.NEW, o.assoc_slot[steps_, slots], map_id[rows])
+    status[info.sonar_dropped_rows] = "overflow"
+    if n_sonar:
+        s = log.sonar
+        landmark = np.where(
+            status == "fused", map_id.astype(str), np.where(status == "new", "new", "rejected")
+        )
+        _write_csv(
+            out_dir / "associations.csv",
+            ["t", "range", "bearing", "landmark", "map_id", "status"],
+            (
+                [
+                    repr(float(s["t"][i])),
+                    repr(float(s["range"][i])),
+                    repr(float(s["bearing"][i])),
+                    landmark[i],
+                    int(map_id[i]),
+                    status[i],
+                ]
+                for i in range(n_sonar)
+            ),
+        )
+    else:
+        _write_csv(
+            out_dir / "associations.csv",
+            ["t", "range", "bearing", "landmark", "map_id", "status"],
+            [],
+        )
+
+    c = fin.counts
+    report = {
+        "log": log.name,
+        "steps": int(result.steps),
+        "dt": float(info.t[1] - info.t[0]) if result.steps > 1 else None,
+        "duration_s": float(info.t[result.steps - 1] - info.t0),
+        "association": cfg["association"]["method"],
+        "landmarks": int(len(active)),
+        "counts": {k: int(getattr(c, k)) for k in c._fields},
+        "overflows": {
+            "landmarks": int(c.landmark_overflow),
+            "returns": int(c.return_overflow),
+        },
+        "rejected_readings": {
+            "sonar_rejected": int(c.rejected),
+            "nonfinite_in_filter": int(c.invalid),
+            "nonfinite_in_log": info.nonfinite,
+        },
+        "status": int(fin.status),
+        "run_time_s": result.run_time,
+        "run_time_note": "one batched call for all logs of this run, compilation included",
+        "n_max": int(fin.active.shape[0]),
+        "m_max": int(o.assoc_kind.shape[1]),
+    }
+    truth_xy = None
+    if log.groundtruth is not None:
+        # Step 0 is the given initial pose (zero covariance): score the filtered steps only.
+        report["slam"] = metrics.evaluate(
+            info.t[: result.steps], o.pose, o.pose_cov, log.groundtruth
+        )
+        dr = result.dead_reckoning
+        report["dead_reckoning"] = metrics.evaluate(
+            info.t[: result.steps], dr.pose, dr.pose_cov, log.groundtruth
+        )
+        truth_xy = np.stack([log.groundtruth["x"], log.groundtruth["y"]], axis=1)
+    if log.landmarks is not None:
+        report["map"] = metrics.map_error(lm_xy, fin.label[active], log.landmarks)
+    with open(out_dir / "report.json", "w") as fh:
+        json.dump(report, fh, indent=2)
+    true_lm = None
+    if log.landmarks is not None:
+        true_lm = np.stack([log.landmarks["x"], log.landmarks["y"]], axis=1)
+    plotting.mission_figure(
+        out_dir / "figure.png",
+        f"{log.name}: EKF-SLAM ({cfg['association']['method']} association)",
+        pose[:, :2],
+        lm_xy,
+        lm_cov,
+        truth_xy=truth_xy,
+        true_landmarks=true_lm,
+        dead_reckoning_xy=dr_pose[:, :2],
+    )
+    return report
+
+
+def cmd_run(args) -> None:
+    from jaxslam import io, runner
+
+    cfg = config_mod.load(args.config)
+    logs = [io.read_log(p) for p in args.logs]
+    names = [log.name for log in logs]
+    if len(set(names)) != len(names):
+        names = [Path(p).name for p in args.logs]
+    if len(set(names)) != len(names):
+        raise CliError("logs share a name; give each log its own directory name")
+    _enable_x64(cfg)
+    results = runner.run_logs(logs, cfg)
+    out = Path(args.out)
+    for name, result in zip(names, results, strict=True):
+        with atomic_dir(out / name) as tmp:
+            report = write_result(tmp, result, cfg)
+        slam = report.get("slam", {})
+        dr = report.get("dead_reckoning", {})
+        line = f"{out / name}: {report['steps']} steps, {report['landmarks']} landmarks"
+        if slam:
+            line += (
+                f", ATE {slam['ate_rmse']:.3f} m (dead reckoning {dr['ate_rmse']:.3f} m), "
+                f"final error {slam['final_error']:.3f} m"
+            )
+        print(line)
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from jaxslam import sim
+
+    p = argparse.ArgumentParser(
+        prog="jaxslam", description="EKF-SLAM with loop-closure detection for AUVs (JAX)."
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser(
+        "simulate",
+        help="simulate a mission and write its log",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    s.add_argument("--scenario", default="one_loop", choices=sim.SCENARIOS)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, help="mission log directory to write")
+    s.add_argument("--realistic", action="store_true", help="compass bias and DVL scale error")
+    s.add_argument("--config", default=None, help="JSON config (its 'sim' section is used)")
+    s.set_defaults(func=cmd_simulate)
+    r = sub.add_parser(
+        "run",
+        help="run EKF-SLAM on mission logs",
+        epilog=_EPILOG_CONFIG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    r.add_argument("logs", nargs="+", metavar="LOG_DIR", help="mission log directories")
+    r.add_argument("--out", required=True, help="output directory (one folder per log)")
+    r.add_argument("--config", default=None, help="JSON config; defaults shown below")
+    r.set_defaults(func=cmd_run)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.func(args)
+    except (LogFormatError, config_mod.ConfigError, CliError, FileExistsError) as e:
+        print(f"jaxslam: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("jaxslam: interrupted; nothing half-written was kept", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""Run configuration: JSON with documented defaults; unknown keys are errors.
+
+Every setting, its default and its unit (SI, radians; process sigmas per sqrt(second)):
+
+.. code-block:: json
+
+    {
+      "noise": {"q_xy": [0.01, 0.01], "q_phi": 0.001, "q_v": [0.005, 0.005],
+                "r_range": 0.5, "r_bearing": 0.01745, "r_heading": 0.01745,
+                "r_vel": [0.02, 0.02]},
+      "association": {"method": "nn", "gate_prob": 0.99, "new_landmark_prob": 0.9999},
+      "filter": {"n_max": 256, "m_max": null, "dt": null, "dtype": "float64",
+                 "initial_std": [0.1, 0.1, 0.01745, 0.05, 0.05]},
+      "sim": {... any field of jaxslam.sim.SimConfig ...}
+    }
+
+``m_max: null`` takes the largest number of returns in any grid step; ``dt: null`` the median
+IMU period of each log.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+
+from jaxslam.association import METHODS
+from jaxslam.filter import FilterParams, NoiseParams
+from jaxslam.sim import SimConfig
+
+_DEG = math.radians(1.0)
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "noise": {
+        "q_xy": [0.01, 0.01],
+        "q_phi": 0.001,
+        "q_v": [0.005, 0.005],
+        "r_range": 0.5,
+        "r_bearing": _DEG,
+        "r_heading": _DEG,
+        "r_vel": [0.02, 0.02],
+    },
+    "association": {"method": "nn", "gate_prob": 0.99, "new_landmark_prob": 0.9999},
+    "filter": {
+        "n_max": 256,
+        "m_max": None,
+        "dt": None,
+        "dtype": "float64",
+        "initial_std": [0.1, 0.1, _DEG, 0.05, 0.05],
+    },
+    "sim": {f.name: f.default for f in dataclasses.fields(SimConfig)},
+}
+
+HELP = {
+    "noise": "noise standard deviations (process per sqrt(s))",
+    "association": f"method one of {METHODS}; chi-square gate probabilities (2 dof)",
+    "filter": "capacities (n_max landmarks, m_max returns per step), grid dt [s], dtype",
+    "sim": "simulator settings (jaxslam.sim.SimConfig)",
+}
+
+
+class ConfigError(ValueError):
+    """A one-line problem with a configuration file."""
+
+
+_NULLABLE_INTEGERS = {"filter.m_max"}
+
+
+def _check_value(where: str, key: str, value: Any, default: Any) -> Any:
+    name = f"{where}: '{key}'"
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string, got {value!r}")
+        return value
+    if isinstance(default, list):
+        if not (
+            isinstance(value, list)
+            and len(value) == len(default)
+            and all(_is_number(v) for v in value)
+        ):
+            raise ConfigError(f"{name} must be a list of {len(default)} numbers, got {value!r}")
+        return [float(v) for v in value]
+    if value is None:
+        if default is None:
+            return None
+        raise ConfigError(f"{name} must be a number, got null")
+    if not _is_number(value):
+        raise ConfigError(f"{name} must be a number, got {value!r}")
+    if isinstance(default, int) or key in _NULLABLE_INTEGERS:
+        if not float(value).is_integer():
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        return int(value)
+    return float(value)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def merge(user: dict, where: str = "config") -> dict:
+    """Defaults updated with ``user``; raises ConfigError on unknown keys or bad values."""
+    if not isinstance(user, dict):
+        raise ConfigError(f"{where}: the top level must be a JSON object")
+    cfg = copy.deepcopy(DEFAULTS)
+    for section, values in user.items():
+        if section not in cfg:
+            raise ConfigError(
+                f"{where}: unknown section '{section}' (known: {', '.join(DEFAULTS)})"
+            )
+        if not isinstance(values, dict):
+            raise ConfigError(f"{where}: section '{section}' must be an object")
+        for key, value in values.items():
+            if key not in cfg[section]:
+                known = ", ".join(cfg[section])
+                raise ConfigError(f"{where}: unknown key '{section}.{key}' (known: {known})")
+            cfg[section][key] = _check_value(
+                where, f"{section}.{key}", value, DEFAULTS[section][key]
+            )
+    _validate(cfg, where)
+    return cfg
+
+
+def _validate(cfg: dict, where: str) -> None:
+    for key, v in cfg["noise"].items():
+        if any(x <= 0 for x in (v if isinstance(v, list) else [v])):
+            raise ConfigError(f"{where}: 'noise.{key}' must be positive, got {v!r}")
+    a = cfg["association"]
+    if a["method"] not in METHODS:
+        raise ConfigError(f"{where}: 'association.method' must be one of {METHODS}")
+    for key in ("gate_prob", "new_landmark_prob"):
+        if not 0 < a[key] < 1:
+            raise ConfigError(f"{where}: 'association.{key}' must lie in (0, 1)")
+    if a["new_landmark_prob"] < a["gate_prob"]:
+        raise ConfigError(f"{where}: 'association.new_landmark_prob' must be >= 'gate_prob'")
+    f = cfg["filter"]
+    if f["n_max"] < 1:
+        raise ConfigError(f"{where}: 'filter.n_max' must be at least 1")
+    if f["m_max"] is not None and f["m_max"] < 1:
+        raise ConfigError(f"{where}: 'filter.m_max' must be at least 1 or null")
+    if f["dt"] is not None and f["dt"] <= 0:
+        raise ConfigError(f"{where}: 'filter.dt' must be positive or null")
+    if f["dtype"] not in ("float32", "float64"):
+        raise ConfigError(f"{where}: 'filter.dtype' must be 'float32' or 'float64'")
+    if any(x < 0 for x in f["initial_std"]):
+        raise ConfigError(f"{where}: 'filter.initial_std' must be non-negative")
+    try:
+        SimConfig(**cfg["sim"])
+    except TypeError as e:
+        raise ConfigError(f"{where}: 'sim': {e}") from None
+
+
+def load(path: str | Path | None) -> dict:
+    """Read and validate a JSON config file (``None``: the defaults)."""
+    if path is None:
+        return merge({})
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: file not found") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not UTF-8 text") from None
+    try:
+        user = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"{p}: row {e.lineno}: invalid JSON: {e.msg}") from None
+    return merge(user, str(p))
+
+
+def filter_params(cfg: dict, dtype=None) -> FilterParams:
+    """Traced parameters (noise, gates) from a merged config."""
+    dtype = dtype or cfg["filter"]["dtype"]
+    n = cfg["noise"]
+
+    def f(v):
+        return jnp.asarray(v, dtype)
+
+    noise = NoiseParams(
+        q_xy=f(n["q_xy"]),
+        q_phi=f(n["q_phi"]),
+        q_v=f(n["q_v"]),
+        r_range=f(n["r_range"]),
+        r_bearing=f(n["r_bearing"]),
+        r_heading=f(n["r_heading"]),
+        r_vel=f(n["r_vel"]),
+    )
+    a = cfg["association"]
+    return FilterParams(noise, f(a["gate_prob"]), f(a["new_landmark_prob"]))
+
+
+def sim_config(cfg: dict, **overrides) -> SimConfig:
+    return SimConfig(**{**cfg["sim"], **overrides})
+
+
+def dumps(cfg: dict) -> str:
+    return json.dumps(cfg, indent=2)

@@ -1,0 +1,191 @@
+"""Place a mission log's multi-rate readings on the filter's uniform time grid.
+
+Grid: ``t_k = t0 + k * dt`` for ``k = 0..T`` with ``t0`` the first IMU time stamp and ``T``
+large enough to cover the last reading of any sensor (a sensor that outlives the IMU is kept;
+the last IMU control is held). Step ``k`` (1-based) covers ``(t_{k-1}, t_k]``:
+
+- control: the mean of the IMU samples stamped in ``[t_{k-1}, t_k)`` (zero-order hold, as in
+  eq. 2); a step without a sample holds the previous control;
+- compass / DVL: every reading in ``(t_{k-1}, t_k]`` is used: several readings of one sensor in
+  a step are averaged (circular mean for the heading) and their count is passed on, so the
+  filter applies variance ``sigma**2 / count`` (the information of all readings, combined);
+- sonar: every return in ``(t_{k-1}, t_k]``, in file order, up to ``m_max`` slots; the surplus
+  is counted per step (``sonar_overflow``) and reported, never silently lost;
+- readings stamped at or before ``t0`` go to the first step;
+- non-finite readings are skipped and counted (``GridInfo.nonfinite``).
+
+Time stamps stay float64 here (Unix seconds lose precision in float32); the filter sees only
+``dt`` and times relative to ``t0``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from jaxslam.filter import StepInputs
+from jaxslam.io import MissionLog
+
+_TOL = 1e-6  # fraction of dt within which a stamp counts as lying on a grid line
+
+
+class GridInfo(NamedTuple):
+    t0: float
+    t: np.ndarray  # (T,) float64 end time of each step, in the log's own clock
+    sonar_row: np.ndarray  # (T, M) row of sonar.csv in each slot, -1 empty
+    sonar_dropped_rows: np.ndarray  # rows that did not fit into M slots
+    sonar_nonfinite_rows: np.ndarray  # rows skipped for NaN/inf
+    nonfinite: dict  # sensor -> number of non-finite readings skipped
+
+
+def median_dt(log: MissionLog) -> float:
+    t = log.imu["t"]
+    d = np.diff(t)
+    d = d[d > 0]
+    if d.size == 0:
+        raise ValueError(f"{log.name}: imu.csv needs at least two distinct time stamps")
+    return float(np.median(d))
+
+
+def _end_step(t, t0, dt):
+    """Grid step whose interval (t_{k-1}, t_k] contains ``t`` (at least 1)."""
+    x = (t - t0) / dt
+    k = np.ceil(x - _TOL)
+    return np.maximum(k, 1).astype(np.int64)
+
+
+def grid_log(
+    log: MissionLog, dt: float | None = None, m_max: int | None = None, steps: int | None = None
+) -> tuple[StepInputs, GridInfo]:
+    """Grid ``log``. ``m_max=None`` uses the largest number of returns in any step;
+    ``steps`` pads (zero ``dt``, no readings) to a common length for batching."""
+    dt = float(dt) if dt else median_dt(log)
+    imu_t = log.imu["t"]
+    t0 = float(imu_t[0])
+    last = [imu_t[-1] + dt]  # the last IMU sample controls one more step
+    for table in (log.compass, log.dvl, log.sonar):
+        if table is not None and table["t"].size:
+            last.append(table["t"][-1])
+    n = int(_end_step(np.asarray(max(last)), t0, dt))
+    if steps is not None:
+        if steps < n:
+            raise ValueError(f"{log.name}: needs {n} steps, more than the requested {steps}")
+    total = n if steps is None else steps
+    nonfinite = {}
+
+    # IMU: mean of the samples in [t_{k-1}, t_k) -> step k; hold through empty steps.
+    u = np.stack([log.imu["ax"], log.imu["ay"], log.imu["wz"]], axis=1)
+    ok = np.all(np.isfinite(u), axis=1)
+    nonfinite["imu"] = int(np.sum(~ok))
+    k_imu = np.floor((imu_t[ok] - t0) / dt + _TOL).astype(np.int64) + 1
+    sums = np.zeros((n + 1, 3))
+    np.add.at(sums, np.clip(k_imu, 1, n), u[ok])
+    cnt = np.bincount(np.clip(k_imu, 1, n), minlength=n + 1).astype(float)
+    control = np.zeros((n + 1, 3))
+    have = cnt > 0
+    control[have] = sums[have] / cnt[have, None]
+    last_idx = np.maximum.accumulate(np.where(have, np.arange(n + 1), 0))
+    control = control[last_idx][1:]
+
+    def combine(table, cols, circular=()):
+        values = np.zeros((n + 1, len(cols)))
+        count = np.zeros(n + 1, np.int64)
+        if table is None or table["t"].size == 0:
+            return values[1:], count[1:], 0
+        v = np.stack([table[c] for c in cols], axis=1)
+        good = np.all(np.isfinite(v), axis=1)
+        k = _end_step(table["t"][good], t0, dt)
+        count = np.bincount(k, minlength=n + 1)
+        for j, c in enumerate(cols):
+            if c in circular:
+                s = np.bincount(k, np.sin(v[good, j]), minlength=n + 1)
+                co = np.bincount(k, np.cos(v[good, j]), minlength=n + 1)
+                values[:, j] = np.arctan2(s, co)
+            else:
+                tot = np.bincount(k, v[good, j], minlength=n + 1)
+                values[:, j] = tot / np.maximum(count, 1)
+        return values[1:], count[1:], int(np.sum(~good))
+
+    compass, compass_count, nonfinite["compass"] = combine(
+        log.compass, ("heading",), circular=("heading",)
+    )
+    dvl, dvl_count, nonfinite["dvl"] = combine(log.dvl, ("vx", "vy"))
+
+    # Sonar: slot = rank of the return within its step, in file order.
+    if log.sonar is not None and log.sonar["t"].size:
+        s = log.sonar
+        z = np.stack([s["range"], s["bearing"]], axis=1)
+        good = np.all(np.isfinite(z), axis=1)
+        rows = np.flatnonzero(good)
+        k = _end_step(s["t"][rows], t0, dt)
+        first = np.searchsorted(k, k, side="left")
+        rank = np.arange(k.size) - first
+        per_step = np.bincount(k, minlength=n + 1)
+        m = int(m_max) if m_max else max(1, int(per_step.max(initial=0)))
+        fits = rank < m
+        sonar = np.zeros((n, m, 2))
+        sonar_row = np.full((n, m), -1, np.int64)
+        sonar[k[fits] - 1, rank[fits]] = z[rows[fits]]
+        sonar_row[k[fits] - 1, rank[fits]] = rows[fits]
+        ids = s.get("landmark_id")
+        sonar_id = np.full((n, m), -1, np.int64)
+        if ids is not None:
+            sonar_id[k[fits] - 1, rank[fits]] = ids[rows[fits]]
+        overflow = np.maximum(per_step[1:] - m, 0)
+        dropped = rows[~fits]
+        nonfinite_rows = np.flatnonzero(~good)
+    else:
+        m = int(m_max) if m_max else 1
+        sonar = np.zeros((n, m, 2))
+        sonar_row = np.full((n, m), -1, np.int64)
+        sonar_id = np.full((n, m), -1, np.int64)
+        overflow = np.zeros(n, np.int64)
+        dropped = nonfinite_rows = np.zeros(0, np.int64)
+    nonfinite["sonar"] = int(nonfinite_rows.size)
+
+    inputs = StepInputs(
+        dt=np.full(n, dt),
+        control=control,
+        compass=compass[:, 0],
+        compass_count=compass_count.astype(np.int32),
+        dvl=dvl,
+        dvl_count=dvl_count.astype(np.int32),
+        sonar=sonar,
+        sonar_valid=sonar_row >= 0,
+        sonar_id=sonar_id.astype(np.int32),
+        sonar_overflow=overflow.astype(np.int32),
+    )
+    t = t0 + dt * np.arange(1, n + 1)
+    if total > n:
+        inputs = pad_inputs(inputs, total)
+        sonar_row = np.concatenate([sonar_row, np.full((total - n, m), -1, np.int64)])
+        t = np.concatenate([t, np.full(total - n, t[-1])])
+    return inputs, GridInfo(t0, t, sonar_row, dropped, nonfinite_rows, nonfinite)
+
+
+def pad_inputs(inputs: StepInputs, steps: int, m: int | None = None) -> StepInputs:
+    """Pad to ``steps`` grid steps (and ``m`` return slots) with no-op steps / empty slots."""
+    n, m0 = inputs.sonar_valid.shape
+    m = m0 if m is None else m
+    if steps < n or m < m0:
+        raise ValueError(f"cannot pad inputs of shape ({n}, {m0}) down to ({steps}, {m})")
+
+    def pad(a, value=0, slots=False):
+        a = np.asarray(a)
+        widths = [(0, steps - n), (0, m - m0) if slots else (0, 0)][: a.ndim]
+        widths += [(0, 0)] * (a.ndim - len(widths))
+        return np.pad(a, widths, constant_values=value)
+
+    return StepInputs(
+        dt=pad(inputs.dt),
+        control=pad(inputs.control),
+        compass=pad(inputs.compass),
+        compass_count=pad(inputs.compass_count),
+        dvl=pad(inputs.dvl),
+        dvl_count=pad(inputs.dvl_count),
+        sonar=pad(inputs.sonar, slots=True),
+        sonar_valid=pad(inputs.sonar_valid, False, slots=True),
+        sonar_id=pad(inputs.sonar_id, -1, slots=True),
+        sonar_overflow=pad(inputs.sonar_overflow),
+    )

@@ -1,0 +1,81 @@
+"""Evaluation against truth: ATE, final error, NEES, map error (numpy, float64)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from jaxslam.models import wrap_angle
+
+CHI2_95 = {1: 3.841458820694124, 2: 5.991464547107979, 3: 7.814727903251178}
+
+
+def ate(estimate_xy, true_xy) -> float:
+    """Absolute trajectory error: RMSE of the position (no alignment: both share the frame)."""
+    d = np.asarray(estimate_xy, float) - np.asarray(true_xy, float)
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=-1))))
+
+
+def interpolate_truth(groundtruth: dict, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Truth pose ``[x, y, heading]`` at times ``t`` and a mask of the times it covers."""
+    gt_t = np.asarray(groundtruth["t"], float)
+    inside = (t >= gt_t[0]) & (t <= gt_t[-1])
+    heading = np.unwrap(np.asarray(groundtruth["heading"], float))
+    pose = np.stack(
+        [
+            np.interp(t, gt_t, groundtruth["x"]),
+            np.interp(t, gt_t, groundtruth["y"]),
+            wrap_angle(np.interp(t, gt_t, heading)),
+        ],
+        axis=1,
+    )
+    return pose, inside
+
+
+def pose_nees(estimate, cov, truth) -> np.ndarray:
+    """Per-step NEES of ``[x, y, heading]`` (heading error wrapped)."""
+    e = np.asarray(estimate, float)[:, :3] - np.asarray(truth, float)[:, :3]
+    e[:, 2] = wrap_angle(e[:, 2])
+    c = np.asarray(cov, float)[:, :3, :3]
+    sol = np.linalg.solve(c, e[:, :, None])[:, :, 0]
+    return np.einsum("ti,ti->t", e, sol)
+
+
+def evaluate(t, pose, pose_cov, groundtruth: dict | None) -> dict:
+    """ATE, final error and NEES of a pose track against a ground-truth table."""
+    if groundtruth is None or len(groundtruth["t"]) == 0:
+        return {}
+    truth, inside = interpolate_truth(groundtruth, np.asarray(t, float))
+    if not inside.any():
+        return {}
+    est = np.asarray(pose, float)[inside]
+    tr = truth[inside]
+    nees = pose_nees(est, np.asarray(pose_cov)[inside], tr)
+    return {
+        "ate_rmse": ate(est[:, :2], tr[:, :2]),
+        "final_error": float(np.linalg.norm(est[-1, :2] - tr[-1, :2])),
+        "max_error": float(np.max(np.linalg.norm(est[:, :2] - tr[:, :2], axis=1))),
+        "nees_mean": float(np.mean(nees)),
+        "nees_within_95": float(np.mean(nees <= CHI2_95[3])),
+        "truth_steps": int(inside.sum()),
+    }
+
+
+def map_error(landmark_xy, landmark_label, truth: dict | None) -> dict:
+    """RMSE between map landmarks and the true landmark of the return that started each."""
+    if truth is None or len(landmark_label) == 0:
+        return {}
+    lookup = {int(i): (x, y) for i, x, y in zip(truth["id"], truth["x"], truth["y"], strict=True)}
+    pairs = [
+        (xy, lookup[int(lab)])
+        for xy, lab in zip(landmark_xy, landmark_label, strict=True)
+        if int(lab) in lookup
+    ]
+    if not pairs:
+        return {}
+    d = np.array([np.subtract(a, b) for a, b in pairs])
+    return {
+        "map_rmse": float(np.sqrt(np.mean(np.sum(d * d, axis=1)))),
+        "landmarks_scored": len(pairs),
+        "true_landmarks_mapped": len({int(lab) for lab in landmark_label if int(lab) in lookup}),
+        "true_landmarks": len(lookup),
+    }

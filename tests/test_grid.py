@@ -1,0 +1,113 @@
+"""Gridding of multi-rate logs: hand-built cases and the simulator round trip."""
+
+import jax
+import numpy as np
+import pytest
+
+from jaxslam import grid, io, sim
+from jaxslam.models import wrap_angle
+
+
+def make_log(imu_t, compass=None, dvl=None, sonar=None):
+    n = len(imu_t)
+    imu = {"t": np.asarray(imu_t, float)}
+    for j, c in enumerate(("ax", "ay", "wz")):
+        imu[c] = np.arange(n, dtype=float) + 10 * j
+    return io.MissionLog(
+        name="hand",
+        meta={},
+        initial_pose=np.zeros(3),
+        imu=imu,
+        compass=compass,
+        dvl=dvl,
+        sonar=sonar,
+        groundtruth=None,
+        landmarks=None,
+        loops_gt=None,
+    )
+
+
+def test_multirate_readings_each_land_in_their_interval():
+    # IMU at 1 Hz from t=100; grid dt = 1: step k covers (100+k-1, 100+k].
+    log = make_log(
+        [100.0, 101.0, 102.0, 103.0],
+        compass={
+            "t": np.array([99.0, 101.2, 101.9, 103.5]),
+            "heading": np.array([0.1, 3.1, -3.1, 0.2]),
+        },
+        dvl={
+            "t": np.array([102.0, 102.0, 102.0]),
+            "vx": np.array([1.0, 2.0, 6.0]),
+            "vy": np.zeros(3),
+        },
+        sonar={
+            "t": np.array([100.5, 100.6, 100.7, 103.0]),
+            "range": np.array([5.0, 6.0, 7.0, 8.0]),
+            "bearing": np.array([0.1, 0.2, 0.3, 0.4]),
+            "landmark_id": np.array([3, 4, -1, 5]),
+        },
+    )
+    inp, info = grid.grid_log(log, m_max=2)
+    # The IMU's last sample controls a 4th step; the compass reading at 103.5 extends to step 4.
+    assert inp.dt.shape == (4,)
+    np.testing.assert_allclose(info.t, [101.0, 102.0, 103.0, 104.0])
+    # Zero-order hold: step k uses the IMU sample at t_{k-1}.
+    np.testing.assert_array_equal(inp.control[:, 0], [0, 1, 2, 3])
+    # Before t0 -> step 1; two readings in (101, 102] -> step 2, circular mean of 3.1 and -3.1.
+    np.testing.assert_array_equal(inp.compass_count, [1, 2, 0, 1])
+    assert abs(wrap_angle(inp.compass[1] - np.pi)) < 1e-12
+    np.testing.assert_allclose(inp.compass[[0, 3]], [0.1, 0.2])
+    # Three DVL readings stamped on a grid line belong to the step that ends there.
+    np.testing.assert_array_equal(inp.dvl_count, [0, 3, 0, 0])
+    np.testing.assert_allclose(inp.dvl[1], [3.0, 0.0])
+    # Three returns in step 1 with two slots: one counted as overflow, none silently lost.
+    np.testing.assert_array_equal(inp.sonar_overflow, [1, 0, 0, 0])
+    np.testing.assert_array_equal(inp.sonar_valid, [[1, 1], [0, 0], [1, 0], [0, 0]])
+    np.testing.assert_array_equal(inp.sonar_id[0], [3, 4])
+    np.testing.assert_array_equal(info.sonar_dropped_rows, [2])
+    np.testing.assert_array_equal(info.sonar_row[2], [3, -1])
+
+
+def test_nonfinite_readings_are_skipped_and_counted():
+    log = make_log(
+        [0.0, 1.0, 2.0],
+        compass={"t": np.array([0.5, 0.7]), "heading": np.array([np.nan, 0.3])},
+        sonar={"t": np.array([1.5]), "range": np.array([np.inf]), "bearing": np.array([0.0])},
+    )
+    inp, info = grid.grid_log(log)
+    assert info.nonfinite["compass"] == 1 and info.nonfinite["sonar"] == 1
+    np.testing.assert_array_equal(inp.compass_count, [1, 0, 0])
+    assert inp.compass[0] == pytest.approx(0.3)
+    assert not inp.sonar_valid.any()
+    np.testing.assert_array_equal(info.sonar_nonfinite_rows, [0])
+
+
+def test_padding_to_common_length_is_a_no_op_step():
+    log = make_log([0.0, 1.0, 2.0])
+    inp, info = grid.grid_log(log, steps=6)
+    assert inp.dt.shape == (6,)
+    np.testing.assert_array_equal(inp.dt, [1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(inp.control[3:], 0)
+    with pytest.raises(ValueError, match="more than the requested"):
+        grid.grid_log(log, steps=2)
+
+
+def test_simulated_log_round_trip_grids_back_to_the_simulator_inputs(tmp_path):
+    cfg = sim.SimConfig()
+    m = sim.simulate_jit(jax.random.key(3), "no_loop", cfg)
+    log = sim.mission_to_log(m, "no_loop", 3, cfg)
+    io.write_log(tmp_path / "log", log)
+    inp, info = grid.grid_log(io.read_log(tmp_path / "log"), dt=cfg.dt, m_max=cfg.m_max)
+    ref = jax.tree.map(np.asarray, m.inputs)
+    np.testing.assert_allclose(info.t, ref.dt.cumsum(), atol=1e-9)
+    np.testing.assert_array_equal(inp.control, ref.control)
+    np.testing.assert_array_equal(inp.compass_count, ref.compass_count)
+    c = ref.compass_count > 0
+    np.testing.assert_allclose(wrap_angle(inp.compass[c] - ref.compass[c]), 0, atol=1e-12)
+    d = ref.dvl_count > 0
+    np.testing.assert_array_equal(inp.dvl_count, ref.dvl_count)
+    np.testing.assert_allclose(inp.dvl[d], ref.dvl[d], atol=1e-15)
+    np.testing.assert_array_equal(inp.sonar_valid, ref.sonar_valid)
+    v = ref.sonar_valid
+    np.testing.assert_array_equal(inp.sonar[v], ref.sonar[v])
+    np.testing.assert_array_equal(inp.sonar_id[v], ref.sonar_id[v])
