@@ -118,7 +118,8 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     with open(out_dir / "trajectory.tum", "w") as fh:
         fh.write("# t x y z qx qy qz qw\n")
         for ti, p, h in zip(t, pose, half, strict=True):
-            fh.write(f"{ti!r} {p[0]!r} {p[1]!r} 0 0 0 {np.sin(h)!r} {np.cos(h)!r}\n")
+            vals = (ti, p[0], p[1], 0.0, 0.0, 0.0, np.sin(h), np.cos(h))
+            fh.write(" ".join(_fmt(vals)) + "\n")
     _write_csv(
         out_dir / "trajectory_cov.csv",
         ["t", "xx", "xy", "yy", "phiphi"],
@@ -280,8 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulate a mission and write its log",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    s.add_argument("--scenario", default="one_loop", choices=sim.SCENARIOS)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument(
+        "--scenario", default="one_loop", choices=sim.SCENARIOS, help="mission to simulate"
+    )
+    s.add_argument("--seed", type=int, default=0, help="PRNG seed")
     s.add_argument("--out", required=True, help="mission log directory to write")
     s.add_argument("--realistic", action="store_true", help="compass bias and DVL scale error")
     s.add_argument("--config", default=None, help="JSON config (its 'sim' section is used)")

@@ -252,6 +252,9 @@ def sparse_joseph_update(
     # A failed factorisation zeroes the thin factors, so P is left exactly as it was without
     # an extra n x n select pass.
     ok = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(kt))
+    # Materialise the flag: otherwise XLA may fuse this reduction into the n x n update and
+    # recompute it for every element (measured: 30x slower at n = 517).
+    ok = jax.lax.optimization_barrier(ok)
     kt = jnp.where(ok, kt, 0.0)
     a = jnp.where(ok, w, 0.0) - 0.5 * (jnp.where(ok, s, 0.0) @ kt)
     b = kt.T @ a
@@ -262,8 +265,11 @@ def sparse_joseph_update(
     return _Update(new_mean, new_cov, jnp.sum(white * white), logdet, ok)
 
 
-def _apply(belief: Belief, upd: _Update, any_rows: Array) -> tuple[Belief, Array, Array]:
-    """Accept an update if it is finite; otherwise keep the last good belief and flag it."""
+def _apply(belief: Belief, upd: _Update, any_rows: Array):
+    """Accept an update if it is finite; otherwise keep the last good belief and flag it.
+
+    Returns (belief, nis, logdet, applied); a skipped update contributes nothing.
+    """
     accept = upd.ok
     mean = jnp.where(accept, upd.mean, belief.mean)
     cov = upd.cov  # already unchanged when not accepted
@@ -272,7 +278,8 @@ def _apply(belief: Belief, upd: _Update, any_rows: Array) -> tuple[Belief, Array
     counts = belief.counts._replace(failed_updates=belief.counts.failed_updates + failed)
     nis = jnp.where(accept, upd.nis, 0.0)
     logdet = jnp.where(accept, upd.logdet, 0.0)
-    return belief._replace(mean=mean, cov=cov, status=status, counts=counts), nis, logdet
+    applied = any_rows & accept
+    return belief._replace(mean=mean, cov=cov, status=status, counts=counts), nis, logdet, applied
 
 
 def _gaussian_loglik(nis: Array, logdet: Array, dof: Array) -> Array:
@@ -313,12 +320,12 @@ def update_nav(
         ),
         lambda: _skipped(belief.mean, belief.cov),
     )
-    belief, nis, logdet = _apply(belief, upd, any_rows)
+    belief, nis, logdet, applied = _apply(belief, upd, any_rows)
     belief = belief._replace(
         counts=belief.counts._replace(invalid=belief.counts.invalid + invalid.astype(jnp.int32))
     )
-    dof = jnp.sum(mask).astype(jnp.int32)
-    return belief, nis, dof, jnp.where(any_rows, _gaussian_loglik(nis, logdet, dof), 0.0)
+    dof = jnp.where(applied, jnp.sum(mask), 0).astype(jnp.int32)
+    return belief, nis, dof, jnp.where(applied, _gaussian_loglik(nis, logdet, dof), 0.0)
 
 
 def update_sonar(
@@ -344,40 +351,49 @@ def update_sonar(
         ),
         lambda: _skipped(belief.mean, belief.cov),
     )
-    belief, nis, logdet = _apply(belief, upd, any_rows)
-    dof = 2 * jnp.sum(fuse).astype(jnp.int32)
-    return belief, nis, dof, jnp.where(any_rows, _gaussian_loglik(nis, logdet, dof), 0.0)
+    belief, nis, logdet, applied = _apply(belief, upd, any_rows)
+    dof = jnp.where(applied, 2 * jnp.sum(fuse), 0).astype(jnp.int32)
+    return belief, nis, dof, jnp.where(applied, _gaussian_loglik(nis, logdet, dof), 0.0)
 
 
 def add_landmarks(
     noise: NoiseParams, belief: Belief, z: Array, new: Array, ids: Array
-) -> tuple[Belief, Array, Array]:
+) -> tuple[Belief, Array, Array, Array]:
     """Initialise a landmark for every return flagged ``new`` (inverse sonar model).
 
     New landmarks take the lowest free slots in return order. Cross-covariances with the pose,
     the map and the other landmarks started in the same step are ``Gx P[xy phi, :]``; the own
-    block adds ``Gz R Gz'``. Returns (belief, slot per return or -1, overflow mask).
+    block adds ``Gz R Gz'``. Returns (belief, slot per return or -1, overflow mask, mask of
+    returns whose initialisation was not finite and was skipped).
     """
     m = z.shape[0]
     n_max = belief.n_max
     n = belief.mean.shape[0]
+    pose3 = belief.mean[0:3]
+    lm = jax.vmap(models.inverse_sonar, (None, 0))(pose3, z)
+    g_x, g_z = jax.vmap(models.inverse_sonar_jacobians, (None, 0))(pose3, z)
+    r_n = jnp.diag(jnp.stack([noise.r_range**2, noise.r_bearing**2]))
+    cross = jnp.einsum("mip,pn->min", g_x, belief.cov[0:3, :]).reshape(2 * m, n)
+    block = jnp.einsum("aip,pq,bjq->aibj", g_x, belief.cov[0:3, 0:3], g_x)
+    own = jnp.einsum("mik,kl,mjl->mij", g_z, r_n, g_z)
+    # A non-finite initialisation (e.g. a NaN noise level) must not enter the belief.
+    finite = (
+        jnp.all(jnp.isfinite(lm), axis=1)
+        & jnp.all(jnp.isfinite(own), axis=(1, 2))
+        & jnp.all(jnp.isfinite(cross.reshape(m, 2 * n)), axis=1)
+    )
+    failed = new & ~finite
+    new = new & finite
+
     free = jnp.nonzero(~belief.active, size=m, fill_value=n_max)[0]
     rank = jnp.cumsum(new) - 1
     slot = jnp.where(new, free[jnp.clip(rank, 0, m - 1)], n_max)
     overflow = new & (slot >= n_max)
     placed = new & ~overflow
     slot = jnp.where(placed, slot, n_max)  # n_max = out of range: scatters drop it
-
-    pose3 = belief.mean[0:3]
-    lm = jax.vmap(models.inverse_sonar, (None, 0))(pose3, z)
-    g_x, g_z = jax.vmap(models.inverse_sonar_jacobians, (None, 0))(pose3, z)
-    r_n = jnp.diag(jnp.stack([noise.r_range**2, noise.r_bearing**2]))
     rows = jnp.where(
         placed[:, None], models.POSE_DIM + 2 * slot[:, None] + jnp.arange(2)[None, :], n
     ).reshape(2 * m)
-    cross = jnp.einsum("mip,pn->min", g_x, belief.cov[0:3, :]).reshape(2 * m, n)
-    block = jnp.einsum("aip,pq,bjq->aibj", g_x, belief.cov[0:3, 0:3], g_x)
-    own = jnp.einsum("mik,kl,mjl->mij", g_z, r_n, g_z)
     block = block + jnp.eye(m, dtype=z.dtype)[:, None, :, None] * own[:, :, None, :]
     block = block.reshape(2 * m, 2 * m)
     block = 0.5 * (block + block.T)
@@ -396,7 +412,7 @@ def add_landmarks(
         first_seen_pose=belief.first_seen_pose.at[slot].set(first_pose, mode="drop"),
         obs_count=belief.obs_count.at[slot].set(1, mode="drop"),
     )
-    return belief, jnp.where(placed, slot, -1), overflow
+    return belief, jnp.where(placed, slot, -1), overflow, failed
 
 
 def step(
@@ -425,11 +441,19 @@ def step(
     belief, nis_sonar, dof_sonar, ll_sonar = update_sonar(
         noise, belief, gating, assoc.slot, fuse, z
     )
+    # A skipped (failed) joint update fused nothing: its returns count as rejected.
+    failed = fuse & (dof_sonar == 0)
+    fuse = fuse & ~failed
+    assoc = assoc._replace(kind=jnp.where(failed, Assoc.REJECTED, assoc.kind).astype(jnp.int32))
     belief = belief._replace(obs_count=belief.obs_count.at[assoc.slot].add(fuse, mode="drop"))
     new = assoc.kind == Assoc.NEW
     z_safe = jnp.where(new[:, None], z, 1.0)  # keep NaNs of skipped returns out of the math
-    belief, new_slot, overflow = add_landmarks(noise, belief, z_safe, new, inputs.sonar_id)
-    kind = jnp.where(overflow, Assoc.OVERFLOW, assoc.kind).astype(jnp.int32)
+    belief, new_slot, overflow, init_failed = add_landmarks(
+        noise, belief, z_safe, new, inputs.sonar_id
+    )
+    kind = jnp.where(overflow, Assoc.OVERFLOW, assoc.kind)
+    kind = jnp.where(init_failed, Assoc.REJECTED, kind).astype(jnp.int32)
+    any_init_failed = jnp.any(init_failed)
     slot = jnp.where(fuse, assoc.slot, new_slot)
 
     c = belief.counts
@@ -445,11 +469,13 @@ def step(
         invalid=c.invalid + n_kind(Assoc.INVALID),
         landmark_overflow=c.landmark_overflow + n_overflow,
         return_overflow=c.return_overflow + inputs.sonar_overflow.astype(jnp.int32),
+        failed_updates=c.failed_updates + any_init_failed.astype(jnp.int32),
     )
     status = (
         belief.status
         | jnp.where(n_overflow > 0, RESULTS.LANDMARK_OVERFLOW, 0)
         | jnp.where(inputs.sonar_overflow > 0, RESULTS.RETURN_OVERFLOW, 0)
+        | jnp.where(any_init_failed, RESULTS.UPDATE_FAILED, 0)
     ).astype(jnp.int32)
     belief = belief._replace(counts=counts, status=status)
     out = StepOutputs(
@@ -496,6 +522,27 @@ def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
 
 
 @partial(jax.jit, static_argnames=("association", "throw"))
+def _run_filter_jit(params, belief0, inputs, association, throw):
+    if inputs.dt.ndim != 1:
+        raise ValueError(f"inputs need one leading time axis; dt has shape {inputs.dt.shape}")
+    _check_shapes(belief0, inputs)
+    final, out = jax.lax.scan(partial(step, params, association=association), belief0, inputs)
+    if throw:
+        final = eqx.error_if(final, final.status != 0, "jaxslam: filter status is not SUCCESSFUL")
+    return final, out
+
+
+def _as_dtype(tree, dtype):
+    """Cast floating leaves (and Python scalars) to ``dtype``: one compile per dtype, whatever
+    mix of floats, weakly typed scalars or float64 arrays the caller passes."""
+
+    def cast(x):
+        x = jnp.asarray(x)
+        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
+    return jax.tree.map(cast, tree)
+
+
 def run_filter(
     params: FilterParams,
     belief0: Belief,
@@ -508,15 +555,14 @@ def run_filter(
 
     ``inputs`` carries a leading time axis. Returns the final belief and per-step outputs.
     Errors inside the run are reported in ``belief.status`` (:class:`RESULTS`); with
-    ``throw=True`` a non-zero status raises instead.
+    ``throw=True`` a non-zero status raises instead. Floating parameters and inputs are cast to
+    the belief's dtype, so the caller picks float32 or float64 through ``init_belief``.
+    Compiled once per shape, dtype and ``association``; jit, vmap and grad compose with it.
     """
-    if inputs.dt.ndim != 1:
-        raise ValueError(f"inputs need one leading time axis; dt has shape {inputs.dt.shape}")
-    _check_shapes(belief0, inputs)
-    final, out = jax.lax.scan(partial(step, params, association=association), belief0, inputs)
-    if throw:
-        final = eqx.error_if(final, final.status != 0, "jaxslam: filter status is not SUCCESSFUL")
-    return final, out
+    dtype = jnp.asarray(belief0.mean).dtype
+    params = _as_dtype(params, dtype)
+    inputs = _as_dtype(inputs, dtype)
+    return _run_filter_jit(params, belief0, inputs, association, throw)
 
 
 def no_sonar(inputs: StepInputs) -> StepInputs:

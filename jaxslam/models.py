@@ -24,7 +24,9 @@ NAV_DIM = 3
 
 def wrap_angle(a: Array) -> Array:
     """Wrap angles to [-pi, pi)."""
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+    w = (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+    # (a + pi) just below 0 rounds to 2 pi in the modulo, which would give +pi.
+    return jnp.where(w >= jnp.pi, w - 2 * jnp.pi, w)
 
 
 def safe_norm(d: Float[Array, "... 2"]) -> Float[Array, " ..."]:

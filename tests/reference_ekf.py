@@ -11,7 +11,8 @@ TWO_PI = 2.0 * np.pi
 
 def wrap_angle(a):
     """Wrap an angle (scalar or array) into [-pi, pi)."""
-    return ((a + np.pi) % TWO_PI) - np.pi
+    w = ((a + np.pi) % TWO_PI) - np.pi
+    return np.where(w >= np.pi, w - TWO_PI, w)
 
 
 def predict_pose(pose, dt, ax, ay, w):

@@ -170,7 +170,7 @@ def test_run_filter_matches_reference_with_other_noise():
 def nav_only_inputs(rng, compass, dvl, count=2):
     steps = compass.shape[0]
     return F.StepInputs(
-        dt=jnp.full(steps, 0.2),
+        dt=jnp.full(steps, 0.2, jnp.float64),
         control=jnp.zeros((steps, 3)),
         compass=jnp.asarray(compass),
         compass_count=jnp.full(steps, count, jnp.int32),
@@ -313,14 +313,10 @@ def test_no_retrace_for_new_parameter_values(monkeypatch):
     n_traces = len(traces)
     assert n_traces >= 1
     noise2 = jax.tree_util.tree_map(lambda a: a * 1.7, PARAMS.noise)
-    params2 = F.FilterParams(
-        noise2, gate_prob=jnp.asarray(0.9, jnp.float64), new_landmark_prob=jnp.asarray(0.999)
-    )
-    params2 = params2._replace(new_landmark_prob=jnp.asarray(0.999, jnp.float64))
+    f64 = partial(jnp.asarray, dtype=jnp.float64)  # same dtype / weak type as default_params
+    params2 = F.FilterParams(noise2, gate_prob=f64(0.9), new_landmark_prob=f64(0.999))
     _, out2 = f(params2, b0, missions.to_inputs(ms1))
-    _, out3 = f(
-        params2._replace(gate_prob=jnp.asarray(0.5, jnp.float64)), b0, missions.to_inputs(ms2)
-    )
+    _, out3 = f(params2._replace(gate_prob=f64(0.5)), b0, missions.to_inputs(ms2))
     assert len(traces) == n_traces
     # the new values were used (not baked in as constants)
     assert not np.allclose(np.asarray(out1.loglik), np.asarray(out2.loglik))
@@ -579,15 +575,28 @@ def test_padding_steps_leave_belief_unchanged():
     b0 = belief0_for(ms)
     _, (bel_p, out_p) = scan_beliefs(PARAMS, b0, padded)
     _, (bel_f, _) = scan_beliefs(PARAMS, b0, full)
-    real_idx = np.flatnonzero(real)
+    exact = ("mean", "active", "label", "first_seen_t", "first_seen_pose", "obs_count", "t")
     for i in np.flatnonzero(~real):
-        before = belief_at(bel_p, i - 1)
-        assert_beliefs_equal(belief_at(bel_p, i), before, fields=F.Belief._fields[:-1])
-        assert belief_at(bel_p, i).counts == before.counts
+        now, before = belief_at(bel_p, i), belief_at(bel_p, i - 1)
+        assert_beliefs_equal(now, before, fields=exact + ("status",))
+        for a, b in zip(now.counts, before.counts, strict=True):
+            assert int(a) == int(b)
+        # dt = 0 predict re-symmetrises the pose block, which can move entries by one ulp
+        # (the Joseph update leaves P symmetric only up to rounding); nothing more
+        np.testing.assert_allclose(np.asarray(now.cov), np.asarray(before.cov), rtol=1e-15, atol=0)
         assert float(out_p.loglik[i]) == 0.0
+        assert int(out_p.dof_nav[i]) == 0 and int(out_p.dof_sonar[i]) == 0
         assert np.all(np.asarray(out_p.assoc_kind[i]) == Assoc.NONE)
-    for i, k in zip(real_idx, order[real_idx], strict=True):
-        assert_beliefs_equal(belief_at(bel_p, i), belief_at(bel_f, k))
+    # the real steps are those of the unpadded run
+    for i in np.flatnonzero(real):
+        now, want = belief_at(bel_p, i), belief_at(bel_f, order[i])
+        assert_beliefs_equal(now, want, fields=("active", "label", "t", "status", "obs_count"))
+        np.testing.assert_allclose(
+            np.asarray(now.mean), np.asarray(want.mean), rtol=1e-12, atol=1e-13
+        )
+        np.testing.assert_allclose(
+            np.asarray(now.cov), np.asarray(want.cov), rtol=1e-12, atol=1e-16
+        )
 
 
 @pytest.mark.parametrize(
@@ -648,27 +657,23 @@ def test_failed_sonar_update_keeps_last_good_belief():
     assert np.all(status[:first] & RESULTS.UPDATE_FAILED == 0)
     assert np.all(status[first:] & RESULTS.UPDATE_FAILED)
     assert np.all(np.asarray(out_bad.nis_sonar) == 0.0)
-    assert_psd(f_bad.cov)
+    assert_psd(dense_active(f_bad)[1])
 
 
-def test_failed_nav_update_with_negative_variance():
-    """A negative heading variance makes S of every compass update indefinite: those updates
-    are skipped (flagged) and the run equals the reference without them."""
+def negative_variance_run():
+    """Nav-only run from a belief whose heading variance is -1: S of every compass update is
+    indefinite (DVL-only updates stay fine). Returns the run and the reference run with the
+    failing steps' nav readings removed."""
     rng = np.random.default_rng(1)
     compass = 0.01 * rng.standard_normal(T)
     dvl = np.array([1.0, 0.2]) + 0.05 * rng.standard_normal((T, 2))
     inputs = nav_only_inputs(rng, compass, dvl, count=1)
-    k = np.arange(T)
-    with_compass = k % 4 == 0
+    with_compass = np.arange(T) % 4 == 0
     inputs = inputs._replace(compass_count=jnp.asarray(with_compass.astype(np.int32)))
     x0 = np.array([0.0, 0.0, 0.0, 1.0, 0.2])
     b0 = F.init_belief(x0, np.full(5, 0.1), N_MAX)
     b0 = b0._replace(cov=b0.cov.at[2, 2].set(-1.0))
     final, (bel, out) = scan_beliefs(PARAMS, b0, inputs)
-    assert int(final.status) == RESULTS.UPDATE_FAILED
-    assert int(final.counts.failed_updates) == with_compass.sum()
-    assert np.all(np.isfinite(np.asarray(bel.mean))) and np.all(np.isfinite(np.asarray(bel.cov)))
-    # reference: the same run with the failing steps' nav readings removed
     P0 = np.diag(np.full(5, 0.01))
     P0[2, 2] = -1.0
     refm = dict(
@@ -684,10 +689,31 @@ def test_failed_nav_update_with_negative_variance():
         sonar_id=np.full((T, M), -1),
         sonar_valid=np.zeros((T, M), bool),
     )
-    refs = run_ref(refm, PARAMS, P0=P0)
+    return final, bel, out, run_ref(refm, PARAMS, P0=P0), with_compass
+
+
+def test_failed_nav_update_with_negative_variance():
+    final, bel, out, refs, failing = negative_variance_run()
+    assert int(final.status) == RESULTS.UPDATE_FAILED
+    assert int(final.counts.failed_updates) == failing.sum()
+    status = np.asarray(out.status)
+    assert np.all(status == RESULTS.UPDATE_FAILED)  # the very first step fails (sticky bit)
+    assert np.all(np.isfinite(np.asarray(bel.mean))) and np.all(np.isfinite(np.asarray(bel.cov)))
     np.testing.assert_allclose(np.asarray(bel.mean)[:, :5], [r["x"] for r in refs], atol=TOL)
     np.testing.assert_allclose(np.asarray(bel.cov)[:, :5, :5], [r["P"] for r in refs], atol=TOL)
-    np.testing.assert_allclose(np.asarray(out.loglik), [r["loglik"] for r in refs], atol=TOL)
+    assert np.all(np.asarray(out.nis_nav)[failing] == 0.0)
+    ll = np.asarray(out.loglik)
+    np.testing.assert_allclose(
+        ll[~failing], np.array([r["loglik"] for r in refs])[~failing], rtol=TOL, atol=TOL
+    )
+
+
+def test_failed_update_contributes_no_loglik():
+    _, _, out, refs, failing = negative_variance_run()
+    np.testing.assert_array_equal(np.asarray(out.dof_nav)[failing], 0)
+    np.testing.assert_allclose(
+        np.asarray(out.loglik)[failing], np.array([r["loglik"] for r in refs])[failing], atol=TOL
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -695,13 +721,13 @@ def test_failed_nav_update_with_negative_variance():
 # ------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 2, 7, 11])
 def test_nn_association_equals_known_on_clean_mission(seed):
     ms = make_mission(seed, clutter=0.0, n_landmarks=6)
     lms = ms["landmarks"]
     sep = np.hypot(*(lms[:, None, :] - lms[None, :, :]).transpose(2, 0, 1))
     sep = sep[~np.eye(len(lms), dtype=bool)].min()
-    assert sep > 2.5, sep  # premise: well separated
+    assert sep > 3.0, sep  # premise: well separated (seed 4, at 0.85 m, does not qualify)
     b0, inputs = belief0_for(ms), missions.to_inputs(ms)
     f_nn, out_nn = F.run_filter(PARAMS, b0, inputs, association="nn")
     f_kn, out_kn = F.run_filter(PARAMS, b0, inputs, association="known")

@@ -129,8 +129,6 @@ def test_wrap_angle_many_values():
             np.nextafter(np.arange(-200, 201) * PI, -np.inf),
         ]
     )
-    # nextafter(-pi, -inf) is the one known failure; it has its own xfail test below
-    a = a[a != np.nextafter(-PI, -np.inf)]
     w = np.asarray(models.wrap_angle(jnp.asarray(a)))
     assert_in_range(w)
     assert_same_angle(a, w, atol=1e-9)
@@ -146,11 +144,6 @@ def test_wrap_angle_float32():
     assert_same_angle(a, w, atol=1e-4)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="library bug: wrap_angle(nextafter(-pi, -inf)) returns +pi, outside the documented "
-    "[-pi, pi): (a + pi) is a tiny negative number and `% (2 pi)` rounds it up to 2 pi",
-)
 def test_wrap_angle_just_below_minus_pi():
     a = np.nextafter(-PI, -np.inf)  # -3.1415926535897936
     w = float(models.wrap_angle(jnp.asarray(a)))

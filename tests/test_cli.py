@@ -1,0 +1,177 @@
+"""The command line end to end: simulate, run, outputs, and one-line errors."""
+
+import json
+import runpy
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from jaxslam import cli, io, sim
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def short_log(path: Path, seconds=120.0) -> Path:
+    """A simulated one_loop log cut to its first ``seconds`` (keeps the tests quick)."""
+    cfg = sim.SimConfig()
+    m = sim.simulate_jit(jax.random.key(7), "one_loop", cfg)
+    log = sim.mission_to_log(m, "one_loop", 7, cfg)
+
+    def cut(table):
+        if table is None:
+            return None
+        keep = table["t"] <= seconds
+        return {k: v[keep] for k, v in table.items()}
+
+    log = io.MissionLog(
+        name="short",
+        meta={**log.meta, "name": "short"},
+        initial_pose=log.initial_pose,
+        imu=cut(log.imu),
+        compass=cut(log.compass),
+        dvl=cut(log.dvl),
+        sonar=cut(log.sonar),
+        groundtruth=cut(log.groundtruth),
+        landmarks=log.landmarks,
+        loops_gt={"start": np.zeros(0), "end": np.zeros(0)},
+    )
+    io.write_log(path, log)
+    return path
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    base = tmp_path_factory.mktemp("cli")
+    log_dir = short_log(base / "short")
+    config = base / "config.json"
+    config.write_text(json.dumps({"filter": {"n_max": 48}}))
+    rc = cli.main(["run", str(log_dir), "--out", str(base / "out"), "--config", str(config)])
+    assert rc == 0
+    return log_dir, base / "out" / "short"
+
+
+def test_run_writes_every_output_with_the_logs_own_time_stamps(run_dir):
+    log_dir, out = run_dir
+    for name in (
+        "trajectory.tum",
+        "trajectory_cov.csv",
+        "map.csv",
+        "loops.csv",
+        "associations.csv",
+        "report.json",
+        "figure.png",
+    ):
+        assert (out / name).stat().st_size > 0, name
+    log = io.read_log(log_dir)
+    tum = np.loadtxt(out / "trajectory.tum")
+    assert tum.shape[1] == 8
+    # Grid times are the log's own: first IMU stamp, then every dt.
+    np.testing.assert_allclose(tum[0, 0], log.imu["t"][0])
+    np.testing.assert_allclose(np.diff(tum[:, 0]), 0.1, atol=1e-9)
+    # Yaw-only unit quaternion.
+    np.testing.assert_allclose(np.linalg.norm(tum[:, 4:8], axis=1), 1.0, atol=1e-12)
+    np.testing.assert_array_equal(tum[:, 2:6][:, [1, 2, 3]], 0.0)
+    assert (out / "loops.csv").read_text().startswith("t,x,y,landmark,loop_start_t")
+
+
+def test_report_ate_matches_an_independent_computation(run_dir):
+    log_dir, out = run_dir
+    log = io.read_log(log_dir)
+    report = json.loads((out / "report.json").read_text())
+    tum = np.loadtxt(out / "trajectory.tum")[1:]  # row 0 is the given initial pose
+    gt = log.groundtruth
+    x = np.interp(tum[:, 0], gt["t"], gt["x"])
+    y = np.interp(tum[:, 0], gt["t"], gt["y"])
+    inside = tum[:, 0] <= gt["t"][-1]
+    err = np.hypot(tum[inside, 1] - x[inside], tum[inside, 2] - y[inside])
+    assert report["slam"]["ate_rmse"] == pytest.approx(np.sqrt(np.mean(err**2)), rel=1e-9)
+    assert report["slam"]["final_error"] == pytest.approx(err[-1], rel=1e-9)
+    assert report["dead_reckoning"]["ate_rmse"] > 0
+    assert report["status"] == 0
+    assert report["steps"] == len(tum)
+
+
+def test_associations_cover_every_return_and_agree_with_the_map(run_dir):
+    log_dir, out = run_dir
+    log = io.read_log(log_dir)
+    report = json.loads((out / "report.json").read_text())
+    rows = (out / "associations.csv").read_text().splitlines()
+    assert rows[0] == "t,range,bearing,landmark,map_id,status"
+    body = [r.split(",") for r in rows[1:]]
+    assert len(body) == len(log.sonar["t"])
+    np.testing.assert_array_equal([float(r[0]) for r in body], log.sonar["t"])
+    statuses = [r[5] for r in body]
+    assert statuses.count("new") == report["counts"]["new"] == report["landmarks"]
+    assert statuses.count("fused") == report["counts"]["fused"]
+    map_ids = {int(r.split(",")[0]) for r in (out / "map.csv").read_text().splitlines()[1:]}
+    assert {int(r[4]) for r in body if r[5] == "new"} == map_ids
+    assert all(int(r[3]) in map_ids for r in body if r[5] == "fused")
+
+
+def test_bad_config_key_is_one_line_and_writes_nothing(tmp_path, capsys):
+    log_dir = short_log(tmp_path / "log", seconds=5)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"filter": {"n_maxx": 3}}))
+    rc = cli.main(["run", str(log_dir), "--out", str(tmp_path / "out"), "--config", str(bad)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2
+    assert len(err.splitlines()) == 1
+    assert "bad.json" in err and "filter.n_maxx" in err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "content, problem",
+    [
+        ('{"noise": {"r_range": -1}}', "noise.r_range"),
+        ('{"association": {"method": "magic"}}', "association.method"),
+        ('{"filter": {"n_max": 2.5}}', "filter.n_max"),
+        ('{"filter": ', "row 1"),
+        ('{"bogus": {}}', "bogus"),
+    ],
+)
+def test_bad_configs_fail_with_one_line(tmp_path, capsys, content, problem):
+    path = tmp_path / "c.json"
+    path.write_text(content)
+    rc = cli.main(["simulate", "--out", str(tmp_path / "o"), "--config", str(path)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and problem in err and "c.json" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_log_is_one_line_and_keeps_existing_output(tmp_path, capsys):
+    log_dir = short_log(tmp_path / "log", seconds=5)
+    out = tmp_path / "out"
+    (out / "short").mkdir(parents=True)
+    (out / "short" / "keep.txt").write_text("old result")
+    text = (log_dir / "dvl.csv").read_text().splitlines()
+    text[3] = "1.0,abc,0.0"
+    (log_dir / "dvl.csv").write_text("\n".join(text) + "\n")
+    rc = cli.main(["run", str(log_dir), "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert "dvl.csv" in err and "row 4" in err and "vx" in err
+    assert (out / "short" / "keep.txt").read_text() == "old result"
+
+
+def test_console_script_help_lists_defaults():
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxslam.cli", "run", "--help"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0
+    assert "n_max" in proc.stdout and "gate_prob" in proc.stdout
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxslam.cli", "simulate", "--help"], capture_output=True, text=True
+    )
+    assert "default: one_loop" in proc.stdout
+
+
+def test_readme_example_runs(capsys):
+    runpy.run_path(str(ROOT / "experiments" / "readme_example.py"))
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("ATE [m]:")
+    assert 0 < float(line.split(":")[1]) < 5.0
