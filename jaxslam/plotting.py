@@ -22,6 +22,34 @@ def ellipse_params(cov: np.ndarray, chi2: float = CHI2_95[2]) -> tuple[float, fl
     return 2 * np.sqrt(chi2 * vals[1]), 2 * np.sqrt(chi2 * vals[0]), float(angle)
 
 
+def _draw(ax, estimate_xy, landmark_xy, landmark_cov, truth_xy, true_landmarks, dr_xy, loops):
+    if truth_xy is not None:
+        ax.plot(truth_xy[:, 0], truth_xy[:, 1], "-", color="green", lw=1.5, label="true path")
+    if dr_xy is not None:
+        ax.plot(*dr_xy.T, "--", color="0.6", lw=1, label="dead reckoning")
+    ax.plot(estimate_xy[:, 0], estimate_xy[:, 1], "-", color="black", lw=1, label="SLAM estimate")
+    if true_landmarks is not None and len(true_landmarks):
+        ax.plot(*np.asarray(true_landmarks).T, "*", color="blue", ms=6, label="true landmarks")
+    if len(landmark_xy):
+        ax.plot(*landmark_xy.T, "+", color="red", ms=7, label="estimated landmarks (95% ellipses)")
+        for xy, c in zip(landmark_xy, landmark_cov, strict=True):
+            w, h, a = ellipse_params(c)
+            ax.add_patch(Ellipse(xy, w, h, angle=a, fill=False, color="red", lw=0.6))
+    if loops is not None and len(loops):
+        ax.plot(
+            *np.asarray(loops).T,
+            "p",
+            color="limegreen",
+            ms=14,
+            mec="darkgreen",
+            label="loop closure (first landmark)",
+        )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+
+
 def mission_figure(
     path,
     title: str,
@@ -32,35 +60,31 @@ def mission_figure(
     true_landmarks: np.ndarray | None = None,
     dead_reckoning_xy: np.ndarray | None = None,
     loop_landmarks: np.ndarray | None = None,
+    zoom: float = 30.0,
 ) -> None:
-    fig, ax = plt.subplots(figsize=(8, 7), dpi=110)
-    if truth_xy is not None:
-        ax.plot(truth_xy[:, 0], truth_xy[:, 1], "-", color="green", lw=1.5, label="true path")
-    if dead_reckoning_xy is not None:
-        ax.plot(*dead_reckoning_xy.T, "--", color="0.6", lw=1, label="dead reckoning")
-    ax.plot(estimate_xy[:, 0], estimate_xy[:, 1], "-", color="black", lw=1, label="SLAM estimate")
-    if true_landmarks is not None and len(true_landmarks):
-        ax.plot(*np.asarray(true_landmarks).T, "*", color="blue", ms=6, label="true landmarks")
-    if len(landmark_xy):
-        ax.plot(*landmark_xy.T, "+", color="red", ms=7, label="estimated landmarks (95% ellipses)")
-        for xy, c in zip(landmark_xy, landmark_cov, strict=True):
-            w, h, a = ellipse_params(c)
-            ax.add_patch(Ellipse(xy, w, h, angle=a, fill=False, color="red", lw=0.6))
-    if loop_landmarks is not None and len(loop_landmarks):
-        ax.plot(
-            *np.asarray(loop_landmarks).T,
-            "p",
-            color="limegreen",
-            ms=14,
-            mec="darkgreen",
-            label="loop closure (first landmark)",
-        )
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    """The whole mission (left) and a zoom of ``zoom`` metres around the final estimate (right),
+    where the 95% ellipses are visible."""
+    fig, (ax, az) = plt.subplots(
+        1, 2, figsize=(14, 6.5), dpi=100, gridspec_kw={"width_ratios": [1.4, 1]}
+    )
+    args = (
+        estimate_xy,
+        landmark_xy,
+        landmark_cov,
+        truth_xy,
+        true_landmarks,
+        dead_reckoning_xy,
+        loop_landmarks,
+    )
+    _draw(ax, *args)
     ax.set_title(title)
-    ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
+    _draw(az, *args)
+    cx, cy = estimate_xy[-1]
+    az.set_xlim(cx - zoom, cx + zoom)
+    az.set_ylim(cy - zoom, cy + zoom)
+    az.set_aspect("equal", adjustable="box")
+    az.set_title(f"zoom: {2 * zoom:.0f} m around the final position")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

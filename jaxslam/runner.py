@@ -41,6 +41,11 @@ def initial_state(log: MissionLog, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
 
 @partial(jax.jit, static_argnames=("association",))
 def _run_batch(params, belief0, inputs, association):
+    if inputs.dt.shape[0] == 1:
+        # One log: skip vmap, which costs more than it gives for a single large covariance.
+        first = partial(jax.tree.map, lambda a: a[0])
+        final, out = run_filter(params, first(belief0), first(inputs), association=association)
+        return jax.tree.map(lambda a: a[None], (final, out))
     return jax.vmap(partial(run_filter, association=association), in_axes=(None, 0, 0))(
         params, belief0, inputs
     )

@@ -175,3 +175,23 @@ def test_readme_example_runs(capsys):
     line = capsys.readouterr().out.strip()
     assert line.startswith("ATE [m]:")
     assert 0 < float(line.split(":")[1]) < 5.0
+
+
+def test_batched_run_of_two_logs_equals_separate_runs(tmp_path):
+    # Logs of different lengths share one padded, vmapped call; padding must change nothing.
+    a = short_log(tmp_path / "a", seconds=40)
+    b = short_log(tmp_path / "b", seconds=25)  # same log name: outputs use the folder names
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"filter": {"n_max": 24, "m_max": 4}}))
+    assert (
+        cli.main(["run", str(a), str(b), "--out", str(tmp_path / "both"), "--config", str(cfg)])
+        == 0
+    )
+    assert sorted(p.name for p in (tmp_path / "both").iterdir()) == ["a", "b"]
+    for d in (a, b):
+        out = tmp_path / f"alone_{d.name}"
+        assert cli.main(["run", str(d), "--out", str(out), "--config", str(cfg)]) == 0
+        both = np.loadtxt(tmp_path / "both" / d.name / "trajectory.tum")
+        alone = np.loadtxt(out / "short" / "trajectory.tum")
+        assert both.shape == alone.shape
+        np.testing.assert_allclose(both, alone, rtol=0, atol=1e-9)
