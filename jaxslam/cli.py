@@ -239,6 +239,27 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     return report
 
 
+def _warnings(report: dict) -> list[str]:
+    c = report["counts"]
+    out = []
+    if c["landmark_overflow"]:
+        out.append(
+            f"{c['landmark_overflow']} returns could not start a landmark: the map is full "
+            f"(n_max = {report['n_max']}); raise filter.n_max"
+        )
+    if c["return_overflow"]:
+        out.append(
+            f"{c['return_overflow']} returns did not fit into m_max = {report['m_max']} slots "
+            "per step; raise filter.m_max"
+        )
+    if c["failed_updates"]:
+        out.append(f"{c['failed_updates']} updates failed (not positive definite) and were skipped")
+    bad = sum(report["rejected_readings"]["nonfinite_in_log"].values()) + c["invalid"]
+    if bad:
+        out.append(f"{bad} non-finite readings were skipped")
+    return out
+
+
 def cmd_run(args) -> None:
     from jaxslam import io, runner
 
@@ -264,6 +285,8 @@ def cmd_run(args) -> None:
                 f"final error {slam['final_error']:.3f} m"
             )
         print(line)
+        for warning in _warnings(report):
+            print(f"  warning: {warning}")
 
 
 # ---------------------------------------------------------------------------------------------
