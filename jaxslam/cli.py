@@ -290,6 +290,85 @@ def cmd_run(args) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+# montecarlo
+
+
+def cmd_montecarlo(args) -> None:
+    import jax
+
+    cfg = config_mod.load(args.config)
+    if args.missions < 1:
+        raise CliError("--missions must be at least 1")
+    if args.devices is not None:
+        if args.devices < 1:
+            raise CliError("--devices must be at least 1")
+        # Host (CPU) devices must be asked for before the backend starts; harmless elsewhere.
+        jax.config.update("jax_num_cpu_devices", args.devices)
+    _enable_x64(cfg)
+    from jaxslam import montecarlo, plotting, sim
+
+    if args.scenario not in sim.SCENARIOS:
+        raise CliError(
+            f"unknown scenario '{args.scenario}' (choose from {', '.join(sim.SCENARIOS)})"
+        )
+    if args.devices is not None and args.devices > len(jax.devices()):
+        raise CliError(f"--devices {args.devices}: only {len(jax.devices())} devices available")
+    sc = config_mod.sim_config(cfg, realistic=args.realistic or cfg["sim"]["realistic"])
+    if cfg["filter"]["m_max"] is not None:
+        sc = sc.replace(m_max=cfg["filter"]["m_max"])
+    params = config_mod.filter_params(cfg)
+
+    def progress(done, total, seconds):
+        print(f"  {done}/{total} missions, {seconds:.1f} s", file=sys.stderr, flush=True)
+
+    result = montecarlo.run_montecarlo(
+        params,
+        args.scenario,
+        args.missions,
+        seed=args.seed,
+        sim_config=sc,
+        n_max=cfg["filter"]["n_max"],
+        association=cfg["association"]["method"],
+        initial_std=tuple(cfg["filter"]["initial_std"]),
+        memory_gb=args.memory_gb,
+        devices=args.devices or 1,
+        progress=progress,
+    )
+    summary = montecarlo.summarize(result)
+    summary.update(
+        scenario=args.scenario,
+        realistic=sc.realistic,
+        seed=args.seed,
+        devices=args.devices or 1,
+        device_kind=jax.devices()[0].device_kind,
+        config=cfg,
+    )
+    out = Path(args.out)
+    with atomic_dir(out) as tmp:
+        with open(tmp / "summary.json", "w") as fh:
+            json.dump(summary, fh, indent=2)
+        m = result.missions
+        _write_csv(
+            tmp / "missions.csv",
+            ["mission", *montecarlo.SCALARS],
+            ([i, *(m[k][i].item() for k in montecarlo.SCALARS)] for i in range(args.missions)),
+        )
+        anees, lo, hi = montecarlo.nees_bounds_series(result)
+        plotting.montecarlo_figures(
+            tmp, args.scenario, m["ate"], m["dr_ate"], result.t, anees, lo, hi
+        )
+    ate = summary["metrics"]["ate"]["median"]
+    dr = summary["metrics"]["dr_ate"]["median"]
+    nees = summary["nees"]
+    print(
+        f"wrote {out}: {args.missions} missions of {args.scenario} in {result.seconds:.1f} s "
+        f"(compile {result.compile_seconds:.1f} s); ATE median {ate:.3f} m "
+        f"(dead reckoning {dr:.3f} m); average NEES {nees['average_over_time']:.2f} "
+        f"(95% bounds {lo:.2f}-{hi:.2f}, {100 * nees['fraction_inside']:.0f}% of steps inside)"
+    )
+
+
+# ---------------------------------------------------------------------------------------------
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -322,6 +401,22 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="output directory (one folder per log)")
     r.add_argument("--config", default=None, help="JSON config; defaults shown below")
     r.set_defaults(func=cmd_run)
+    mc = sub.add_parser(
+        "montecarlo",
+        help="simulate, filter and score many missions in one batched program",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    mc.add_argument("--scenario", default="one_loop", choices=sim.SCENARIOS, help="mission")
+    mc.add_argument("--missions", type=int, default=64, help="number of missions B")
+    mc.add_argument("--seed", type=int, default=0, help="mission i uses fold_in(key(seed), i)")
+    mc.add_argument("--realistic", action="store_true", help="compass bias and DVL scale error")
+    mc.add_argument("--config", default=None, help="JSON config (noise, filter, sim sections)")
+    mc.add_argument(
+        "--devices", type=int, default=None, help="shard missions over this many devices"
+    )
+    mc.add_argument("--memory-gb", type=float, default=2.0, help="memory budget of one chunk")
+    mc.add_argument("--out", required=True, help="output directory")
+    mc.set_defaults(func=cmd_montecarlo)
     return p
 
 

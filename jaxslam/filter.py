@@ -286,6 +286,17 @@ def _gaussian_loglik(nis: Array, logdet: Array, dof: Array) -> Array:
     return -0.5 * (nis + logdet + dof * jnp.log(2 * jnp.pi))
 
 
+def _maybe_update(any_rows, belief, h_val, h_idx, innovation, r_diag, mask) -> _Update:
+    """The update when any row is present; a branch skips the O(n^2) work otherwise."""
+    return jax.lax.cond(
+        any_rows,
+        lambda: sparse_joseph_update(
+            belief.mean, belief.cov, h_val, h_idx, innovation, r_diag, mask
+        ),
+        lambda: _skipped(belief.mean, belief.cov),
+    )
+
+
 def _skipped(mean, cov) -> _Update:
     zero = jnp.zeros((), mean.dtype)
     return _Update(mean, cov, zero, zero, jnp.asarray(True))
@@ -313,13 +324,7 @@ def update_nav(
     h_idx = jnp.arange(2, 5)[:, None]
     h_val = jnp.ones((3, 1), z.dtype)
     any_rows = jnp.any(mask)
-    upd = jax.lax.cond(
-        any_rows,
-        lambda: sparse_joseph_update(
-            belief.mean, belief.cov, h_val, h_idx, innovation, r_diag, mask
-        ),
-        lambda: _skipped(belief.mean, belief.cov),
-    )
+    upd = _maybe_update(any_rows, belief, h_val, h_idx, innovation, r_diag, mask)
     belief, nis, logdet, applied = _apply(belief, upd, any_rows)
     belief = belief._replace(
         counts=belief.counts._replace(invalid=belief.counts.invalid + invalid.astype(jnp.int32))
@@ -344,13 +349,7 @@ def update_sonar(
     r_diag = jnp.tile(jnp.stack([noise.r_range**2, noise.r_bearing**2]), m)
     mask = jnp.repeat(fuse, 2)
     any_rows = jnp.any(fuse)
-    upd = jax.lax.cond(
-        any_rows,
-        lambda: sparse_joseph_update(
-            belief.mean, belief.cov, h_val, h_idx, innovation, r_diag, mask
-        ),
-        lambda: _skipped(belief.mean, belief.cov),
-    )
+    upd = _maybe_update(any_rows, belief, h_val, h_idx, innovation, r_diag, mask)
     belief, nis, logdet, applied = _apply(belief, upd, any_rows)
     dof = jnp.where(applied, 2 * jnp.sum(fuse), 0).astype(jnp.int32)
     return belief, nis, dof, jnp.where(applied, _gaussian_loglik(nis, logdet, dof), 0.0)

@@ -88,3 +88,36 @@ def mission_figure(
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def montecarlo_figures(out_dir, title: str, ate, dr_ate, t, anees, lo, hi) -> None:
+    """ATE histogram (SLAM and dead reckoning) and average NEES over time with 95% bounds."""
+    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=100)
+    bins = np.histogram_bin_edges(np.concatenate([ate, dr_ate]), bins=30)
+    ax.hist(dr_ate, bins=bins, color="0.7", label="dead reckoning")
+    ax.hist(ate, bins=bins, color="black", alpha=0.7, label="EKF-SLAM")
+    ax.set_xlabel("ATE RMSE [m]")
+    ax.set_ylabel("missions")
+    ax.set_title(f"{title}: ATE over {len(ate)} missions")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(f"{out_dir}/ate_hist.png")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    ax.plot(t, anees, color="black", lw=1, label="average NEES (x, y, heading)")
+    ax.axhline(lo, color="red", ls="--", lw=1, label="95% chi-square bounds")
+    ax.axhline(hi, color="red", ls="--", lw=1)
+    ax.axhline(3.0, color="0.5", lw=0.8, label="expected (3)")
+    ax.set_yscale("log")
+    # The first steps start from the true pose (NEES near 0); keep the bounds readable.
+    finite = anees[np.isfinite(anees) & (anees > 0)]
+    top = max(hi * 3, float(finite.max()) * 1.2) if finite.size else hi * 3
+    ax.set_ylim(lo / 5, top)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("NEES")
+    ax.set_title(f"{title}: consistency over {len(ate)} missions")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(f"{out_dir}/nees.png")
+    plt.close(fig)

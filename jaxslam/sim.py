@@ -103,6 +103,7 @@ _SCENARIOS: dict[str, tuple] = {
 }
 
 SCENARIOS = tuple(_SCENARIOS)
+_STEP_BLOCK = 512  # simulator steps vectorized at once
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,6 +128,7 @@ class SimConfig:
     sigma_range: float = 0.5
     sigma_bearing_deg: float = 1.0
     m_max: int = 4  # return slots per step
+    max_duration: float | None = None  # cut the scenario after this many seconds (None: whole)
     clutter_slots: int = 2
     # IMU (white noise per sample)
     sigma_acc: float = 0.01  # [m/s^2]
@@ -159,8 +161,19 @@ class Path(NamedTuple):
     path_length: np.ndarray  # (T+1,) cumulative distance travelled
 
 
+def path_of(name: str, config: SimConfig) -> Path:
+    """The true path of ``name`` under ``config`` (cut to ``config.max_duration``)."""
+    return scenario_path(name, config.dt, config.speed, config.start_speed, config.max_duration)
+
+
 @functools.lru_cache(maxsize=64)
-def scenario_path(name: str, dt: float = 0.1, speed: float = 1.5, start_speed: float = 0.5) -> Path:
+def scenario_path(
+    name: str,
+    dt: float = 0.1,
+    speed: float = 1.5,
+    start_speed: float = 0.5,
+    max_duration: float | None = None,
+) -> Path:
     """Integrate eq. (2) (noise-free) along the scenario's segments."""
     if name not in _SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
@@ -176,6 +189,8 @@ def scenario_path(name: str, dt: float = 0.1, speed: float = 1.5, start_speed: f
             angle = math.radians(seg[1])
             n = max(1, int(round(abs(angle) * seg[2] / (speed * dt))))
             controls += [(0.0, 0.0, angle / (n * dt))] * n
+    if max_duration is not None:
+        controls = controls[: max(1, int(round(max_duration / dt)))]
     control = np.asarray(controls)
     pose = np.zeros((len(controls) + 1, 5))
     pose[0] = [0.0, 0.0, 0.0, start_speed, 0.0]
@@ -207,7 +222,7 @@ class SimMission(NamedTuple):
 
 
 def n_landmarks(name: str, config: SimConfig) -> int:
-    path = scenario_path(name, config.dt, config.speed, config.start_speed)
+    path = path_of(name, config)
     return max(1, int(round(path.path_length[-1] / config.landmark_spacing)))
 
 
@@ -226,7 +241,7 @@ def _ticks(k: Array, dt: float, rate: float) -> Array:
 def simulate(key: Array, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
     """Draw one mission. Vmappable over ``key``; jit with ``scenario`` and ``config`` static."""
     dtype = jnp.asarray(1.0).dtype
-    path = scenario_path(scenario, config.dt, config.speed, config.start_speed)
+    path = path_of(scenario, config)
     n_steps = path.control.shape[0]
     n_lm = n_landmarks(scenario, config)
     m, n_clutter = config.m_max, config.clutter_slots
@@ -332,7 +347,11 @@ def simulate(key: Array, scenario: str, config: SimConfig = SimConfig()) -> SimM
         )
 
     keys = jax.random.split(k_steps, n_steps)
-    inputs = jax.vmap(one_step)(jnp.arange(n_steps), keys)
+    # Steps in blocks: vectorized within a block, bounded memory (a block holds step x landmark
+    # intermediates) so that thousands of missions fit in one vmapped call.
+    inputs = jax.lax.map(
+        lambda a: one_step(*a), (jnp.arange(n_steps), keys), batch_size=_STEP_BLOCK
+    )
     return SimMission(
         inputs=inputs,
         t=jnp.asarray(path.t[1:], dtype),

@@ -1,0 +1,308 @@
+"""Monte-Carlo: simulate -> filter -> score B missions in one jitted, vmapped program.
+
+Scenario and sensor settings are shared; each mission has its own PRNG key. The scored scan
+keeps only what the statistics need (per-step NEES, NIS and squared error, reduced over the
+missions of a chunk inside the program), so memory grows with the chunk, not with B. Chunks
+are sized to a memory budget and run one after the other, with progress reported in between;
+within a chunk the mission axis can be sharded over a ``jax.sharding.Mesh`` of devices.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxslam import filter as filt
+from jaxslam import models, sim
+
+SCALARS = (
+    "ate",
+    "final_error",
+    "max_error",
+    "dr_ate",
+    "dr_final_error",
+    "nees_mean",
+    "nis_sonar_per_dof",
+    "nis_nav_per_dof",
+    "fused",
+    "new",
+    "rejected",
+    "landmark_overflow",
+    "return_overflow",
+    "failed_updates",
+    "landmarks",
+    "status",
+)
+
+
+_INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
+
+
+class Series(NamedTuple):
+    """Per-step sums over the missions of a chunk (T,)."""
+
+    nees: jax.Array
+    nis_sonar: jax.Array
+    dof_sonar: jax.Array
+    nis_nav: jax.Array
+    dof_nav: jax.Array
+    sq_error: jax.Array
+    count: jax.Array  # missions summed
+
+
+class MonteCarloResult(NamedTuple):
+    missions: dict[str, np.ndarray]  # per-mission scalars, (B,)
+    series: Series  # numpy sums over all B missions
+    t: np.ndarray  # (T,) step end times
+    seconds: float
+    compile_seconds: float
+
+
+def _scored_scan(params, belief0, inputs, true_pose, association):
+    def scored(belief, xs):
+        inp, truth = xs
+        belief, out = filt.step(params, belief, inp, association=association)
+        e = out.pose[:3] - truth[:3]
+        e = e.at[2].set(models.wrap_angle(e[2]))
+        c = out.pose_cov[:3, :3]
+        nees = e @ jnp.linalg.solve(c, e)
+        ys = (nees, out.nis_sonar, out.dof_sonar, out.nis_nav, out.dof_nav, e[0] ** 2 + e[1] ** 2)
+        return belief, ys
+
+    return jax.lax.scan(scored, belief0, (inputs, true_pose))
+
+
+def _one_mission(params, key, scenario, sim_config, n_max, association, initial_std):
+    mission = sim.simulate(key, scenario, sim_config)
+    dtype = mission.true_pose.dtype
+    std = jnp.asarray(initial_std, dtype)
+    belief0 = filt.init_belief(mission.initial_pose, std, n_max, dtype)
+    final, (nees, nis_s, dof_s, nis_n, dof_n, sq) = _scored_scan(
+        params, belief0, mission.inputs, mission.true_pose, association
+    )
+    # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
+    dr0 = filt.init_belief(mission.initial_pose, std, 1, dtype)
+    _, dr = _scored_scan(params, dr0, filt.no_sonar(mission.inputs), mission.true_pose, association)
+    dr_sq = dr[5]
+    c = final.counts
+    scalars = {
+        "ate": jnp.sqrt(jnp.mean(sq)),
+        "final_error": jnp.sqrt(sq[-1]),
+        "max_error": jnp.sqrt(jnp.max(sq)),
+        "dr_ate": jnp.sqrt(jnp.mean(dr_sq)),
+        "dr_final_error": jnp.sqrt(dr_sq[-1]),
+        "nees_mean": jnp.mean(nees),
+        "nis_sonar_per_dof": jnp.sum(nis_s) / jnp.maximum(jnp.sum(dof_s), 1),
+        "nis_nav_per_dof": jnp.sum(nis_n) / jnp.maximum(jnp.sum(dof_n), 1),
+        "fused": c.fused,
+        "new": c.new,
+        "rejected": c.rejected,
+        "landmark_overflow": c.landmark_overflow,
+        "return_overflow": c.return_overflow,
+        "failed_updates": c.failed_updates,
+        "landmarks": jnp.sum(final.active),
+        "status": final.status,
+    }
+    series = (nees, nis_s, dof_s.astype(dtype), nis_n, dof_n.astype(dtype), sq)
+    return scalars, series
+
+
+@partial(jax.jit, static_argnames=("scenario", "sim_config", "n_max", "association"))
+def run_chunk(params, keys, weights, initial_std, *, scenario, sim_config, n_max, association):
+    """Score ``len(keys)`` missions; returns (per-mission scalars, Series summed over them
+    with ``weights``: 1 for a real mission, 0 for padding)."""
+    scalars, series = jax.vmap(
+        partial(
+            _one_mission,
+            scenario=scenario,
+            sim_config=sim_config,
+            n_max=n_max,
+            association=association,
+            initial_std=initial_std,
+        ),
+        in_axes=(None, 0),
+    )(params, keys)
+    w = weights.astype(series[0].dtype)
+    sums = [jnp.einsum("b,bt->t", w, s) for s in series]
+    count = jnp.full_like(sums[0], jnp.sum(w))
+    return scalars, Series(*sums, count)
+
+
+def bytes_per_mission(scenario: str, config: sim.SimConfig, n_max: int, itemsize: int) -> int:
+    """A conservative estimate of the working memory of one mission in a chunk."""
+    steps = sim.path_of(scenario, config).control
+    t = steps.shape[0]
+    n = 5 + 2 * n_max
+    landmarks = sim.n_landmarks(scenario, config)
+    filter_state = 8 * n * n  # covariance, its update and the select copies under vmap
+    inputs = t * (3 * config.m_max + 12)  # simulated inputs of the whole mission
+    sim_block = sim._STEP_BLOCK * (landmarks + config.clutter_slots) * 16
+    outputs = t * 12
+    return itemsize * (filter_state + inputs + sim_block + outputs)
+
+
+def chunk_size(
+    missions: int,
+    scenario: str,
+    config: sim.SimConfig,
+    n_max: int,
+    itemsize: int,
+    memory_bytes: float,
+    devices: int = 1,
+) -> int:
+    per = bytes_per_mission(scenario, config, n_max, itemsize)
+    size = max(1, int(memory_bytes // per))
+    size = min(size, missions)
+    # A multiple of the device count, so every device gets the same share.
+    return max(devices, (size // devices) * devices)
+
+
+def mission_mesh(devices: int | None = None) -> Mesh:
+    """A 1-D mesh named ``missions`` over the first ``devices`` devices (all by default)."""
+    all_devices = jax.devices()
+    d = len(all_devices) if devices is None else devices
+    if not 1 <= d <= len(all_devices):
+        raise ValueError(f"asked for {d} devices, {len(all_devices)} available")
+    return Mesh(np.asarray(all_devices[:d]), ("missions",))
+
+
+def run_montecarlo(
+    params: filt.FilterParams,
+    scenario: str,
+    missions: int,
+    *,
+    seed: int = 0,
+    sim_config: sim.SimConfig | None = None,
+    n_max: int = 128,
+    association: str = "nn",
+    initial_std=_INITIAL_STD,
+    memory_gb: float = 2.0,
+    chunk: int | None = None,
+    devices: int | None = 1,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> MonteCarloResult:
+    """Simulate, filter and score ``missions`` missions of ``scenario``.
+
+    Mission ``i`` always uses key ``fold_in(key(seed), i)``, so results do not depend on the
+    chunk size or the device count. ``devices`` shards each chunk's mission axis over a mesh
+    of that many devices (``None``: all).
+    """
+    sim_config = sim.SimConfig() if sim_config is None else sim_config
+    mesh = mission_mesh(devices)
+    d = mesh.devices.size
+    dtype = jnp.asarray(params.gate_prob).dtype
+    itemsize = jnp.dtype(dtype).itemsize
+    if chunk is None:
+        chunk = chunk_size(missions, scenario, sim_config, n_max, itemsize, memory_gb * 2**30, d)
+    chunk = max(d, (chunk // d) * d)
+    base = jax.random.key(seed)
+    sharding = NamedSharding(mesh, PartitionSpec("missions"))
+    kwargs = dict(scenario=scenario, sim_config=sim_config, n_max=n_max, association=association)
+    std = jnp.asarray(initial_std, dtype)
+    scalars_all: list[dict] = []
+    total: Series | None = None
+    start = time.perf_counter()
+    compile_s = 0.0
+    done = 0
+    while done < missions:
+        n = min(chunk, missions - done)
+        padded = -(-n // d) * d  # pad the last chunk to a multiple of the device count
+        idx = jnp.arange(done, done + padded)
+        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
+        keys = jax.device_put(keys, sharding)
+        weights = jax.device_put(jnp.arange(padded) < n, sharding)
+        if done == 0:
+            t0 = time.perf_counter()
+            run_chunk.lower(params, keys, weights, std, **kwargs).compile()
+            compile_s = time.perf_counter() - t0
+        scalars, series = run_chunk(params, keys, weights, std, **kwargs)
+        scalars = {k: np.asarray(v)[:n] for k, v in scalars.items()}
+        series = Series(*(np.asarray(s, np.float64) for s in series))
+        total = (
+            series
+            if total is None
+            else Series(*(a + b for a, b in zip(total, series, strict=True)))
+        )
+        scalars_all.append(scalars)
+        done += n
+        if progress is not None:
+            progress(done, missions, time.perf_counter() - start)
+    missions_out = {k: np.concatenate([s[k] for s in scalars_all]) for k in SCALARS}
+    path = sim.path_of(scenario, sim_config)
+    return MonteCarloResult(missions_out, total, path.t[1:], time.perf_counter() - start, compile_s)
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics
+
+
+def chi2_ppf(p: float, dof: float) -> float:
+    """Chi-square quantile by bisection on the regularized incomplete gamma function."""
+    lo, hi = 0.0, max(10.0, dof + 20 * math.sqrt(2 * dof) + 20)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if float(jax.scipy.special.gammainc(dof / 2.0, mid / 2.0)) < p:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def summarize(result: MonteCarloResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> dict:
+    """Means, medians, quantiles of the per-mission metrics; average NEES/NIS with their 95%
+    chi-square bounds (Bar-Shalom) and the fraction of steps inside them."""
+    m = result.missions
+    b = len(m["ate"])
+    out: dict = {
+        "missions": b,
+        "seconds": result.seconds,
+        "compile_seconds": result.compile_seconds,
+    }
+    metrics = {}
+    for k in SCALARS:
+        v = np.asarray(m[k], float)
+        metrics[k] = {
+            "mean": float(np.mean(v)),
+            "median": float(np.median(v)),
+            **{f"q{round(q * 100):02d}": float(np.quantile(v, q)) for q in quantiles},
+        }
+    out["metrics"] = metrics
+    s = result.series
+    anees = s.nees / s.count
+    lo, hi = chi2_ppf(0.025, 3 * b) / b, chi2_ppf(0.975, 3 * b) / b
+    out["nees"] = {
+        "dof": 3,
+        "average_over_time": float(np.mean(anees)),
+        "bounds_95": [lo, hi],
+        "fraction_inside": float(np.mean((anees >= lo) & (anees <= hi))),
+        "fraction_above": float(np.mean(anees > hi)),
+    }
+    for name, nis, dof in (
+        ("nis_sonar", s.nis_sonar, s.dof_sonar),
+        ("nis_nav", s.nis_nav, s.dof_nav),
+    ):
+        has = dof > 0
+        total_dof = float(np.sum(dof))
+        out[name] = {
+            "per_dof_overall": float(np.sum(nis) / max(total_dof, 1.0)),
+            "bounds_95_overall": [
+                chi2_ppf(0.025, total_dof) / total_dof if total_dof else None,
+                chi2_ppf(0.975, total_dof) / total_dof if total_dof else None,
+            ],
+            "steps_with_updates": int(np.sum(has)),
+        }
+    return out
+
+
+def nees_bounds_series(result: MonteCarloResult) -> tuple[np.ndarray, float, float]:
+    b = len(result.missions["ate"])
+    anees = result.series.nees / result.series.count
+    return anees, chi2_ppf(0.025, 3 * b) / b, chi2_ppf(0.975, 3 * b) / b

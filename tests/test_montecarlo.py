@@ -1,0 +1,190 @@
+"""Monte-Carlo harness: per-mission scores against an independent recomputation, chunking,
+chi-square bounds and sharding over host devices."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxslam import cli, metrics, montecarlo, sim
+from jaxslam.filter import default_params, init_belief, no_sonar, run_filter
+
+ROOT = Path(__file__).resolve().parents[1]
+CFG = sim.SimConfig(max_duration=60.0)
+N_MAX = 24
+STD = (0.1, 0.1, 0.02, 0.05, 0.05)
+
+
+@pytest.fixture(scope="module")
+def result():
+    return montecarlo.run_montecarlo(
+        default_params(),
+        "one_loop",
+        3,
+        seed=5,
+        sim_config=CFG,
+        n_max=N_MAX,
+        initial_std=STD,
+        chunk=2,
+    )
+
+
+def recompute(i, seed=5):
+    """Mission i the long way: simulate, run_filter, score with numpy metrics."""
+    key = jax.random.fold_in(jax.random.key(seed), i)
+    m = sim.simulate_jit(key, "one_loop", CFG)
+    b0 = init_belief(m.initial_pose, jnp.asarray(STD), N_MAX)
+    final, out = run_filter(default_params(), b0, m.inputs)
+    _, dr = run_filter(
+        default_params(), init_belief(m.initial_pose, jnp.asarray(STD), 1), no_sonar(m.inputs)
+    )
+    truth = np.asarray(m.true_pose)
+    nees = metrics.pose_nees(np.asarray(out.pose), np.asarray(out.pose_cov), truth)
+    return dict(
+        ate=metrics.ate(out.pose[:, :2], truth[:, :2]),
+        dr_ate=metrics.ate(dr.pose[:, :2], truth[:, :2]),
+        final_error=float(np.linalg.norm(np.asarray(out.pose)[-1, :2] - truth[-1, :2])),
+        nees=nees,
+        fused=int(final.counts.fused),
+        landmarks=int(final.active.sum()),
+        nis=float(out.nis_sonar.sum() / max(int(out.dof_sonar.sum()), 1)),
+    )
+
+
+def test_per_mission_scores_match_an_independent_recomputation(result):
+    assert result.missions["ate"].shape == (3,)
+    nees_sum = 0
+    for i in range(3):
+        ref = recompute(i)
+        m = {k: v[i] for k, v in result.missions.items()}
+        assert m["ate"] == pytest.approx(ref["ate"], rel=1e-9)
+        assert m["dr_ate"] == pytest.approx(ref["dr_ate"], rel=1e-9)
+        assert m["final_error"] == pytest.approx(ref["final_error"], rel=1e-9)
+        assert m["nees_mean"] == pytest.approx(ref["nees"].mean(), rel=1e-9)
+        assert m["nis_sonar_per_dof"] == pytest.approx(ref["nis"], rel=1e-9)
+        assert m["fused"] == ref["fused"] and m["landmarks"] == ref["landmarks"]
+        nees_sum = nees_sum + ref["nees"]
+    np.testing.assert_allclose(result.series.nees, nees_sum, rtol=1e-9)
+    np.testing.assert_array_equal(result.series.count, 3)
+
+
+def test_results_do_not_depend_on_chunking(result):
+    one = montecarlo.run_montecarlo(
+        default_params(),
+        "one_loop",
+        3,
+        seed=5,
+        sim_config=CFG,
+        n_max=N_MAX,
+        initial_std=STD,
+        chunk=3,
+    )
+    for k in montecarlo.SCALARS:
+        np.testing.assert_allclose(one.missions[k], result.missions[k], rtol=1e-12)
+    np.testing.assert_allclose(one.series.nees, result.series.nees, rtol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "p, dof, expected",
+    # Standard chi-square table values.
+    [
+        (0.95, 2, 5.991465),
+        (0.975, 3, 9.348404),
+        (0.025, 3, 0.2157953),
+        (0.99, 2, 9.210340),
+        (0.975, 300, 349.8745),
+        (0.025, 300, 253.9123),
+    ],
+)
+def test_chi2_ppf_matches_tables(p, dof, expected):
+    assert montecarlo.chi2_ppf(p, dof) == pytest.approx(expected, rel=2e-6)
+
+
+def test_summary_bounds_and_quantiles(result):
+    s = montecarlo.summarize(result)
+    lo, hi = s["nees"]["bounds_95"]
+    assert lo == pytest.approx(montecarlo.chi2_ppf(0.025, 9) / 3)
+    assert hi == pytest.approx(montecarlo.chi2_ppf(0.975, 9) / 3)
+    ate = np.sort(result.missions["ate"])
+    assert s["metrics"]["ate"]["median"] == pytest.approx(ate[1])
+    assert s["metrics"]["ate"]["mean"] == pytest.approx(ate.mean())
+    anees = result.series.nees / 3
+    inside = np.mean((anees >= lo) & (anees <= hi))
+    assert s["nees"]["fraction_inside"] == pytest.approx(inside)
+
+
+def test_chunk_size_respects_the_memory_budget():
+    per = montecarlo.bytes_per_mission("one_loop", sim.SimConfig(), 64, 8)
+    assert montecarlo.chunk_size(10_000, "one_loop", sim.SimConfig(), 64, 8, 10 * per) == 10
+    assert montecarlo.chunk_size(10_000, "one_loop", sim.SimConfig(), 64, 8, 10 * per, 4) == 8
+    assert montecarlo.chunk_size(3, "one_loop", sim.SimConfig(), 64, 8, 1e12) == 3
+
+
+SHARDED = """
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+from jaxslam import montecarlo, sim
+from jaxslam.filter import default_params
+assert len(jax.devices()) == 2, jax.devices()
+cfg = sim.SimConfig(max_duration=30.0)
+kw = dict(seed=3, sim_config=cfg, n_max=16, chunk=4)
+one = montecarlo.run_montecarlo(default_params(), "no_loop", 5, devices=1, **kw)
+two = montecarlo.run_montecarlo(default_params(), "no_loop", 5, devices=2, **kw)
+for k in montecarlo.SCALARS:
+    np.testing.assert_allclose(two.missions[k], one.missions[k], rtol=1e-12, err_msg=k)
+np.testing.assert_allclose(two.series.nees, one.series.nees, rtol=1e-12)
+print("sharded ok")
+"""
+
+
+def test_sharded_over_two_host_devices_equals_one_device():
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "PYTHONPATH": str(ROOT),
+    }
+    proc = subprocess.run(
+        [sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "sharded ok" in proc.stdout
+
+
+def test_cli_montecarlo_writes_summary_missions_and_plots(tmp_path):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"sim": {"max_duration": 30.0}, "filter": {"n_max": 16}}))
+    out = tmp_path / "mc"
+    rc = cli.main(
+        [
+            "montecarlo",
+            "--scenario",
+            "no_loop",
+            "--missions",
+            "3",
+            "--config",
+            str(cfg),
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["missions"] == 3
+    rows = (out / "missions.csv").read_text().splitlines()
+    assert len(rows) == 4 and rows[0].startswith("mission,ate,")
+    ates = [float(r.split(",")[1]) for r in rows[1:]]
+    assert summary["metrics"]["ate"]["median"] == pytest.approx(np.median(ates))
+    assert (out / "ate_hist.png").stat().st_size > 0 and (out / "nees.png").stat().st_size > 0
+
+
+def test_cli_montecarlo_rejects_bad_counts(tmp_path, capsys):
+    rc = cli.main(["montecarlo", "--missions", "0", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "--missions" in err
+    assert not (tmp_path / "x").exists()
