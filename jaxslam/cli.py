@@ -11,6 +11,7 @@ import argparse
 import csv
 import json
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -30,6 +31,33 @@ _EPILOG_CONFIG = "CONFIG is a JSON file; defaults and units:\n" + json.dumps(
 
 class CliError(Exception):
     pass
+
+
+_SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
+
+
+def safe_name(name: str, fallback: str) -> str:
+    """A folder name that stays inside the output directory (``fallback`` if ``name`` is not)."""
+    for candidate in (name, fallback):
+        if _SAFE_NAME.fullmatch(candidate) and ".." not in candidate:
+            return candidate
+    raise CliError(f"cannot derive a safe output folder name from {name!r} or {fallback!r}")
+
+
+def check_target(target: Path, marker: str, what: str) -> None:
+    """Refuse to write over anything but an earlier output of the same kind (``marker`` file)."""
+    if target.is_symlink() or (target.exists() and not target.is_dir()):
+        raise CliError(f"{target}: exists and is not a directory")
+    if target.is_dir() and any(target.iterdir()) and not (target / marker).is_file():
+        raise CliError(
+            f"{target}: exists and is not an earlier {what} (no {marker}); "
+            "choose another --out or remove it"
+        )
+    for parent in target.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise CliError(f"{parent}: is not a directory")
+            break
 
 
 @contextmanager
@@ -77,12 +105,13 @@ def cmd_simulate(args) -> None:
     mission = sim.simulate_jit(jax.random.key(args.seed), args.scenario, sc)
     log = sim.mission_to_log(mission, args.scenario, args.seed, sc)
     out = Path(args.out)
+    check_target(out, "mission.json", "mission log")
     io.write_log(out, log, overwrite=True)
     n_ret = len(log.sonar["t"])
     print(
         f"wrote {out}: {args.scenario}, seed {args.seed}, {len(log.imu['t'])} IMU samples, "
         f"{n_ret} sonar returns, {len(log.landmarks['id'])} landmarks, "
-        f"{len(log.loops_gt['start'])} true loop events"
+        f"{len(log.loops_gt['start'])} true loop event(s)"
     )
 
 
@@ -107,10 +136,11 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
 
     log, info, o, fin = result.log, result.info, result.outputs, result.final
     t = np.concatenate([[info.t0], info.t])
-    pose0 = np.zeros(5)
-    pose0[:3] = log.initial_pose
+    from jaxslam.runner import initial_state
+
+    pose0, std0 = initial_state(log, cfg)
     pose = np.concatenate([pose0[None], o.pose.astype(float)])
-    cov0 = np.zeros((1, 5, 5))
+    cov0 = np.diag(std0 * std0)[None]
     pose_cov = np.concatenate([cov0, o.pose_cov.astype(float)])
     dr_pose = np.concatenate([pose0[None], result.dead_reckoning.pose.astype(float)])
 
@@ -199,7 +229,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
         },
         "rejected_readings": {
             "sonar_rejected": int(c.rejected),
-            "nonfinite_in_filter": int(c.invalid),
+            "invalid_in_filter": int(c.invalid),  # non-finite or non-positive range
             "nonfinite_in_log": info.nonfinite,
         },
         "status": int(fin.status),
@@ -265,14 +295,23 @@ def cmd_run(args) -> None:
 
     cfg = config_mod.load(args.config)
     logs = [io.read_log(p) for p in args.logs]
-    names = [log.name for log in logs]
+    folders = [Path(p).resolve().name for p in args.logs]
+    names = [safe_name(log.name, f) for log, f in zip(logs, folders, strict=True)]
     if len(set(names)) != len(names):
-        names = [Path(p).name for p in args.logs]
+        names = [safe_name(f, f) for f in folders]
     if len(set(names)) != len(names):
         raise CliError("logs share a name; give each log its own directory name")
+    if cfg["association"]["method"] == "known":
+        for p, log in zip(args.logs, logs, strict=True):
+            if log.sonar is not None and len(log.sonar["t"]) and "landmark_id" not in log.sonar:
+                raise CliError(
+                    f"{Path(p) / 'sonar.csv'}: association 'known' needs a landmark_id column"
+                )
+    out = Path(args.out)
+    for name in names:  # before the (possibly long) run, not after
+        check_target(out / name, "report.json", "jaxslam run output")
     _enable_x64(cfg)
     results = runner.run_logs(logs, cfg)
-    out = Path(args.out)
     for name, result in zip(names, results, strict=True):
         with atomic_dir(out / name) as tmp:
             report = write_result(tmp, result, cfg)
@@ -317,6 +356,8 @@ def cmd_montecarlo(args) -> None:
     if cfg["filter"]["m_max"] is not None:
         sc = sc.replace(m_max=cfg["filter"]["m_max"])
     params = config_mod.filter_params(cfg)
+    out = Path(args.out)
+    check_target(out, "summary.json", "jaxslam montecarlo output")
 
     def progress(done, total, seconds):
         print(f"  {done}/{total} missions, {seconds:.1f} s", file=sys.stderr, flush=True)
@@ -343,7 +384,6 @@ def cmd_montecarlo(args) -> None:
         device_kind=jax.devices()[0].device_kind,
         config=cfg,
     )
-    out = Path(args.out)
     with atomic_dir(out) as tmp:
         with open(tmp / "summary.json", "w") as fh:
             json.dump(summary, fh, indent=2)
@@ -427,6 +467,10 @@ def main(argv=None) -> int:
         args.func(args)
     except (LogFormatError, config_mod.ConfigError, CliError, FileExistsError) as e:
         print(f"jaxslam: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # e.g. an output folder that cannot be created
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"jaxslam: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("jaxslam: interrupted; nothing half-written was kept", file=sys.stderr)

@@ -75,11 +75,11 @@ def _check_value(where: str, key: str, value: Any, default: Any) -> Any:
     name = f"{where}: '{key}'"
     if isinstance(default, bool):
         if not isinstance(value, bool):
-            raise ConfigError(f"{name} must be true or false, got {value!r}")
+            raise ConfigError(f"{name} must be true or false, got {json.dumps(value)}")
         return value
     if isinstance(default, str):
         if not isinstance(value, str):
-            raise ConfigError(f"{name} must be a string, got {value!r}")
+            raise ConfigError(f"{name} must be a string, got {json.dumps(value)}")
         return value
     if isinstance(default, list):
         if not (
@@ -87,17 +87,19 @@ def _check_value(where: str, key: str, value: Any, default: Any) -> Any:
             and len(value) == len(default)
             and all(_is_number(v) for v in value)
         ):
-            raise ConfigError(f"{name} must be a list of {len(default)} numbers, got {value!r}")
+            raise ConfigError(
+                f"{name} must be a list of {len(default)} numbers, got {json.dumps(value)}"
+            )
         return [float(v) for v in value]
     if value is None:
         if default is None:
             return None
         raise ConfigError(f"{name} must be a number, got null")
     if not _is_number(value):
-        raise ConfigError(f"{name} must be a number, got {value!r}")
+        raise ConfigError(f"{name} must be a number, got {json.dumps(value)}")
     if isinstance(default, int) or key in _NULLABLE_INTEGERS:
         if not float(value).is_integer():
-            raise ConfigError(f"{name} must be an integer, got {value!r}")
+            raise ConfigError(f"{name} must be an integer, got {json.dumps(value)}")
         return int(value)
     return float(value)
 
@@ -154,7 +156,7 @@ def _validate(cfg: dict, where: str) -> None:
         raise ConfigError(f"{where}: 'filter.initial_std' must be non-negative")
     try:
         SimConfig(**cfg["sim"])
-    except TypeError as e:
+    except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: 'sim': {e}") from None
 
 
@@ -169,6 +171,10 @@ def load(path: str | Path | None) -> dict:
         raise ConfigError(f"{p}: file not found") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{p}: not UTF-8 text") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{p}: is a directory, not a JSON file") from None
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read: {e.strerror}") from None
     try:
         user = json.loads(text)
     except json.JSONDecodeError as e:

@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxslam.filter import StepInputs
-from jaxslam.io import MissionLog
+from jaxslam.io import LogFormatError, MissionLog
 
 _TOL = 1e-6  # fraction of dt within which a stamp counts as lying on a grid line
 
@@ -40,12 +40,17 @@ class GridInfo(NamedTuple):
 
 
 def median_dt(log: MissionLog) -> float:
+    """The median IMU period, rounded to the microsecond (Unix stamps carry ~0.1 us noise)."""
     t = log.imu["t"]
     d = np.diff(t)
     d = d[d > 0]
     if d.size == 0:
-        raise ValueError(f"{log.name}: imu.csv needs at least two distinct time stamps")
-    return float(np.median(d))
+        where = (log.path / "imu.csv") if log.path is not None else f"{log.name}: imu.csv"
+        raise LogFormatError(
+            where, "needs two distinct time stamps to choose the grid step (or set filter.dt)"
+        )
+    dt = float(np.median(d))
+    return round(dt, 6) if dt >= 1e-4 else dt
 
 
 def _end_step(t, t0, dt):

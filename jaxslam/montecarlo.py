@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxslam import batching, models, sim
 from jaxslam import filter as filt
-from jaxslam import models, sim
 
 SCALARS = (
     "ate",
@@ -115,25 +115,44 @@ def _one_mission(params, key, scenario, sim_config, n_max, association, initial_
     return scalars, series
 
 
-@partial(jax.jit, static_argnames=("scenario", "sim_config", "n_max", "association"))
-def run_chunk(params, keys, weights, initial_std, *, scenario, sim_config, n_max, association):
+@partial(
+    jax.jit, static_argnames=("scenario", "sim_config", "n_max", "association", "mode", "mesh")
+)
+def run_chunk(
+    params, keys, weights, initial_std, *, scenario, sim_config, n_max, association, mode, mesh
+):
     """Score ``len(keys)`` missions; returns (per-mission scalars, Series summed over them
-    with ``weights``: 1 for a real mission, 0 for padding)."""
-    scalars, series = jax.vmap(
-        partial(
+    with ``weights``: 1 for a real mission, 0 for padding).
+
+    The mission axis is split over ``mesh`` with ``shard_map``; each device maps its share
+    (``mode``: ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) and the sums are
+    reduced across devices with ``psum``.
+    """
+
+    def local(params, keys, weights, initial_std):
+        one = partial(
             _one_mission,
+            params,
             scenario=scenario,
             sim_config=sim_config,
             n_max=n_max,
             association=association,
             initial_std=initial_std,
-        ),
-        in_axes=(None, 0),
-    )(params, keys)
-    w = weights.astype(series[0].dtype)
-    sums = [jnp.einsum("b,bt->t", w, s) for s in series]
-    count = jnp.full_like(sums[0], jnp.sum(w))
-    return scalars, Series(*sums, count)
+        )
+        scalars, series = batching.over_missions(one, mode)(keys)
+        w = weights.astype(series[0].dtype)
+        sums = [jax.lax.psum(jnp.einsum("b,bt->t", w, s), "missions") for s in series]
+        count = jnp.full_like(sums[0], jax.lax.psum(jnp.sum(w), "missions"))
+        return scalars, Series(*sums, count)
+
+    spec = PartitionSpec("missions")
+    return jax.shard_map(
+        local,
+        mesh=mesh,
+        in_specs=(PartitionSpec(), spec, spec, PartitionSpec()),
+        out_specs=(spec, PartitionSpec()),
+        check_vma=False,  # the filter's skip branches return unreplicated constants
+    )(params, keys, weights, initial_std)
 
 
 def bytes_per_mission(scenario: str, config: sim.SimConfig, n_max: int, itemsize: int) -> int:
@@ -187,13 +206,14 @@ def run_montecarlo(
     memory_gb: float = 2.0,
     chunk: int | None = None,
     devices: int | None = 1,
+    batch: str = "auto",
     progress: Callable[[int, int, float], None] | None = None,
 ) -> MonteCarloResult:
     """Simulate, filter and score ``missions`` missions of ``scenario``.
 
     Mission ``i`` always uses key ``fold_in(key(seed), i)``, so results do not depend on the
     chunk size or the device count. ``devices`` shards each chunk's mission axis over a mesh
-    of that many devices (``None``: all).
+    of that many devices (``None``: all); ``batch`` chooses vmap or lax.map within a device.
     """
     sim_config = sim.SimConfig() if sim_config is None else sim_config
     mesh = mission_mesh(devices)
@@ -205,7 +225,14 @@ def run_montecarlo(
     chunk = max(d, (chunk // d) * d)
     base = jax.random.key(seed)
     sharding = NamedSharding(mesh, PartitionSpec("missions"))
-    kwargs = dict(scenario=scenario, sim_config=sim_config, n_max=n_max, association=association)
+    kwargs = dict(
+        scenario=scenario,
+        sim_config=sim_config,
+        n_max=n_max,
+        association=association,
+        mode=batching.resolve(batch, n_max),
+        mesh=mesh,
+    )
     std = jnp.asarray(initial_std, dtype)
     scalars_all: list[dict] = []
     total: Series | None = None

@@ -11,8 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxslam import batching, grid
 from jaxslam import config as config_mod
-from jaxslam import grid
 from jaxslam.filter import Belief, StepOutputs, init_belief, no_sonar, run_filter
 from jaxslam.io import MissionLog
 
@@ -39,20 +39,17 @@ def initial_state(log: MissionLog, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
     return pose, std
 
 
-@partial(jax.jit, static_argnames=("association",))
-def _run_batch(params, belief0, inputs, association):
-    if inputs.dt.shape[0] == 1:
-        # One log: skip vmap, which costs more than it gives for a single large covariance.
-        first = partial(jax.tree.map, lambda a: a[0])
-        final, out = run_filter(params, first(belief0), first(inputs), association=association)
-        return jax.tree.map(lambda a: a[None], (final, out))
-    return jax.vmap(partial(run_filter, association=association), in_axes=(None, 0, 0))(
-        params, belief0, inputs
-    )
+@partial(jax.jit, static_argnames=("association", "mode"))
+def _run_batch(params, belief0, inputs, association, mode):
+    def one(belief, inp):
+        return run_filter(params, belief, inp, association=association)
+
+    return batching.over_missions(one, mode)(belief0, inputs)
 
 
-def run_logs(logs: list[MissionLog], cfg: dict) -> list[LogResult]:
-    """Filter every log (and its dead-reckoning twin) in one batched, compiled call."""
+def run_logs(logs: list[MissionLog], cfg: dict, batch: str = "auto") -> list[LogResult]:
+    """Filter every log in one batched, compiled call (``batch``: see :mod:`jaxslam.batching`),
+    then its dead-reckoning twin (the same filter without sonar) in another."""
     f = cfg["filter"]
     dtype = jnp.float64 if f["dtype"] == "float64" else jnp.float32
     if dtype == jnp.float64 and not jax.config.read("jax_enable_x64"):
@@ -75,12 +72,14 @@ def run_logs(logs: list[MissionLog], cfg: dict) -> list[LogResult]:
 
     params = config_mod.filter_params(cfg, dtype)
     start = time.perf_counter()
-    final, out = _run_batch(params, beliefs(f["n_max"]), inputs, cfg["association"]["method"])
+    mode = batching.resolve(batch, f["n_max"])
+    method = cfg["association"]["method"]
+    final, out = _run_batch(params, beliefs(f["n_max"]), inputs, method, mode)
     jax.block_until_ready(out)
     elapsed = time.perf_counter() - start
     # Dead reckoning: the same filter without sonar. Landmark slots never open then, so one
     # slot gives exactly the same pose track at a fraction of the cost.
-    _, dr = _run_batch(params, beliefs(1), no_sonar(inputs), "nn")
+    _, dr = _run_batch(params, beliefs(1), no_sonar(inputs), "nn", batching.resolve(batch, 1))
     final = jax.tree.map(np.asarray, final)
     out = jax.tree.map(np.asarray, out)
     dr = jax.tree.map(np.asarray, dr)

@@ -148,6 +148,54 @@ class SimConfig:
     l_min: float = 120.0
     loop_gap: float = 20.0
 
+    def __post_init__(self):
+        positive = (
+            "dt",
+            "speed",
+            "landmark_spacing",
+            "corridor",
+            "sonar_fov_deg",
+            "sonar_scan_rate_deg",
+            "sonar_beam_deg",
+            "sonar_max_range",
+            "sigma_range",
+            "sigma_bearing_deg",
+            "compass_rate",
+            "dvl_rate",
+            "r_gt",
+            "l_min",
+            "loop_gap",
+        )
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"'{name}' must be positive, got {getattr(self, name)!r}")
+        non_negative = (
+            "start_speed",
+            "min_offset",
+            "sonar_min_range",
+            "clutter_rate",
+            "sigma_acc",
+            "sigma_gyro",
+            "sigma_compass_deg",
+            "sigma_dvl",
+            "compass_bias_deg",
+            "compass_bias_walk_deg",
+            "dvl_scale_std",
+        )
+        for name in non_negative:
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"'{name}' must be non-negative, got {getattr(self, name)!r}")
+        if not 0 <= self.p_detect <= 1:
+            raise ValueError(f"'p_detect' must lie in [0, 1], got {self.p_detect!r}")
+        if self.m_max < 1 or self.clutter_slots < 0:
+            raise ValueError("'m_max' must be at least 1 and 'clutter_slots' non-negative")
+        if self.start_speed > self.speed:
+            raise ValueError("'start_speed' must not exceed 'speed'")
+        if self.min_offset > self.corridor or self.sonar_min_range >= self.sonar_max_range:
+            raise ValueError("need min_offset <= corridor and sonar_min_range < sonar_max_range")
+        if self.max_duration is not None and not self.max_duration > 0:
+            raise ValueError(f"'max_duration' must be positive, got {self.max_duration!r}")
+
     def replace(self, **kw) -> SimConfig:
         return dataclasses.replace(self, **kw)
 

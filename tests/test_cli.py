@@ -195,3 +195,61 @@ def test_batched_run_of_two_logs_equals_separate_runs(tmp_path):
         alone = np.loadtxt(out / "short" / "trajectory.tum")
         assert both.shape == alone.shape
         np.testing.assert_allclose(both, alone, rtol=0, atol=1e-9)
+
+
+def test_unsafe_mission_names_stay_inside_out(tmp_path, capsys):
+    log_dir = short_log(tmp_path / "safe_folder", seconds=5)
+    meta = json.loads((log_dir / "mission.json").read_text())
+    meta["name"] = "../victim"
+    (log_dir / "mission.json").write_text(json.dumps(meta))
+    (tmp_path / "victim").mkdir()
+    (tmp_path / "victim" / "data.txt").write_text("precious")
+    assert cli.main(["run", str(log_dir), "--out", str(tmp_path / "o")]) == 0
+    assert (tmp_path / "victim" / "data.txt").read_text() == "precious"
+    assert (tmp_path / "o" / "safe_folder" / "report.json").is_file()
+
+
+def test_outputs_never_overwrite_foreign_folders(tmp_path, capsys):
+    foreign = tmp_path / "thesis"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("years of work")
+    rc = cli.main(["simulate", "--scenario", "no_loop", "--out", str(foreign)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "thesis" in err
+    assert (foreign / "thesis.tex").read_text() == "years of work"
+    log_dir = short_log(tmp_path / "log", seconds=5)
+    (tmp_path / "o" / "short").mkdir(parents=True)
+    (tmp_path / "o" / "short" / "notes.txt").write_text("mine")
+    rc = cli.main(["run", str(log_dir), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "notes.txt" not in err and "report.json" in err
+    assert (tmp_path / "o" / "short" / "notes.txt").read_text() == "mine"
+    # An earlier run output is replaced.
+    (tmp_path / "o" / "short" / "notes.txt").unlink()
+    assert cli.main(["run", str(log_dir), "--out", str(tmp_path / "o")]) == 0
+    assert cli.main(["run", str(log_dir), "--out", str(tmp_path / "o")]) == 0
+
+
+@pytest.mark.parametrize("case", ["out_is_file", "out_under_file", "config_is_dir", "one_imu_row"])
+def test_more_bad_inputs_are_one_line(tmp_path, capsys, case):
+    log_dir = short_log(tmp_path / "log", seconds=5)
+    args = ["run", str(log_dir), "--out", str(tmp_path / "o")]
+    expect = None
+    if case == "out_is_file":
+        (tmp_path / "f.txt").write_text("x")
+        args[-1] = str(tmp_path / "f.txt")
+        expect = "f.txt"
+    elif case == "out_under_file":
+        (tmp_path / "f.txt").write_text("x")
+        args[-1] = str(tmp_path / "f.txt" / "sub")
+        expect = "f.txt"
+    elif case == "config_is_dir":
+        args += ["--config", str(tmp_path)]
+        expect = "directory"
+    else:
+        lines = (log_dir / "imu.csv").read_text().splitlines()
+        (log_dir / "imu.csv").write_text("\n".join(lines[:2]) + "\n")
+        expect = "imu.csv"
+    rc = cli.main(args)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and expect in err, err

@@ -74,7 +74,8 @@ def test_per_mission_scores_match_an_independent_recomputation(result):
     np.testing.assert_array_equal(result.series.count, 3)
 
 
-def test_results_do_not_depend_on_chunking(result):
+@pytest.mark.parametrize("batch", ["vmap", "map"])
+def test_results_do_not_depend_on_chunking_or_batch_mode(result, batch):
     one = montecarlo.run_montecarlo(
         default_params(),
         "one_loop",
@@ -84,6 +85,7 @@ def test_results_do_not_depend_on_chunking(result):
         n_max=N_MAX,
         initial_std=STD,
         chunk=3,
+        batch=batch,
     )
     for k in montecarlo.SCALARS:
         np.testing.assert_allclose(one.missions[k], result.missions[k], rtol=1e-12)
