@@ -24,9 +24,10 @@ from jaxslam import config as config_mod
 from jaxslam.association import Assoc
 from jaxslam.io import LogFormatError
 
-_EPILOG_CONFIG = "CONFIG is a JSON file; defaults and units:\n" + json.dumps(
-    {k: v for k, v in config_mod.DEFAULTS.items() if k != "sim"}, indent=1
-)
+_EPILOG_CONFIG = (
+    "CONFIG is a JSON file; these are the defaults (SI units, radians; process sigmas per "
+    "sqrt(s)); a 'sim' section takes the simulator settings:\n"
+) + json.dumps({k: v for k, v in config_mod.DEFAULTS.items() if k != "sim"}, indent=1)
 
 
 class CliError(Exception):
