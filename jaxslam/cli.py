@@ -339,13 +339,20 @@ def cmd_montecarlo(args) -> None:
     cfg = config_mod.load(args.config)
     if args.missions < 1:
         raise CliError("--missions must be at least 1")
+    distributed = args.distributed or args.coordinator is not None
     if args.devices is not None:
         if args.devices < 1:
             raise CliError("--devices must be at least 1")
-        # Host (CPU) devices must be asked for before the backend starts; harmless elsewhere.
-        jax.config.update("jax_num_cpu_devices", args.devices)
-    _enable_x64(cfg)
+        if not distributed:
+            # Host (CPU) devices must be asked for before the backend starts.
+            jax.config.update("jax_num_cpu_devices", args.devices)
     from jaxslam import montecarlo, plotting, sim
+
+    if distributed:
+        if args.coordinator is not None and (args.num_processes is None or args.process_id is None):
+            raise CliError("--coordinator needs --num-processes and --process-id")
+        montecarlo.init_distributed(args.coordinator, args.num_processes, args.process_id)
+    _enable_x64(cfg)
 
     if args.scenario not in sim.SCENARIOS:
         raise CliError(
@@ -358,7 +365,10 @@ def cmd_montecarlo(args) -> None:
         sc = sc.replace(m_max=cfg["filter"]["m_max"])
     params = config_mod.filter_params(cfg)
     out = Path(args.out)
-    check_target(out, "summary.json", "jaxslam montecarlo output")
+    writer = jax.process_index() == 0  # in a multi-process run, process 0 writes the results
+    if writer:
+        check_target(out, "summary.json", "jaxslam montecarlo output")
+    devices = args.devices if args.devices is not None else (None if distributed else 1)
 
     def progress(done, total, seconds):
         print(f"  {done}/{total} missions, {seconds:.1f} s", file=sys.stderr, flush=True)
@@ -373,15 +383,18 @@ def cmd_montecarlo(args) -> None:
         association=cfg["association"]["method"],
         initial_std=tuple(cfg["filter"]["initial_std"]),
         memory_gb=args.memory_gb,
-        devices=args.devices or 1,
-        progress=progress,
+        devices=devices,
+        progress=progress if writer else None,
     )
+    if not writer:
+        return
     summary = montecarlo.summarize(result)
     summary.update(
         scenario=args.scenario,
         realistic=sc.realistic,
         seed=args.seed,
-        devices=args.devices or 1,
+        devices=len(jax.devices()) if devices is None else devices,
+        processes=jax.process_count(),
         device_kind=jax.devices()[0].device_kind,
         config=cfg,
     )
@@ -456,6 +469,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--devices", type=int, default=None, help="shard missions over this many devices"
     )
     mc.add_argument("--memory-gb", type=float, default=2.0, help="memory budget of one chunk")
+    mc.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a multi-process run, cluster detected by jax.distributed (SLURM, Open MPI)",
+    )
+    mc.add_argument("--coordinator", default=None, help="host:port of process 0 (explicit setup)")
+    mc.add_argument("--num-processes", type=int, default=None, help="processes in the run")
+    mc.add_argument("--process-id", type=int, default=None, help="this process's id")
     mc.add_argument("--out", required=True, help="output directory")
     mc.set_defaults(func=cmd_montecarlo)
     return p

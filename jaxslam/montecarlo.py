@@ -119,17 +119,31 @@ def _one_mission(params, key, scenario, sim_config, n_max, association, initial_
     jax.jit, static_argnames=("scenario", "sim_config", "n_max", "association", "mode", "mesh")
 )
 def run_chunk(
-    params, keys, weights, initial_std, *, scenario, sim_config, n_max, association, mode, mesh
+    params,
+    indices,
+    n_real,
+    seed,
+    initial_std,
+    *,
+    scenario,
+    sim_config,
+    n_max,
+    association,
+    mode,
+    mesh,
 ):
-    """Score ``len(keys)`` missions; returns (per-mission scalars, Series summed over them
-    with ``weights``: 1 for a real mission, 0 for padding).
+    """Score the missions ``indices`` (mission i uses ``fold_in(key(seed), i)``); returns
+    (per-mission scalars, Series summed over the missions with index below ``n_real``; the
+    others are padding).
 
     The mission axis is split over ``mesh`` with ``shard_map``; each device maps its share
     (``mode``: ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) and the sums are
     reduced across devices with ``psum``.
     """
 
-    def local(params, keys, weights, initial_std):
+    def local(params, indices, n_real, seed, initial_std):
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(indices)
+        weights = indices < n_real
         one = partial(
             _one_mission,
             params,
@@ -149,10 +163,10 @@ def run_chunk(
     return jax.shard_map(
         local,
         mesh=mesh,
-        in_specs=(PartitionSpec(), spec, spec, PartitionSpec()),
+        in_specs=(PartitionSpec(), spec, PartitionSpec(), PartitionSpec(), PartitionSpec()),
         out_specs=(spec, PartitionSpec()),
         check_vma=False,  # the filter's skip branches return unreplicated constants
-    )(params, keys, weights, initial_std)
+    )(params, indices, n_real, seed, initial_std)
 
 
 def bytes_per_mission(scenario: str, config: sim.SimConfig, n_max: int, itemsize: int) -> int:
@@ -223,7 +237,6 @@ def run_montecarlo(
     if chunk is None:
         chunk = chunk_size(missions, scenario, sim_config, n_max, itemsize, memory_gb * 2**30, d)
     chunk = max(d, (chunk // d) * d)
-    base = jax.random.key(seed)
     sharding = NamedSharding(mesh, PartitionSpec("missions"))
     kwargs = dict(
         scenario=scenario,
@@ -242,17 +255,17 @@ def run_montecarlo(
     while done < missions:
         n = min(chunk, missions - done)
         padded = -(-n // d) * d  # pad the last chunk to a multiple of the device count
-        idx = jnp.arange(done, done + padded)
-        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(idx)
-        keys = jax.device_put(keys, sharding)
-        weights = jax.device_put(jnp.arange(padded) < n, sharding)
+        host_idx = np.arange(done, done + padded, dtype=np.int32)
+        # Each process fills only its own devices' shards (works across hosts too).
+        idx = jax.make_array_from_callback((padded,), sharding, host_idx.__getitem__)
+        args = (params, idx, np.int32(done + n), np.int32(seed), std)
         if done == 0:
             t0 = time.perf_counter()
-            run_chunk.lower(params, keys, weights, std, **kwargs).compile()
+            run_chunk.lower(*args, **kwargs).compile()
             compile_s = time.perf_counter() - t0
-        scalars, series = run_chunk(params, keys, weights, std, **kwargs)
-        scalars = {k: np.asarray(v)[:n] for k, v in scalars.items()}
-        series = Series(*(np.asarray(s, np.float64) for s in series))
+        scalars, series = run_chunk(*args, **kwargs)
+        scalars = {k: v[:n] for k, v in _gather(scalars).items()}
+        series = Series(*(np.asarray(s.addressable_data(0), np.float64) for s in series))
         total = (
             series
             if total is None
@@ -265,6 +278,35 @@ def run_montecarlo(
     missions_out = {k: np.concatenate([s[k] for s in scalars_all]) for k in SCALARS}
     path = sim.path_of(scenario, sim_config)
     return MonteCarloResult(missions_out, total, path.t[1:], time.perf_counter() - start, compile_s)
+
+
+def _gather(tree):
+    """Per-mission results sharded over devices (of one or several processes) -> numpy."""
+    if jax.process_count() == 1:
+        return jax.tree.map(np.asarray, tree)
+    from jax.experimental import multihost_utils
+
+    return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
+
+
+def init_distributed(
+    coordinator: str | None = None,
+    num_processes: int | None = None,
+    process_id: int | None = None,
+) -> None:
+    """Join a multi-process run with ``jax.distributed``.
+
+    With no arguments JAX detects the cluster (SLURM, Open MPI, ...); otherwise give the
+    coordinator ``host:port``, the process count and this process's id. CPU-only processes
+    use gloo collectives. Call before anything touches a JAX device.
+    """
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    if coordinator is None and num_processes is None and process_id is None:
+        jax.distributed.initialize()
+    else:
+        jax.distributed.initialize(
+            coordinator_address=coordinator, num_processes=num_processes, process_id=process_id
+        )
 
 
 # ---------------------------------------------------------------------------------------------

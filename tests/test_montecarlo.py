@@ -190,3 +190,60 @@ def test_cli_montecarlo_rejects_bad_counts(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and "--missions" in err
     assert not (tmp_path / "x").exists()
+
+
+WORKER = """
+import json, sys
+import jax
+pid, port = int(sys.argv[1]), sys.argv[2]
+from jaxslam import montecarlo
+montecarlo.init_distributed(f"127.0.0.1:{port}", 2, pid)
+jax.config.update("jax_enable_x64", True)
+from jaxslam import sim
+from jaxslam.filter import default_params
+assert jax.process_count() == 2 and len(jax.devices()) == 2, jax.devices()
+r = montecarlo.run_montecarlo(default_params(), "no_loop", 5, seed=3, n_max=16, chunk=4,
+                              sim_config=sim.SimConfig(max_duration=30.0), devices=None)
+print("RESULT " + json.dumps({"ate": r.missions["ate"].tolist(),
+                              "nees": r.series.nees.tolist()}))
+"""
+
+
+def test_two_processes_with_jax_distributed_agree_with_one(tmp_path):
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = str(sock.getsockname()[1])
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("XLA_FLAGS", None)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(script), str(i), port],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outs = []
+    for p in procs:
+        out, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-3000:]
+        outs.append(json.loads(out.split("RESULT ", 1)[1]))
+    single = montecarlo.run_montecarlo(
+        default_params(),
+        "no_loop",
+        5,
+        seed=3,
+        n_max=16,
+        chunk=4,
+        sim_config=sim.SimConfig(max_duration=30.0),
+        devices=1,
+    )
+    for o in outs:  # every process sees the whole sweep
+        np.testing.assert_allclose(o["ate"], single.missions["ate"], rtol=1e-12)
+        np.testing.assert_allclose(o["nees"], single.series.nees, rtol=1e-12)

@@ -1,0 +1,262 @@
+"""Speed of jaxslam against its peers, all on the same missions in one run.
+
+    python experiments/bench.py            # quick: N in {16, 64}, batch in {1, 64}
+    python experiments/bench.py --full     # N in {16, 64, 256}, batch in {1, 64, 256, 1024}
+
+Measured, each as the median of repeats after a warm-up (compile excluded, reported apart):
+- jaxslam, one mission: steps/s; a batch of missions: mission-steps/s, with vmap and with
+  lax.map (jaxslam.batching), float32 and float64; known association, M = 4 returns a step;
+- the tests' independent numpy float64 reference (tests/reference_ekf.py), one mission;
+- a dense textbook numpy EKF-SLAM (experiments/peers.py: full Jacobians, O(n^3) updates);
+- the floor: bytes moved per step by the sparse algorithm (each update reads and writes P)
+  against this machine's copy bandwidth measured in the same run.
+Writes experiments/results/bench-<machine>.json and prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import socket
+import statistics
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from experiments.peers import dense_ekf_slam  # noqa: E402
+from jaxslam import batching  # noqa: E402
+from jaxslam.filter import StepInputs, default_params, init_belief, run_filter  # noqa: E402
+from tests.reference_ekf import run_reference  # noqa: E402
+
+M = 4
+
+
+def bench_mission(n_landmarks: int, steps: int, seed: int = 0) -> dict:
+    """A vehicle circling a ring of landmarks, M returns a step in round robin (known ids)."""
+    rng = np.random.default_rng(seed)
+    dt = 0.1
+    w = 2 * np.pi / (steps * dt)
+    pose = np.array([20.0, 0.0, np.pi / 2, 20.0 * w, 0.0])
+    ang = np.linspace(0, 2 * np.pi, n_landmarks, endpoint=False)
+    lms = np.stack([30 * np.cos(ang), 30 * np.sin(ang)], axis=1)
+    poses, z, ids = [], np.zeros((steps, M, 2)), np.zeros((steps, M), np.int64)
+    for k in range(steps):
+        x, y, phi, vx, _ = pose
+        pose = np.array([x + vx * dt * np.cos(phi), y + vx * dt * np.sin(phi), phi + w * dt, vx, 0])
+        poses.append(pose)
+        for m in range(M):
+            j = (k * M + m) % n_landmarks
+            d = lms[j] - pose[:2]
+            z[k, m] = [
+                np.hypot(*d) + 0.1 * rng.standard_normal(),
+                np.arctan2(d[1], d[0]) - pose[2] + 0.005 * rng.standard_normal(),
+            ]
+            ids[k, m] = j
+    z[..., 1] = (z[..., 1] + np.pi) % (2 * np.pi) - np.pi
+    poses = np.array(poses)
+    u = np.zeros((steps, 3))
+    u[:, 2] = w
+    return dict(
+        x0=np.array([20.0, 0.0, np.pi / 2, 20.0 * w, 0.0]),
+        P0=np.diag([0.1, 0.1, 0.01, 0.05, 0.05]) ** 2,
+        dt=np.full(steps, dt),
+        u=u + 0.001 * rng.standard_normal((steps, 3)),
+        compass=poses[:, 2] + 0.01 * rng.standard_normal(steps),
+        compass_count=(np.arange(steps) % 2 == 0).astype(np.int64),
+        dvl=poses[:, 3:5] + 0.01 * rng.standard_normal((steps, 2)),
+        dvl_count=(np.arange(steps) % 5 == 0).astype(np.int64),
+        z=z,
+        ids=ids,
+    )
+
+
+def to_inputs(ms: dict, dtype) -> StepInputs:
+    steps = ms["dt"].shape[0]
+    return StepInputs(
+        dt=jnp.asarray(ms["dt"], dtype),
+        control=jnp.asarray(ms["u"], dtype),
+        compass=jnp.asarray(ms["compass"], dtype),
+        compass_count=jnp.asarray(ms["compass_count"], jnp.int32),
+        dvl=jnp.asarray(ms["dvl"], dtype),
+        dvl_count=jnp.asarray(ms["dvl_count"], jnp.int32),
+        sonar=jnp.asarray(ms["z"], dtype),
+        sonar_valid=jnp.ones((steps, M), bool),
+        sonar_id=jnp.asarray(ms["ids"], jnp.int32),
+        sonar_overflow=jnp.zeros(steps, jnp.int32),
+    )
+
+
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """(first call seconds, median of ``repeats`` later calls)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times)
+
+
+def machine_name() -> str:
+    cpu = platform.processor() or platform.machine()
+    host = platform.node() or socket.gethostname()
+    devices = f"{jax.device_count()} {jax.default_backend()} device(s)"
+    return f"{host} ({cpu}, {devices}, {jax.devices()[0].device_kind}, jax {jax.__version__})"
+
+
+def copy_bandwidth() -> float:
+    """Bytes/s of a large array copy (read + write), numpy."""
+    a = np.ones(2**25)
+    b = np.empty_like(a)
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        np.copyto(b, a)
+        times.append(time.perf_counter() - t0)
+    return 2 * a.nbytes / min(times)
+
+
+def floor_steps_per_s(n_landmarks: int, itemsize: int, bandwidth: float, ms: dict) -> float:
+    """Upper bound on steps/s: every update of a step reads and writes P once."""
+    n = 5 + 2 * n_landmarks
+    nav_steps = np.mean((ms["compass_count"] > 0) | (ms["dvl_count"] > 0))
+    updates_per_step = 1 + nav_steps  # one joint sonar update every step, nav when present
+    return bandwidth / (updates_per_step * 2 * n * n * itemsize)
+
+
+def run(full: bool, steps: int, repeats: int) -> dict:
+    jax.config.update("jax_enable_x64", True)
+    sizes = (16, 64, 256) if full else (16, 64)
+    batches = (1, 64, 256, 1024) if full else (1, 64)
+    bandwidth = copy_bandwidth()
+    results = {
+        "machine": machine_name(),
+        "steps_per_mission": steps,
+        "returns_per_step": M,
+        "copy_bandwidth_GBps": bandwidth / 1e9,
+        "rows": [],
+    }
+    for n_lm in sizes:
+        ms = bench_mission(n_lm, steps)
+        row: dict = {"N": n_lm}
+        # numpy peers (float64, one mission)
+        noise = {k: np.asarray(v) for k, v in default_params(jnp.float64).noise._asdict().items()}
+        t0 = time.perf_counter()
+        run_reference(
+            ms["x0"],
+            ms["P0"],
+            ms["dt"],
+            ms["u"],
+            ms["compass"],
+            ms["compass_count"],
+            ms["dvl"],
+            ms["dvl_count"],
+            ms["z"][..., 0],
+            ms["z"][..., 1],
+            ms["ids"],
+            np.ones((steps, M), bool),
+            noise,
+        )
+        row["numpy_reference_steps_s"] = steps / (time.perf_counter() - t0)
+        q = np.concatenate([noise["q_xy"], [noise["q_phi"]], noise["q_v"]]) ** 2
+        r = np.array([noise["r_range"], noise["r_bearing"]]) ** 2
+        dense_steps = min(steps, 60 if n_lm >= 256 else steps)
+        t0 = time.perf_counter()
+        dense_ekf_slam(
+            ms["x0"],
+            ms["P0"],
+            ms["dt"][:dense_steps],
+            ms["u"],
+            ms["z"],
+            np.ones((steps, M), bool),
+            ms["ids"],
+            q,
+            r,
+        )
+        row["numpy_dense_textbook_steps_s"] = dense_steps / (time.perf_counter() - t0)
+        for dtype in (jnp.float32, jnp.float64):
+            tag = jnp.dtype(dtype).name
+            params = default_params(dtype)
+            inputs = to_inputs(ms, dtype)
+            b0 = init_belief(ms["x0"], np.sqrt(np.diag(ms["P0"])), n_lm, dtype)
+            single = partial(run_filter, params, b0, inputs, association="known")
+            first, med = timed(single, repeats)
+            row[f"jaxslam_{tag}_steps_s"] = steps / med
+            row[f"jaxslam_{tag}_compile_s"] = first - med
+            row[f"floor_{tag}_steps_s"] = floor_steps_per_s(
+                n_lm, jnp.dtype(dtype).itemsize, bandwidth, ms
+            )
+            row[f"fraction_of_floor_{tag}"] = (
+                row[f"jaxslam_{tag}_steps_s"] / row[f"floor_{tag}_steps_s"]
+            )
+            for b in batches[1:]:
+                bb = jax.tree.map(lambda a, b=b: jnp.stack([a] * b), b0)
+                ib = jax.tree.map(lambda a, b=b: jnp.stack([a] * b), inputs)
+                for mode in ("vmap", "map"):
+                    f = jax.jit(
+                        batching.over_missions(
+                            partial(run_filter, params, association="known"), mode
+                        )
+                    )
+                    _, med = timed(lambda f=f, bb=bb, ib=ib: f(bb, ib), max(1, repeats // 2))
+                    row[f"jaxslam_{tag}_batch{b}_{mode}_mission_steps_s"] = b * steps / med
+        results["rows"].append(row)
+        print(json.dumps(row), flush=True)
+    return results
+
+
+def table(results: dict) -> str:
+    lines = [
+        f"Machine: {results['machine']}; {results['steps_per_mission']} steps a mission, "
+        f"M = {results['returns_per_step']}; copy bandwidth "
+        f"{results['copy_bandwidth_GBps']:.1f} GB/s.",
+        "",
+        "| N | dense numpy (steps/s) | numpy reference | jaxslam f64 | jaxslam f32 | "
+        "f32 / dense | f32 floor fraction | best batch f32 (mission-steps/s) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results["rows"]:
+        batch = {k: v for k, v in r.items() if k.startswith("jaxslam_float32_batch")}
+        best = max(batch.items(), key=lambda kv: kv[1]) if batch else ("-", 0)
+        how = best[0].replace("jaxslam_float32_", "").replace("_mission_steps_s", "")
+        lines.append(
+            f"| {r['N']} | {r['numpy_dense_textbook_steps_s']:.0f} | "
+            f"{r['numpy_reference_steps_s']:.0f} | {r['jaxslam_float64_steps_s']:.0f} | "
+            f"{r['jaxslam_float32_steps_s']:.0f} | "
+            f"{r['jaxslam_float32_steps_s'] / r['numpy_dense_textbook_steps_s']:.0f}x | "
+            f"{100 * r['fraction_of_floor_float32']:.0f}% | "
+            f"{best[1]:.0f} ({how}) |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--full", action="store_true", help="all sizes and batches of the issue")
+    ap.add_argument("--steps", type=int, default=200, help="steps a mission")
+    ap.add_argument("--repeats", type=int, default=5, help="timed repeats (median)")
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    args = ap.parse_args(argv)
+    results = run(args.full, args.steps, args.repeats)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = "".join(c if c.isalnum() or c in "-_" else "_" for c in platform.node() or "machine")
+    path = out / f"bench-{name}.json"
+    path.write_text(json.dumps(results, indent=2))
+    print(table(results))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
