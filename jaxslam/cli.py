@@ -238,6 +238,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
         "run_time_note": "one batched call for all logs of this run, compilation included",
         "n_max": int(fin.active.shape[0]),
         "m_max": int(o.assoc_kind.shape[1]),
+        "grid": {"t0": info.t0, "outside_imu": info.outside_imu},
     }
     truth_xy = None
     if log.groundtruth is not None:
@@ -250,6 +251,10 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
             info.t[: result.steps], dr.pose, dr.pose_cov, log.groundtruth
         )
         truth_xy = np.stack([log.groundtruth["x"], log.groundtruth["y"]], axis=1)
+        if not report["slam"]:
+            report["truth_note"] = (
+                "groundtruth.csv does not overlap the log's time span: no ATE/NEES computed"
+            )
     if log.landmarks is not None:
         report["map"] = metrics.map_error(lm_xy, fin.label[active], log.landmarks)
     with open(out_dir / "report.json", "w") as fh:
@@ -287,7 +292,16 @@ def _warnings(report: dict) -> list[str]:
         out.append(f"{c['failed_updates']} updates failed (not positive definite) and were skipped")
     bad = sum(report["rejected_readings"]["nonfinite_in_log"].values()) + c["invalid"]
     if bad:
-        out.append(f"{bad} non-finite readings were skipped")
+        out.append(f"{bad} non-finite or invalid readings were skipped")
+    for sensor, n in report["grid"]["outside_imu"].items():
+        out.append(
+            f"{sensor}: {n['before']} readings before the first IMU sample (applied at the first "
+            f"step) and {n['after']} after the last (the last control is held)"
+        )
+    if report["dt"] is not None and report["dt"] > 1.0:
+        out.append(f"the grid step is {report['dt']:g} s: are the time stamps in seconds?")
+    if report.get("truth_note"):
+        out.append(report["truth_note"])
     return out
 
 

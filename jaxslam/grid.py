@@ -37,6 +37,7 @@ class GridInfo(NamedTuple):
     sonar_dropped_rows: np.ndarray  # rows that did not fit into M slots
     sonar_nonfinite_rows: np.ndarray  # rows skipped for NaN/inf
     nonfinite: dict  # sensor -> number of non-finite readings skipped
+    outside_imu: dict  # sensor -> readings stamped before the first / after the last IMU sample
 
 
 def median_dt(log: MissionLog) -> float:
@@ -166,7 +167,16 @@ def grid_log(
         inputs = pad_inputs(inputs, total)
         sonar_row = np.concatenate([sonar_row, np.full((total - n, m), -1, np.int64)])
         t = np.concatenate([t, np.full(total - n, t[-1])])
-    return inputs, GridInfo(t0, t, sonar_row, dropped, nonfinite_rows, nonfinite)
+    outside = {}
+    t_end = float(imu_t[-1]) + dt
+    for name, table in (("compass", log.compass), ("dvl", log.dvl), ("sonar", log.sonar)):
+        if table is not None and table["t"].size:
+            before = int(np.sum(table["t"] < t0))
+            after = int(np.sum(table["t"] > t_end))
+            if before or after:
+                outside[name] = {"before": before, "after": after}
+    info = GridInfo(t0, t, sonar_row, dropped, nonfinite_rows, nonfinite, outside)
+    return inputs, info
 
 
 def pad_inputs(inputs: StepInputs, steps: int, m: int | None = None) -> StepInputs:

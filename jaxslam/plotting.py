@@ -78,7 +78,8 @@ def mission_figure(
     )
     _draw(ax, *args)
     ax.set_title(title)
-    ax.legend(loc="best", fontsize=8)
+    # Below the axes, so it never hides landmarks.
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, fontsize=8)
     _draw(az, *args)
     cx, cy = estimate_xy[-1]
     az.set_xlim(cx - zoom, cx + zoom)
