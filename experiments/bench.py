@@ -8,8 +8,8 @@ Measured, each as the median of repeats after a warm-up (compile excluded, repor
   lax.map (jaxslam.batching), float32 and float64; known association, M = 4 returns a step;
 - the tests' independent numpy float64 reference (tests/reference_ekf.py), one mission;
 - a dense textbook numpy EKF-SLAM (experiments/peers.py: full Jacobians, O(n^3) updates);
-- the floor: bytes moved per step by the sparse algorithm (each update reads and writes P)
-  against this machine's copy bandwidth measured in the same run.
+- the floor: FLOPs and bytes of one step of the sparse algorithm against this machine's matmul
+  rate and copy bandwidth, both measured in the same run.
 Writes experiments/results/bench-<machine>.json and prints a markdown table.
 """
 
@@ -127,12 +127,31 @@ def copy_bandwidth() -> float:
     return 2 * a.nbytes / min(times)
 
 
-def floor_steps_per_s(n_landmarks: int, itemsize: int, bandwidth: float, ms: dict) -> float:
-    """Upper bound on steps/s: every update of a step reads and writes P once."""
+def matmul_rate(dtype) -> float:
+    """FLOP/s of a large jitted matmul in ``dtype`` on this machine."""
+    a = jnp.ones((1024, 1024), dtype)
+    f = jax.jit(lambda x: x @ x)
+    _, med = timed(lambda: f(a), 5)
+    return 2 * 1024**3 / med
+
+
+def step_cost(n_landmarks: int, itemsize: int, ms: dict) -> tuple[float, float]:
+    """(FLOPs, bytes) of one step of the sparse algorithm: each update with R rows costs
+    2 R n^2 (the thin-factor product) + 2 n^2 (the symmetric write) flops and reads and
+    writes P once."""
     n = 5 + 2 * n_landmarks
-    nav_steps = np.mean((ms["compass_count"] > 0) | (ms["dvl_count"] > 0))
-    updates_per_step = 1 + nav_steps  # one joint sonar update every step, nav when present
-    return bandwidth / (updates_per_step * 2 * n * n * itemsize)
+    nav = np.mean((ms["compass_count"] > 0) | (ms["dvl_count"] > 0))
+    flops = (2 * 2 * M + 2) * n * n + nav * (2 * 3 + 2) * n * n
+    bytes_ = (1 + nav) * 2 * n * n * itemsize
+    return float(flops), float(bytes_)
+
+
+def floor_steps_per_s(
+    n_landmarks: int, itemsize: int, bandwidth: float, flop_rate: float, ms: dict
+) -> float:
+    """Upper bound on steps/s: the slower of moving P and doing the flops."""
+    flops, bytes_ = step_cost(n_landmarks, itemsize, ms)
+    return 1.0 / max(flops / flop_rate, bytes_ / bandwidth)
 
 
 def run(full: bool, steps: int, repeats: int) -> dict:
@@ -140,11 +159,13 @@ def run(full: bool, steps: int, repeats: int) -> dict:
     sizes = (16, 64, 256) if full else (16, 64)
     batches = (1, 64, 256, 1024) if full else (1, 64)
     bandwidth = copy_bandwidth()
+    rates = {jnp.dtype(d).name: matmul_rate(d) for d in (jnp.float32, jnp.float64)}
     results = {
         "machine": machine_name(),
         "steps_per_mission": steps,
         "returns_per_step": M,
         "copy_bandwidth_GBps": bandwidth / 1e9,
+        "matmul_GFLOPs": {k: v / 1e9 for k, v in rates.items()},
         "rows": [],
     }
     for n_lm in sizes:
@@ -194,8 +215,10 @@ def run(full: bool, steps: int, repeats: int) -> dict:
             first, med = timed(single, repeats)
             row[f"jaxslam_{tag}_steps_s"] = steps / med
             row[f"jaxslam_{tag}_compile_s"] = first - med
+            itemsize = jnp.dtype(dtype).itemsize
+            row[f"step_flops_{tag}"], row[f"step_bytes_{tag}"] = step_cost(n_lm, itemsize, ms)
             row[f"floor_{tag}_steps_s"] = floor_steps_per_s(
-                n_lm, jnp.dtype(dtype).itemsize, bandwidth, ms
+                n_lm, itemsize, bandwidth, rates[tag], ms
             )
             row[f"fraction_of_floor_{tag}"] = (
                 row[f"jaxslam_{tag}_steps_s"] / row[f"floor_{tag}_steps_s"]
@@ -220,7 +243,9 @@ def table(results: dict) -> str:
     lines = [
         f"Machine: {results['machine']}; {results['steps_per_mission']} steps a mission, "
         f"M = {results['returns_per_step']}; copy bandwidth "
-        f"{results['copy_bandwidth_GBps']:.1f} GB/s.",
+        f"{results['copy_bandwidth_GBps']:.1f} GB/s; matmul "
+        f"{results['matmul_GFLOPs']['float32']:.0f} GFLOP/s f32, "
+        f"{results['matmul_GFLOPs']['float64']:.0f} f64.",
         "",
         "| N | dense numpy (steps/s) | numpy reference | jaxslam f64 | jaxslam f32 | "
         "f32 / dense | f32 floor fraction | best batch f32 (mission-steps/s) |",
