@@ -248,15 +248,16 @@ def sparse_joseph_update(
     s = jnp.einsum("rsc,sc->rs", w[:, h_idx], h_val) + jnp.diag(r_diag)
     s = 0.5 * (s + s.T)
     chol = jnp.linalg.cholesky(s)
-    kt = jax.scipy.linalg.cho_solve((chol, True), w)  # K' = S^-1 H P
-    # A failed factorisation zeroes the thin factors, so P is left exactly as it was without
-    # an extra n x n select pass.
-    ok = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(kt))
-    # Materialise the flag: otherwise XLA may fuse this reduction into the n x n update and
-    # recompute it for every element (measured: 30x slower at n = 517).
-    ok = jax.lax.optimization_barrier(ok)
-    kt = jnp.where(ok, kt, 0.0)
-    a = jnp.where(ok, w, 0.0) - 0.5 * (jnp.where(ok, s, 0.0) @ kt)
+    # A failed factorisation (S not positive definite, or non-finite) turns into an exact
+    # no-op by zeroing W before the solve. The flag touches only R x R and R x n arrays that
+    # the solve materialises anyway: fused into the n x n write, XLA would recompute it per
+    # element (measured 30x slower at n = 517). With a finite P, a finite factor implies a
+    # finite gain.
+    ok = jnp.all(jnp.isfinite(chol))
+    eye = jnp.eye(s.shape[0], dtype=s.dtype)
+    w = jnp.where(ok, w, 0.0)
+    kt = jax.scipy.linalg.cho_solve((jnp.where(ok, chol, eye), True), w)  # K' = S^-1 H P
+    a = w - 0.5 * (jnp.where(ok, s, eye) @ kt)
     b = kt.T @ a
     new_cov = cov - b - b.T
     new_mean = _wrap_heading(mean + kt.T @ jnp.where(ok, innovation, 0.0))
