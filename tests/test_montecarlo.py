@@ -21,18 +21,16 @@ N_MAX = 24
 STD = (0.1, 0.1, 0.02, 0.05, 0.05)
 
 
+def sweep(**kw):
+    """The three one_loop missions every test here scores."""
+    return montecarlo.run_montecarlo(
+        default_params(), "one_loop", 3, seed=5, sim_config=CFG, n_max=N_MAX, initial_std=STD, **kw
+    )
+
+
 @pytest.fixture(scope="module")
 def result():
-    return montecarlo.run_montecarlo(
-        default_params(),
-        "one_loop",
-        3,
-        seed=5,
-        sim_config=CFG,
-        n_max=N_MAX,
-        initial_std=STD,
-        chunk=2,
-    )
+    return sweep(chunk=2)
 
 
 def recompute(i, seed=5):
@@ -76,17 +74,7 @@ def test_per_mission_scores_match_an_independent_recomputation(result):
 
 @pytest.mark.parametrize("batch", ["vmap", "map"])
 def test_results_do_not_depend_on_chunking_or_batch_mode(result, batch):
-    one = montecarlo.run_montecarlo(
-        default_params(),
-        "one_loop",
-        3,
-        seed=5,
-        sim_config=CFG,
-        n_max=N_MAX,
-        initial_std=STD,
-        chunk=3,
-        batch=batch,
-    )
+    one = sweep(chunk=3, batch=batch)
     for k in montecarlo.SCALARS:
         np.testing.assert_allclose(one.missions[k], result.missions[k], rtol=1e-12)
     np.testing.assert_allclose(one.series.nees, result.series.nees, rtol=1e-12)
