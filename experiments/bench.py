@@ -8,6 +8,8 @@ Measured, each as the median of repeats after a warm-up (compile excluded, repor
   lax.map (jaxslam.batching), float32 and float64; known association, M = 4 returns a step;
 - the tests' independent numpy float64 reference (tests/reference_ekf.py), one mission;
 - a dense textbook numpy EKF-SLAM (experiments/peers.py: full Jacobians, O(n^3) updates);
+- dynamax's extended_kalman_filter on the same model and data with known association, when
+  dynamax is installed (the optional ``bench`` extra: ``pip install -e '.[bench]'``);
 - the floor: FLOPs and bytes of one step of the sparse algorithm against this machine's matmul
   rate and copy bandwidth, both measured in the same run.
 Writes experiments/results/bench-<machine>.json and prints a markdown table.
@@ -32,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from experiments.peers import dense_ekf_slam  # noqa: E402
+from experiments.peers import dense_ekf_slam, dynamax_ekf  # noqa: E402
 from jaxslam import batching  # noqa: E402
 from jaxslam.filter import StepInputs, default_params, init_belief, run_filter  # noqa: E402
 from tests.reference_ekf import run_reference  # noqa: E402
@@ -208,6 +210,12 @@ def run(full: bool, steps: int, repeats: int) -> dict:
         row["numpy_dense_textbook_steps_s"] = dense_steps / (time.perf_counter() - t0)
         for dtype in (jnp.float32, jnp.float64):
             tag = jnp.dtype(dtype).name
+            # dynamax mixes in float64 constants under x64, so it is timed in float64 only.
+            r_nav = np.array([noise["r_heading"], *noise["r_vel"]]) ** 2
+            peer = dynamax_ekf(ms, n_lm, q, r, r_nav, dtype) if tag == "float64" else None
+            if peer is not None:
+                _, med = timed(peer, max(1, repeats // 2))
+                row[f"dynamax_{tag}_steps_s"] = steps / med
             params = default_params(dtype)
             inputs = to_inputs(ms, dtype)
             b0 = init_belief(ms["x0"], np.sqrt(np.diag(ms["P0"])), n_lm, dtype)
@@ -247,19 +255,24 @@ def table(results: dict) -> str:
         f"{results['matmul_GFLOPs']['float32']:.0f} GFLOP/s f32, "
         f"{results['matmul_GFLOPs']['float64']:.0f} f64.",
         "",
-        "| N | dense numpy (steps/s) | numpy reference | jaxslam f64 | jaxslam f32 | "
-        "f32 / dense | f32 floor fraction | best batch f32 (mission-steps/s) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| N | dense numpy (steps/s) | numpy reference | dynamax f64 | jaxslam f64 | "
+        "jaxslam f32 | f64 / dense | f64 / dynamax | f32 floor fraction | "
+        "best batch f32 (mission-steps/s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results["rows"]:
         batch = {k: v for k, v in r.items() if k.startswith("jaxslam_float32_batch")}
         best = max(batch.items(), key=lambda kv: kv[1]) if batch else ("-", 0)
         how = best[0].replace("jaxslam_float32_", "").replace("_mission_steps_s", "")
+        dyn = r.get("dynamax_float64_steps_s")
+        dyn_txt = f"{dyn:.0f}" if dyn else "-"
+        vs_dyn = f"{r['jaxslam_float64_steps_s'] / dyn:.1f}x" if dyn else "-"
         lines.append(
             f"| {r['N']} | {r['numpy_dense_textbook_steps_s']:.0f} | "
-            f"{r['numpy_reference_steps_s']:.0f} | {r['jaxslam_float64_steps_s']:.0f} | "
-            f"{r['jaxslam_float32_steps_s']:.0f} | "
-            f"{r['jaxslam_float32_steps_s'] / r['numpy_dense_textbook_steps_s']:.0f}x | "
+            f"{r['numpy_reference_steps_s']:.0f} | {dyn_txt} | "
+            f"{r['jaxslam_float64_steps_s']:.0f} | {r['jaxslam_float32_steps_s']:.0f} | "
+            f"{r['jaxslam_float64_steps_s'] / r['numpy_dense_textbook_steps_s']:.0f}x | "
+            f"{vs_dyn} | "
             f"{100 * r['fraction_of_floor_float32']:.0f}% | "
             f"{best[1]:.0f} ({how}) |"
         )

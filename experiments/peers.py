@@ -73,3 +73,70 @@ def dense_ekf_slam(x0, P0, dt, u, z, valid, ids, q_diag, r_diag):
             x[2] = _wrap(x[2])
             P = (np.eye(x.size) - K @ H) @ P
     return x
+
+
+def dynamax_ekf(ms: dict, n_landmarks: int, q_diag, r_sonar, r_nav, dtype):
+    """dynamax's ``extended_kalman_filter`` on the same model and data (known association).
+
+    dynamax has a fixed state, so every landmark is in it from the start (at its first
+    observation, with a large covariance); the emission stacks the step's M returns (ids
+    passed as inputs) and the compass/DVL triple. dynamax's Jacobians and products are dense
+    over the whole state. Returns a jitted zero-argument function (the benchmark times it),
+    or None when dynamax is not installed (``pip install -e '.[bench]'``).
+    """
+    try:
+        import jax
+        import jax.numpy as jnp
+        from dynamax.nonlinear_gaussian_ssm import ParamsNLGSSM, extended_kalman_filter
+    except ImportError:
+        return None
+    from jaxslam import models
+
+    steps, m = ms["ids"].shape
+    n = 5 + 2 * n_landmarks
+    first = {}
+    for k in range(steps):
+        for j in range(m):
+            first.setdefault(int(ms["ids"][k, j]), (k, j))
+    lm0 = np.zeros((n_landmarks, 2))
+    for i, (k, j) in first.items():
+        r, b = ms["z"][k, j]
+        lm0[i] = [20 * np.cos(0.0) + r * np.cos(np.pi / 2 + b), r * np.sin(np.pi / 2 + b)]
+    mean0 = np.concatenate([ms["x0"], lm0.reshape(-1)])
+    cov0 = np.diag(np.concatenate([np.diag(ms["P0"]), np.full(2 * n_landmarks, 100.0)]))
+
+    def dynamics(z, u):
+        pose = models.motion(z[:5], u[:3], u[3])
+        return z.at[:5].set(pose)
+
+    def emission(z, u):
+        ids = u[4:].astype(jnp.int32)
+        lms = z[5:].reshape(n_landmarks, 2)[ids]
+        rb = jax.vmap(models.sonar, (None, 0))(z[:3], lms).reshape(-1)
+        return jnp.concatenate([rb, z[2:5]])
+
+    q = np.zeros(n)
+    q[:5] = q_diag * ms["dt"][0]
+    r = np.concatenate([np.tile(r_sonar, m), r_nav])
+    params = ParamsNLGSSM(
+        initial_mean=jnp.asarray(mean0, dtype),
+        initial_covariance=jnp.asarray(cov0, dtype),
+        dynamics_function=dynamics,
+        dynamics_covariance=jnp.asarray(np.diag(q), dtype),
+        emission_function=emission,
+        emission_covariance=jnp.asarray(np.diag(r), dtype),
+    )
+    emissions = np.concatenate(
+        [ms["z"].reshape(steps, -1), ms["compass"][:, None], ms["dvl"]], axis=1
+    )
+    inputs = np.concatenate([ms["u"], ms["dt"][:, None], ms["ids"].astype(float)], axis=1)
+    emissions = jnp.asarray(emissions, dtype)
+    inputs = jnp.asarray(inputs, dtype)
+    run = jax.jit(
+        lambda e, i: (
+            extended_kalman_filter(
+                params, e, inputs=i, output_fields=["filtered_means"]
+            ).filtered_means
+        )
+    )
+    return lambda: run(emissions, inputs)
