@@ -437,6 +437,25 @@ def cmd_montecarlo(args) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
+# bench
+
+
+def cmd_bench(args) -> None:
+    import importlib.util
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "bench.py"
+    if not script.is_file():
+        raise CliError(f"jaxslam bench runs {script}, which needs a source checkout of jaxslam")
+    spec = importlib.util.spec_from_file_location("jaxslam_bench", script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    forwarded = list(args.bench_args)
+    if forwarded[:1] == ["--"]:
+        forwarded = forwarded[1:]
+    module.main(forwarded)
+
+
+# ---------------------------------------------------------------------------------------------
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -493,6 +512,12 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--process-id", type=int, default=None, help="this process's id")
     mc.add_argument("--out", required=True, help="output directory")
     mc.set_defaults(func=cmd_montecarlo)
+    b = sub.add_parser(
+        "bench",
+        help="run experiments/bench.py (jaxslam against its peers; pass its options after --)",
+    )
+    b.add_argument("bench_args", nargs=argparse.REMAINDER, help="e.g. -- --full --repeats 5")
+    b.set_defaults(func=cmd_bench)
     return p
 
 

@@ -253,3 +253,14 @@ def test_more_bad_inputs_are_one_line(tmp_path, capsys, case):
     rc = cli.main(args)
     err = capsys.readouterr().err.strip()
     assert rc == 2 and len(err.splitlines()) == 1 and expect in err, err
+
+
+def test_bench_subcommand_forwards_to_the_experiment_script():
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxslam.cli", "bench", "--", "--help"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "--full" in proc.stdout and "dynamax" in proc.stdout
