@@ -99,10 +99,6 @@ def cmd_simulate(args) -> None:
     cfg = config_mod.load(args.config)
     jax.config.update("jax_enable_x64", True)  # logs are float64 text
     sc = config_mod.sim_config(cfg, realistic=args.realistic or cfg["sim"]["realistic"])
-    if args.scenario not in sim.SCENARIOS:
-        raise CliError(
-            f"unknown scenario '{args.scenario}' (choose from {', '.join(sim.SCENARIOS)})"
-        )
     mission = sim.simulate_jit(jax.random.key(args.seed), args.scenario, sc)
     log = sim.mission_to_log(mission, args.scenario, args.seed, sc)
     out = Path(args.out)
@@ -185,8 +181,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     rows = info.sonar_row[steps_, slots]
     kind = o.assoc_kind[steps_, slots]
     status[rows] = [kinds[int(k)] for k in kind]
-    map_id[rows] = np.where(kind == Assoc.FUSED, o.assoc_slot[steps_, slots], -1)
-    map_id[rows] = np.where(kind == Assoc.NEW, o.assoc_slot[steps_, slots], map_id[rows])
+    map_id[rows] = o.assoc_slot[steps_, slots]  # the filter leaves -1 unless fused or new
     status[info.sonar_dropped_rows] = "overflow"
     if n_sonar:
         s = log.sonar
@@ -360,7 +355,7 @@ def cmd_montecarlo(args) -> None:
         if not distributed:
             # Host (CPU) devices must be asked for before the backend starts.
             jax.config.update("jax_num_cpu_devices", args.devices)
-    from jaxslam import montecarlo, plotting, sim
+    from jaxslam import montecarlo, plotting
 
     if distributed:
         if args.coordinator is not None and (args.num_processes is None or args.process_id is None):
@@ -368,10 +363,6 @@ def cmd_montecarlo(args) -> None:
         montecarlo.init_distributed(args.coordinator, args.num_processes, args.process_id)
     _enable_x64(cfg)
 
-    if args.scenario not in sim.SCENARIOS:
-        raise CliError(
-            f"unknown scenario '{args.scenario}' (choose from {', '.join(sim.SCENARIOS)})"
-        )
     if args.devices is not None and args.devices > len(jax.devices()):
         raise CliError(f"--devices {args.devices}: only {len(jax.devices())} devices available")
     sc = config_mod.sim_config(cfg, realistic=args.realistic or cfg["sim"]["realistic"])

@@ -345,8 +345,7 @@ def summarize(result: MonteCarloResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95))
         }
     out["metrics"] = metrics
     s = result.series
-    anees = s.nees / s.count
-    lo, hi = chi2_ppf(0.025, 3 * b) / b, chi2_ppf(0.975, 3 * b) / b
+    anees, lo, hi = nees_bounds_series(result)
     out["nees"] = {
         "dof": 3,
         "average_over_time": float(np.mean(anees)),
