@@ -6,7 +6,8 @@
 Measured, each as the median of repeats after a warm-up (compile excluded, reported apart):
 - jaxslam, one mission: steps/s; a batch of missions: mission-steps/s, with vmap and with
   lax.map (jaxslam.batching), float32 and float64; known association, M = 4 returns a step;
-- the tests' independent numpy float64 reference (tests/reference_ekf.py), one mission;
+- the tests' independent numpy float64 reference (tests/reference_ekf.py), one mission, and the
+  same model vectorized over the batch in numpy (experiments/peers.py: batched_reference);
 - a dense textbook numpy EKF-SLAM (experiments/peers.py: full Jacobians, O(n^3) updates);
 - dynamax's extended_kalman_filter on the same model and data with known association, when
   dynamax is installed (the optional ``bench`` extra: ``pip install -e '.[bench]'``);
@@ -34,7 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from experiments.peers import dense_ekf_slam, dynamax_ekf  # noqa: E402
+from experiments.peers import batched_reference, dense_ekf_slam, dynamax_ekf  # noqa: E402
 from jaxslam import batching  # noqa: E402
 from jaxslam.filter import StepInputs, default_params, init_belief, run_filter  # noqa: E402
 from tests.reference_ekf import run_reference  # noqa: E402
@@ -156,7 +157,25 @@ def floor_steps_per_s(
     return 1.0 / max(flops / flop_rate, bytes_ / bandwidth)
 
 
-def run(full: bool, steps: int, repeats: int) -> dict:
+def stack(ms: dict, b: int, steps: int) -> dict:
+    """b copies of the first ``steps`` steps of a mission, batch axis first."""
+    return {
+        k: np.stack([v[:steps] if v.ndim and v.shape[0] == ms["dt"].shape[0] else v] * b)
+        for k, v in ms.items()
+    }
+
+
+def time_batched_reference(ms: dict, b: int, steps: int, noise: dict) -> float:
+    """Mission-steps/s of the batch-vectorized numpy float64 reference."""
+    s = stack(ms, b, steps)
+    valid = np.ones(s["ids"].shape, bool)
+    args = [s[k] for k in ("x0", "P0", "dt", "u", "compass", "compass_count", "dvl")]
+    t0 = time.perf_counter()
+    batched_reference(*args, s["dvl_count"], s["z"], valid, s["ids"], noise)
+    return b * steps / (time.perf_counter() - t0)
+
+
+def run(full: bool, steps: int, repeats: int, batch_steps: int) -> dict:
     jax.config.update("jax_enable_x64", True)
     sizes = (16, 64, 256) if full else (16, 64)
     batches = (1, 64, 256, 1024) if full else (1, 64)
@@ -166,6 +185,7 @@ def run(full: bool, steps: int, repeats: int) -> dict:
         "machine": machine_name(),
         "steps_per_mission": steps,
         "returns_per_step": M,
+        "steps_per_batched_mission": min(batch_steps, steps),
         "copy_bandwidth_GBps": bandwidth / 1e9,
         "matmul_GFLOPs": {k: v / 1e9 for k, v in rates.items()},
         "rows": [],
@@ -231,9 +251,10 @@ def run(full: bool, steps: int, repeats: int) -> dict:
             row[f"fraction_of_floor_{tag}"] = (
                 row[f"jaxslam_{tag}_steps_s"] / row[f"floor_{tag}_steps_s"]
             )
+            nb = min(batch_steps, steps)
             for b in batches[1:]:
                 bb = jax.tree.map(lambda a, b=b: jnp.stack([a] * b), b0)
-                ib = jax.tree.map(lambda a, b=b: jnp.stack([a] * b), inputs)
+                ib = jax.tree.map(lambda a, b=b, nb=nb: jnp.stack([a[:nb]] * b), inputs)
                 for mode in ("vmap", "map"):
                     f = jax.jit(
                         batching.over_missions(
@@ -241,7 +262,11 @@ def run(full: bool, steps: int, repeats: int) -> dict:
                         )
                     )
                     _, med = timed(lambda f=f, bb=bb, ib=ib: f(bb, ib), max(1, repeats // 2))
-                    row[f"jaxslam_{tag}_batch{b}_{mode}_mission_steps_s"] = b * steps / med
+                    row[f"jaxslam_{tag}_batch{b}_{mode}_mission_steps_s"] = b * nb / med
+                if tag == "float64":
+                    row[f"numpy_reference_batch{b}_mission_steps_s"] = time_batched_reference(
+                        ms, b, nb, noise
+                    )
         results["rows"].append(row)
         print(json.dumps(row), flush=True)
     return results
@@ -249,21 +274,20 @@ def run(full: bool, steps: int, repeats: int) -> dict:
 
 def table(results: dict) -> str:
     lines = [
-        f"Machine: {results['machine']}; {results['steps_per_mission']} steps a mission, "
+        f"Machine: {results['machine']}; {results['steps_per_mission']} steps a mission "
+        f"({results['steps_per_batched_mission']} in the batched runs), "
         f"M = {results['returns_per_step']}; copy bandwidth "
         f"{results['copy_bandwidth_GBps']:.1f} GB/s; matmul "
         f"{results['matmul_GFLOPs']['float32']:.0f} GFLOP/s f32, "
         f"{results['matmul_GFLOPs']['float64']:.0f} f64.",
         "",
-        "| N | dense numpy (steps/s) | numpy reference | dynamax f64 | jaxslam f64 | "
-        "jaxslam f32 | f64 / dense | f64 / dynamax | f32 floor fraction | "
-        "best batch f32 (mission-steps/s) |",
+        "One mission (steps/s):",
+        "",
+        "| N | dense numpy | numpy reference | dynamax f64 | jaxslam f64 | jaxslam f32 | "
+        "f64 / dense | f64 / dynamax | f32 floor fraction | compile f64 (s) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results["rows"]:
-        batch = {k: v for k, v in r.items() if k.startswith("jaxslam_float32_batch")}
-        best = max(batch.items(), key=lambda kv: kv[1]) if batch else ("-", 0)
-        how = best[0].replace("jaxslam_float32_", "").replace("_mission_steps_s", "")
         dyn = r.get("dynamax_float64_steps_s")
         dyn_txt = f"{dyn:.0f}" if dyn else "-"
         vs_dyn = f"{r['jaxslam_float64_steps_s'] / dyn:.1f}x" if dyn else "-"
@@ -274,8 +298,30 @@ def table(results: dict) -> str:
             f"{r['jaxslam_float64_steps_s'] / r['numpy_dense_textbook_steps_s']:.0f}x | "
             f"{vs_dyn} | "
             f"{100 * r['fraction_of_floor_float32']:.0f}% | "
-            f"{best[1]:.0f} ({how}) |"
+            f"{r['jaxslam_float64_compile_s']:.1f} |"
         )
+    lines += [
+        "",
+        "A batch of missions (mission-steps/s):",
+        "",
+        "| N | batch | numpy reference, vectorized f64 | jaxslam f64 (vmap / map) | "
+        "jaxslam f32 (vmap / map) | best f32 / numpy | best f32 floor fraction |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in results["rows"]:
+        for key in sorted(
+            (k for k in r if k.startswith("numpy_reference_batch")),
+            key=lambda k: int(k.split("batch")[1].split("_")[0]),
+        ):
+            b = key.split("batch")[1].split("_")[0]
+            ref = r[key]
+            f64 = [r[f"jaxslam_float64_batch{b}_{m}_mission_steps_s"] for m in ("vmap", "map")]
+            f32 = [r[f"jaxslam_float32_batch{b}_{m}_mission_steps_s"] for m in ("vmap", "map")]
+            lines.append(
+                f"| {r['N']} | {b} | {ref:.0f} | {f64[0]:.0f} / {f64[1]:.0f} | "
+                f"{f32[0]:.0f} / {f32[1]:.0f} | {max(f32) / ref:.1f}x | "
+                f"{100 * max(f32) / r['floor_float32_steps_s']:.0f}% |"
+            )
     return "\n".join(lines)
 
 
@@ -284,9 +330,15 @@ def main(argv=None) -> None:
     ap.add_argument("--full", action="store_true", help="all sizes and batches of the issue")
     ap.add_argument("--steps", type=int, default=200, help="steps a mission")
     ap.add_argument("--repeats", type=int, default=5, help="timed repeats (median)")
+    ap.add_argument(
+        "--batch-steps",
+        type=int,
+        default=50,
+        help="steps of each mission in the batched runs (the first steps of the same missions)",
+    )
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = ap.parse_args(argv)
-    results = run(args.full, args.steps, args.repeats)
+    results = run(args.full, args.steps, args.repeats, args.batch_steps)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     name = "".join(c if c.isalnum() or c in "-_" else "_" for c in platform.node() or "machine")

@@ -140,3 +140,138 @@ def dynamax_ekf(ms: dict, n_landmarks: int, q_diag, r_sonar, r_nav, dtype):
         )
     )
     return lambda: run(emissions, inputs)
+
+
+def _joint_update(x, P, nu, H, R, wrap_rows=()):
+    """One EKF update for a batch: x (B, n), P (B, n, n), nu (B, r), H (B, r, n), R (B, r, r).
+
+    Rows a mission does not use carry H = 0, nu = 0 and R = 1, which changes nothing. The
+    Joseph form is written with P H^T so that it costs O(r n^2), not O(n^3):
+    (I - KH) P (I - KH)^T + K R K^T = P - K (PH^T)^T - (PH^T) K^T + K S K^T.
+    """
+    PHt = P @ np.swapaxes(H, 1, 2)
+    S = H @ PHt + R
+    K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, 1, 2)), 1, 2)
+    KPHt = K @ np.swapaxes(PHt, 1, 2)
+    P = P - KPHt - np.swapaxes(KPHt, 1, 2) + K @ S @ np.swapaxes(K, 1, 2)
+    x = x + (K @ nu[..., None])[..., 0]
+    x[:, 2] = _wrap(x[:, 2])
+    return x, P
+
+
+def batched_reference(x0, P0, dt, u, compass, compass_count, dvl, dvl_count, z, valid, ids, noise):
+    """The tests' float64 reference model (same order: predict, nav update, joint sonar update
+    of mapped landmarks, then new landmarks one by one) vectorized over a batch of missions.
+
+    All inputs carry a leading batch axis B; ids are known landmark ids < capacity, and the
+    state has a fixed slot per id (slot = id) with an active mask, so all missions share
+    one array. Plain numpy float64, batched matmuls: the way a numpy user would run many
+    missions at once. Returns the final means (B, 5 + 2 * capacity) and covariances.
+    """
+    B, T, M = ids.shape
+    cap = int(ids.max()) + 1
+    n = 5 + 2 * cap
+    x = np.zeros((B, n))
+    x[:, :5] = x0
+    P = np.zeros((B, n, n))
+    P[:, :5, :5] = P0
+    active = np.zeros((B, cap), bool)
+    q = np.concatenate([noise["q_xy"] ** 2, [noise["q_phi"] ** 2], noise["q_v"] ** 2])
+    R_rb = np.diag([noise["r_range"] ** 2, noise["r_bearing"] ** 2])
+    rows = np.arange(B)
+    for k in range(T):
+        h = dt[:, k]
+        ax, ay, w = u[:, k, 0], u[:, k, 1], u[:, k, 2]
+        phi, vx, vy = x[:, 2], x[:, 3], x[:, 4]
+        c, s = np.cos(phi), np.sin(phi)
+        a = vx * h + 0.5 * ax * h * h
+        b = vy * h + 0.5 * ay * h * h
+        F = np.broadcast_to(np.eye(5), (B, 5, 5)).copy()
+        F[:, 0, 2], F[:, 0, 3], F[:, 0, 4] = -a * s - b * c, h * c, -h * s
+        F[:, 1, 2], F[:, 1, 3], F[:, 1, 4] = a * c - b * s, h * s, h * c
+        x[:, 0] += a * c - b * s
+        x[:, 1] += a * s + b * c
+        x[:, 2] = _wrap(phi + w * h)
+        x[:, 3] += ax * h
+        x[:, 4] += ay * h
+        P[:, :5, :] = F @ P[:, :5, :]
+        P[:, :, :5] = P[:, :, :5] @ np.swapaxes(F, 1, 2)
+        P[:, :5, :5] += q * h[:, None, None] * np.eye(5)
+
+        # Navigation: compass row 2, DVL rows 3 and 4; unused rows masked.
+        cc, vc = compass_count[:, k], dvl_count[:, k]
+        if np.any(cc > 0) or np.any(vc > 0):
+            H = np.zeros((B, 3, n))
+            H[:, 0, 2] = cc > 0
+            H[:, 1, 3] = vc > 0
+            H[:, 2, 4] = vc > 0
+            nu = np.stack([_wrap(compass[:, k] - x[:, 2]), *(dvl[:, k].T - x[:, 3:5].T)], 1)
+            nu *= H.sum(axis=2)
+            var = np.stack(
+                [
+                    noise["r_heading"] ** 2 / np.maximum(cc, 1),
+                    noise["r_vel"][0] ** 2 / np.maximum(vc, 1),
+                    noise["r_vel"][1] ** 2 / np.maximum(vc, 1),
+                ],
+                1,
+            )
+            var = np.where(H.sum(axis=2) > 0, var, 1.0)
+            x, P = _joint_update(x, P, nu, H, var[:, :, None] * np.eye(3))
+
+        # Sonar: returns of landmarks mapped before this step, jointly.
+        lid = ids[:, k]
+        ok = valid[:, k] & (lid >= 0)
+        slot = np.maximum(lid, 0)
+        mapped = ok & active[rows[:, None], slot]
+        if mapped.any():
+            H = np.zeros((B, 2 * M, n))
+            nu = np.zeros((B, 2 * M))
+            R = np.broadcast_to(np.eye(2 * M), (B, 2 * M, 2 * M)).copy()
+            for m in range(M):
+                c0 = 5 + 2 * slot[:, m]
+                mx, my = x[rows, c0], x[rows, c0 + 1]
+                dx, dy = mx - x[:, 0], my - x[:, 1]
+                qq = np.maximum(dx * dx + dy * dy, 1e-12)
+                r = np.sqrt(qq)
+                use = mapped[:, m].astype(float)
+                Hp = np.stack([[-dx / r, -dy / r, 0 * r], [dy / qq, -dx / qq, -np.ones(B)]])
+                Hm = np.stack([[dx / r, dy / r], [-dy / qq, dx / qq]])
+                H[:, 2 * m : 2 * m + 2, :3] = np.moveaxis(Hp, 2, 0) * use[:, None, None]
+                for i in range(2):
+                    for j in range(2):
+                        H[rows, 2 * m + i, c0 + j] = Hm[i, j] * use
+                nu[:, 2 * m] = (z[:, k, m, 0] - r) * use
+                nu[:, 2 * m + 1] = _wrap(z[:, k, m, 1] - (np.arctan2(dy, dx) - x[:, 2])) * use
+                R[:, 2 * m : 2 * m + 2, 2 * m : 2 * m + 2] = np.where(
+                    mapped[:, m, None, None], R_rb, np.eye(2)
+                )
+            x, P = _joint_update(x, P, nu, H, R)
+
+        # New landmarks, one by one from the updated state.
+        for m in range(M):
+            new = ok[:, m] & ~active[rows, slot[:, m]]
+            if not new.any():
+                continue
+            bi = rows[new]
+            c0 = 5 + 2 * slot[new, m]
+            r, brg = z[new, k, m, 0], z[new, k, m, 1]
+            ang = x[bi, 2] + brg
+            ca, sa = np.cos(ang), np.sin(ang)
+            x[bi, c0] = x[bi, 0] + r * ca
+            x[bi, c0 + 1] = x[bi, 1] + r * sa
+            Gx = np.zeros((bi.size, 2, 3))
+            Gx[:, 0, 0] = Gx[:, 1, 1] = 1.0
+            Gx[:, 0, 2], Gx[:, 1, 2] = -r * sa, r * ca
+            Gz = np.stack([np.stack([ca, -r * sa], 1), np.stack([sa, r * ca], 1)], 1)
+            act = np.repeat(active[bi], 2, axis=1)
+            mask = np.concatenate([np.ones((bi.size, 5), bool), act], 1)
+            cross = (Gx @ P[bi, :3, :]) * mask[:, None, :]
+            P_ll = Gx @ P[bi, :3, :3] @ np.swapaxes(Gx, 1, 2) + Gz @ R_rb @ np.swapaxes(Gz, 1, 2)
+            for i in range(2):
+                P[bi, c0 + i, :] = cross[:, i]
+                P[bi, :, c0 + i] = cross[:, i]
+            for i in range(2):
+                for j in range(2):
+                    P[bi, c0 + i, c0 + j] = P_ll[:, i, j]
+            active[bi, slot[new, m]] = True
+    return x, P
