@@ -4,13 +4,30 @@ Everything here is one batched computation over the m returns of a step and all 
 slots; no Python loop, no per-pair dispatch. The filter calls :func:`associate` only, so new
 methods (ICNN, JCBB) slot in behind the same boundary.
 
-Methods:
-- ``"nn"``: gated nearest neighbour. A return is fused with the landmark of smallest squared
-  Mahalanobis distance when that distance is below ``chi2(gate_prob)``; it starts a new
-  landmark when it lies beyond ``chi2(new_landmark_prob)`` of every landmark; in between it is
-  ambiguous and rejected (two gates, so clutter near the map does not spawn duplicates).
+Methods (a pair (return i, landmark j) is *individually compatible* when its squared
+Mahalanobis distance D^2 (eq. 5) is below ``chi2_2(gate_prob)``):
+- ``"nn"``: gated nearest neighbour, each return on its own (two returns may take the same
+  landmark).
+- ``"icnn"``: individual compatibility nearest neighbour with mutual exclusion: the globally
+  closest compatible pair is fixed first, its return and landmark are removed, and so on.
+- ``"jcbb"``: joint compatibility branch and bound (Neira & Tardos 2001): among all pairings of
+  individually compatible pairs with no landmark used twice, the one with the most pairings
+  whose *joint* innovation passes the chi-square test with 2k degrees of freedom, ties broken by
+  the lowest joint D^2. The search is an explicit depth-first ``lax.while_loop`` over the
+  returns (pairings in increasing D^2 first, then "unpaired"), pruned by the bound "pairings so
+  far + returns left that have a candidate" and by joint D^2: D^2 only grows as pairings are
+  added, so a node whose D^2 already exceeds ``chi2_{2 * bound}`` cannot lead to a compatible
+  hypothesis. That prune is exact (unlike pruning on the node's own test), so the result is
+  the exact optimum over the candidates. Work per step is bounded by ``max_nodes`` loop
+  iterations (one hypothesis evaluated each, a 2m x 2m Cholesky); when the bound is hit the
+  best hypothesis found so far is returned and ``truncated`` is set. Each return considers its
+  ``max_candidates`` nearest compatible landmarks (more is reported as ``truncated`` too).
 - ``"known"``: the true ``landmark_id`` of each return picks the landmark (simulation, scoring,
   and the reference tests). Clutter (id -1) is rejected.
+
+For every method, a return left unpaired starts a new landmark when it lies beyond
+``chi2_2(new_landmark_prob)`` of every landmark; in between the two gates it is ambiguous and
+rejected (so clutter near the map does not spawn duplicates).
 """
 
 from __future__ import annotations
@@ -24,7 +41,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxslam import models
 
-METHODS = ("nn", "known")
+METHODS = ("nn", "icnn", "jcbb", "known")
+MAX_CANDIDATES = 8  # nearest compatible landmarks a return considers in JCBB
 
 
 class Assoc(IntEnum):
@@ -53,11 +71,40 @@ class Association(NamedTuple):
     slot: Int[Array, " M"]  # landmark slot fused with (FUSED), else -1
     kind: Int[Array, " M"]  # an :class:`Assoc` code
     d2: Float[Array, " M"]  # squared Mahalanobis distance to the chosen / nearest landmark
+    nodes: Int[Array, ""]  # JCBB hypotheses evaluated this step (0 for other methods)
+    truncated: Bool[Array, ""]  # JCBB hit max_nodes or max_candidates this step
 
 
 def chi2_2dof(prob: Array) -> Array:
     """Chi-square quantile for 2 degrees of freedom (closed form, differentiable)."""
     return -2.0 * jnp.log1p(-prob)
+
+
+def chi2_even_quantiles(prob: Float[Array, ""], k_max: int) -> Float[Array, " K"]:
+    """Chi-square quantiles at ``prob`` for 0, 2, 4, ..., 2 k_max degrees of freedom.
+
+    Even degrees of freedom have the closed-form CDF ``1 - exp(-x/2) sum_{j<k} (x/2)^j / j!``
+    and density ``exp(-x/2) (x/2)^(k-1) / (2 (k-1)!)``: Newton's method from the
+    Wilson-Hilferty guess converges in a few unrolled steps (traced ``prob``, so gate sweeps
+    do not recompile; cheap enough to run every step). Entry 0 is 0.
+    """
+    prob = jnp.asarray(prob)
+    dtype = prob.dtype
+    k = jnp.arange(1, k_max + 1, dtype=dtype)
+    j = jnp.arange(k_max, dtype=dtype)
+    log_fact = jnp.cumsum(jnp.log(jnp.maximum(j, 1.0)))  # log j!
+    dof = 2.0 * k
+    z = jnp.sqrt(2.0) * jax.scipy.special.erfinv(2.0 * prob - 1.0)
+    c = 2.0 / (9.0 * dof)
+    x = dof * jnp.maximum(1.0 - c + z * jnp.sqrt(c), 0.1) ** 3
+    for _ in range(8):  # static: a fixed number of vectorized Newton steps
+        h = 0.5 * x
+        log_h = jnp.log(h)
+        terms = jnp.exp(j[None, :] * log_h[:, None] - h[:, None] - log_fact[None, :])
+        sf = jnp.sum(jnp.where(j[None, :] < k[:, None], terms, 0.0), axis=1)
+        pdf = 0.5 * jnp.exp((k - 1.0) * log_h - h - log_fact[(k - 1).astype(jnp.int32)])
+        x = jnp.maximum(x - ((1.0 - sf) - prob) / pdf, 0.25 * x)
+    return jnp.concatenate([jnp.zeros(1, dtype), x])
 
 
 def landmark_blocks(cov: Float[Array, "n n"], n_max: int):
@@ -102,13 +149,176 @@ def gate(
     return Gating(predicted, h_pose, h_lm, innovation, s, d2)
 
 
-def _nearest_neighbour(gating: Gating, usable, gate_prob, new_landmark_prob) -> Association:
-    best = jnp.argmin(gating.d2, axis=1)
+def _finish(gating: Gating, usable, slot, new_landmark_prob) -> tuple[Array, Array, Array]:
+    """(slot, kind, d2) of returns paired in ``slot`` (or -1): unpaired returns beyond the
+    second gate of every landmark start one, the rest are ambiguous and rejected."""
+    m = slot.shape[0]
     dmin = jnp.min(gating.d2, axis=1)
-    fuse = usable & (dmin < chi2_2dof(gate_prob))
-    new = usable & (dmin > chi2_2dof(new_landmark_prob))
+    fuse = usable & (slot >= 0)
+    new = usable & ~fuse & (dmin > chi2_2dof(new_landmark_prob))
     kind = jnp.where(fuse, Assoc.FUSED, jnp.where(new, Assoc.NEW, Assoc.REJECTED))
-    return Association(jnp.where(fuse, best, -1), kind, dmin)
+    chosen = gating.d2[jnp.arange(m), jnp.clip(slot, 0, gating.d2.shape[1] - 1)]
+    return jnp.where(fuse, slot, -1), kind, jnp.where(fuse, chosen, dmin)
+
+
+def _compatible(gating: Gating, usable, gate_prob) -> Array:
+    return usable[:, None] & (gating.d2 < chi2_2dof(gate_prob))
+
+
+def _nearest_neighbour(gating: Gating, usable, gate_prob):
+    best = jnp.argmin(gating.d2, axis=1)
+    fuse = jnp.any(_compatible(gating, usable, gate_prob), axis=1)
+    return jnp.where(fuse, best, -1)
+
+
+def _icnn(gating: Gating, usable, gate_prob):
+    """Greedy global nearest neighbour with mutual exclusion (m passes over the M x N gate)."""
+    m, n = gating.d2.shape
+    d2 = jnp.where(_compatible(gating, usable, gate_prob), gating.d2, jnp.inf)
+
+    def take(_, carry):
+        d2, slot = carry
+        flat = jnp.argmin(d2)
+        i, j = flat // n, (flat % n).astype(jnp.int32)
+        ok = jnp.isfinite(d2[i, j])
+        slot = slot.at[i].set(jnp.where(ok, j, slot[i]))
+        d2 = jnp.where(ok, d2.at[i, :].set(jnp.inf).at[:, j].set(jnp.inf), d2)
+        return d2, slot
+
+    _, slot = jax.lax.fori_loop(0, m, take, (d2, jnp.full(m, -1, jnp.int32)))
+    return slot
+
+
+class _Search(NamedTuple):
+    depth: Int[Array, ""]  # the return whose option is tried next; -1 = search finished
+    option: Int[Array, " M"]  # option index per return: candidate < n_cand, n_cand = unpaired
+    hyp: Int[Array, " M"]  # current partial hypothesis: candidate index per return, -1 unpaired
+    best: Int[Array, " M"]
+    best_count: Int[Array, ""]
+    best_d2: Float[Array, ""]
+    nodes: Int[Array, ""]
+
+
+def _jcbb(gating: Gating, cov, usable, gate_prob, r_range, r_bearing, max_nodes, max_candidates):
+    """JCBB; a step where at most one return has a compatible landmark needs no search (the
+    joint test is then the individual one), and ``lax.cond`` skips the search's setup too
+    (under ``vmap`` both branches run; under ``lax.map`` and for one mission only one)."""
+    compat = _compatible(gating, usable, gate_prob)
+    trivial = jnp.sum(jnp.any(compat, axis=1)) <= 1
+
+    def nearest(_):
+        best = jnp.argmin(jnp.where(compat, gating.d2, jnp.inf), axis=1).astype(jnp.int32)
+        slot = jnp.where(jnp.any(compat, axis=1), best, -1)
+        return slot, jnp.zeros((), jnp.int32), jnp.zeros((), bool)
+
+    def search(_):
+        return _jcbb_search(
+            gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, max_candidates
+        )
+
+    return jax.lax.cond(trivial, nearest, search, None)
+
+
+def _jcbb_search(gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, max_candidates):
+    m, n_max = gating.d2.shape
+    k = min(max_candidates, n_max)
+    dtype = gating.d2.dtype
+    neg, cand = jax.lax.top_k(jnp.where(compat, -gating.d2, -jnp.inf), k)  # nearest first
+    n_cand = jnp.sum(jnp.isfinite(neg), axis=1).astype(jnp.int32)
+    cand_truncated = jnp.any(jnp.sum(compat, axis=1) > k)
+    # Returns after level d that still have a candidate: the bound's optimistic remainder.
+    has = (n_cand > 0).astype(jnp.int32)
+    remaining = jnp.sum(has) - jnp.cumsum(has)
+    thresholds = chi2_even_quantiles(gate_prob, m)
+
+    # Innovation covariances between all candidate pairs, once per step: (C, 2, C, 2), C = m k,
+    # S_ab = H_a P H_b' with H = [H_pose | H_landmark] touching 3 pose and 2 landmark columns.
+    c = m * k
+    flat = cand.reshape(c)
+    lm_cols = (models.POSE_DIM + 2 * flat[:, None] + jnp.arange(2)[None, :]).reshape(2 * c)
+    hp, hl = gating.h_pose[flat], gating.h_landmark[flat]  # (C, 2, 3), (C, 2, 2)
+    p_pp = cov[0:3, 0:3]
+    p_pl = cov[0:3, lm_cols].reshape(3, c, 2)
+    p_ll = cov[lm_cols[:, None], lm_cols[None, :]].reshape(c, 2, c, 2)
+    cross = jnp.einsum("aip,pbj->aibj", hp, jnp.einsum("pbl,bjl->pbj", p_pl, hl))
+    s_all = (
+        jnp.einsum("aiq,bjq->aibj", jnp.einsum("aip,pq->aiq", hp, p_pp), hp)
+        + cross
+        + jnp.transpose(cross, (2, 3, 0, 1))
+        + jnp.einsum("aibl,bjl->aibj", jnp.einsum("aik,akbl->aibl", hl, p_ll), hl)
+    )
+    nu_all = gating.innovation[jnp.repeat(jnp.arange(m), k), flat]  # (C, 2)
+    r_block = jnp.diag(jnp.stack([r_range**2, r_bearing**2]))
+    eye_m = jnp.eye(m, dtype=dtype)
+
+    def joint_d2(hyp):
+        sel = hyp >= 0
+        idx = jnp.arange(m) * k + jnp.maximum(hyp, 0)
+        s_h = s_all[idx][:, :, idx] + eye_m[:, None, :, None] * r_block[None, :, None, :]
+        both = (sel[:, None] & sel[None, :])[:, None, :, None]
+        s_h = jnp.where(both, s_h, eye_m[:, None, :, None] * jnp.eye(2, dtype=dtype)[None, :, None])
+        s_h = s_h.reshape(2 * m, 2 * m)
+        nu = jnp.where(sel[:, None], nu_all[idx], 0.0).reshape(2 * m)
+        chol = jnp.linalg.cholesky(0.5 * (s_h + s_h.T))
+        w = jax.scipy.linalg.solve_triangular(chol, nu, lower=True)
+        d2 = jnp.sum(w * w)
+        return jnp.where(jnp.isfinite(d2), d2, jnp.inf)
+
+    lm_of = cand  # (M, K) landmark of each candidate
+    levels = jnp.arange(m)
+
+    def body(st: _Search) -> _Search:
+        d = st.depth
+        o = st.option[d]
+        exhausted = o > n_cand[d]
+        unpaired = o == n_cand[d]
+        kk = jnp.clip(o, 0, k - 1)
+        taken = (
+            (levels < d) & (st.hyp >= 0) & (lm_of[levels, jnp.maximum(st.hyp, 0)] == lm_of[d, kk])
+        )
+        hyp = st.hyp.at[d].set(jnp.where(unpaired, -1, kk))
+        count = jnp.sum(hyp >= 0).astype(jnp.int32)
+        d2 = joint_d2(hyp)
+        bound = count + remaining[d]
+        feasible = d2 < jnp.where(bound > 0, thresholds[bound], jnp.inf)
+        promising = (bound > st.best_count) | ((bound == st.best_count) & (d2 < st.best_d2))
+        ok = ~exhausted & ~(~unpaired & jnp.any(taken)) & feasible & promising
+        leaf = (remaining[d] == 0) | (d == m - 1)
+        # At a leaf bound == count, so "promising" already means "better than the best".
+        accept = ok & leaf & ((count == 0) | (d2 < thresholds[count]))
+        descend = ok & ~leaf
+        best = jnp.where(accept, hyp, st.best)
+        best_count = jnp.where(accept, count, st.best_count)
+        best_d2 = jnp.where(accept, d2, st.best_d2)
+        # Next state: descend into a viable partial hypothesis; backtrack when this return's
+        # options are exhausted (or the last one, "unpaired", was just tried); otherwise try
+        # the next option of this return.
+        back = exhausted | (unpaired & ~descend)
+        up = jnp.maximum(d - 1, 0)
+        back_option = st.option.at[d].set(0).at[up].add(jnp.where(d > 0, 1, 0))
+        back_hyp = st.hyp.at[d].set(-1).at[up].set(jnp.where(d > 0, -1, st.hyp[up]))
+        down_option = st.option.at[jnp.minimum(d + 1, m - 1)].set(0)
+        next_option = st.option.at[d].add(1)
+        option = jnp.where(back, back_option, jnp.where(descend, down_option, next_option))
+        hyp_next = jnp.where(back, back_hyp, jnp.where(descend, hyp, st.hyp.at[d].set(-1)))
+        depth = jnp.where(back, d - 1, jnp.where(descend, d + 1, d))
+        return _Search(depth, option, hyp_next, best, best_count, best_d2, st.nodes + 1)
+
+    def cond(st: _Search):
+        return (st.depth >= 0) & (st.nodes < max_nodes)
+
+    start = _Search(
+        depth=jnp.zeros((), jnp.int32),
+        option=jnp.zeros(m, jnp.int32),
+        hyp=jnp.full(m, -1, jnp.int32),
+        best=jnp.full(m, -1, jnp.int32),
+        best_count=jnp.zeros((), jnp.int32),
+        best_d2=jnp.zeros((), dtype),
+        nodes=jnp.zeros((), jnp.int32),
+    )
+    end = jax.lax.while_loop(cond, body, start)
+    slot = jnp.where(end.best >= 0, cand[levels, jnp.maximum(end.best, 0)], -1)
+    return slot.astype(jnp.int32), end.nodes, (end.depth >= 0) | cand_truncated
 
 
 def _known(gating: Gating, usable, ids, active, labels) -> Association:
@@ -124,7 +334,7 @@ def _known(gating: Gating, usable, ids, active, labels) -> Association:
     new = usable & ~found & (ids >= 0) & ~duplicate
     kind = jnp.where(fuse, Assoc.FUSED, jnp.where(new, Assoc.NEW, Assoc.REJECTED))
     d2 = jnp.take_along_axis(gating.d2, slot[:, None], axis=1)[:, 0]
-    return Association(jnp.where(fuse, slot, -1), kind, jnp.where(fuse, d2, jnp.inf))
+    return jnp.where(fuse, slot, -1), kind, jnp.where(fuse, d2, jnp.inf)
 
 
 def associate(
@@ -137,16 +347,38 @@ def associate(
     labels: Int[Array, " N"],
     gate_prob: Float[Array, ""],
     new_landmark_prob: Float[Array, ""],
+    *,
+    cov: Float[Array, "n n"] | None = None,
+    r_range: Float[Array, ""] | None = None,
+    r_bearing: Float[Array, ""] | None = None,
+    max_nodes: Int[Array, ""] | int = 1000,
+    max_candidates: int = MAX_CANDIDATES,
 ) -> Association:
-    """Pair the returns of one step with landmark slots; see the module docstring."""
+    """Pair the returns of one step with landmark slots; see the module docstring.
+
+    ``cov``, ``r_range`` and ``r_bearing`` are needed by ``"jcbb"`` only (joint innovation
+    covariances); ``max_nodes`` may be traced, ``max_candidates`` is static.
+    """
     finite = jnp.all(jnp.isfinite(z), axis=1) & (z[:, 0] > 0)
     usable = valid & finite
-    if method == "nn":
-        out = _nearest_neighbour(gating, usable, gate_prob, new_landmark_prob)
-    elif method == "known":
-        out = _known(gating, usable, ids, active, labels)
+    nodes = jnp.zeros((), jnp.int32)
+    truncated = jnp.zeros((), bool)
+    if method == "known":
+        slot, kind, d2 = _known(gating, usable, ids, active, labels)
+    elif method in ("nn", "icnn", "jcbb"):
+        if method == "nn":
+            paired = _nearest_neighbour(gating, usable, gate_prob)
+        elif method == "icnn":
+            paired = _icnn(gating, usable, gate_prob)
+        else:
+            if cov is None or r_range is None or r_bearing is None:
+                raise ValueError("association 'jcbb' needs cov, r_range and r_bearing")
+            paired, nodes, truncated = _jcbb(
+                gating, cov, usable, gate_prob, r_range, r_bearing, max_nodes, max_candidates
+            )
+        slot, kind, d2 = _finish(gating, usable, paired, new_landmark_prob)
     else:
         raise ValueError(f"unknown association method {method!r}; expected one of {METHODS}")
-    kind = jnp.where(valid & ~finite, Assoc.INVALID, out.kind)
+    kind = jnp.where(valid & ~finite, Assoc.INVALID, kind)
     kind = jnp.where(valid, kind, Assoc.NONE)
-    return Association(out.slot, kind.astype(jnp.int32), out.d2)
+    return Association(slot, kind.astype(jnp.int32), d2, nodes, truncated)

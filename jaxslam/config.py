@@ -8,7 +8,8 @@ Every setting, its default and its unit (SI, radians; process sigmas per sqrt(se
       "noise": {"q_xy": [0.01, 0.01], "q_phi": 0.001, "q_v": [0.005, 0.005],
                 "r_range": 0.5, "r_bearing": 0.01745, "r_heading": 0.01745,
                 "r_vel": [0.02, 0.02]},
-      "association": {"method": "nn", "gate_prob": 0.99, "new_landmark_prob": 0.9999},
+      "association": {"method": "nn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
+                      "max_nodes": 1000, "tentative_window": 0.0},
       "filter": {"n_max": 256, "m_max": null, "dt": null, "dtype": "float64",
                  "initial_std": [0.1, 0.1, 0.01745, 0.05, 0.05]},
       "sim": {... any field of jaxslam.sim.SimConfig ...}
@@ -45,7 +46,13 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "r_heading": _DEG,
         "r_vel": [0.02, 0.02],
     },
-    "association": {"method": "nn", "gate_prob": 0.99, "new_landmark_prob": 0.9999},
+    "association": {
+        "method": "nn",
+        "gate_prob": 0.99,
+        "new_landmark_prob": 0.9999,
+        "max_nodes": 1000,
+        "tentative_window": 0.0,
+    },
     "filter": {
         "n_max": 256,
         "m_max": None,
@@ -58,7 +65,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 
 HELP = {
     "noise": "noise standard deviations (process per sqrt(s))",
-    "association": f"method one of {METHODS}; chi-square gate probabilities (2 dof)",
+    "association": (
+        f"method one of {METHODS}; chi-square gate probabilities (2 dof); max_nodes: JCBB "
+        "work bound per step; tentative_window [s]: drop landmarks not re-observed (0: off)"
+    ),
     "filter": "capacities (n_max landmarks, m_max returns per step), grid dt [s], dtype",
     "sim": "simulator settings (jaxslam.sim.SimConfig)",
 }
@@ -143,6 +153,10 @@ def _validate(cfg: dict, where: str) -> None:
             raise ConfigError(f"{where}: 'association.{key}' must lie in (0, 1)")
     if a["new_landmark_prob"] < a["gate_prob"]:
         raise ConfigError(f"{where}: 'association.new_landmark_prob' must be >= 'gate_prob'")
+    if a["max_nodes"] < 1:
+        raise ConfigError(f"{where}: 'association.max_nodes' must be at least 1")
+    if a["tentative_window"] < 0:
+        raise ConfigError(f"{where}: 'association.tentative_window' must be >= 0 (0: off)")
     f = cfg["filter"]
     if f["n_max"] < 1:
         raise ConfigError(f"{where}: 'filter.n_max' must be at least 1")
@@ -200,7 +214,13 @@ def filter_params(cfg: dict, dtype=None) -> FilterParams:
         r_vel=f(n["r_vel"]),
     )
     a = cfg["association"]
-    return FilterParams(noise, f(a["gate_prob"]), f(a["new_landmark_prob"]))
+    return FilterParams(
+        noise,
+        gate_prob=f(a["gate_prob"]),
+        new_landmark_prob=f(a["new_landmark_prob"]),
+        max_nodes=jnp.asarray(a["max_nodes"], jnp.int32),
+        tentative_window=f(a["tentative_window"]),
+    )
 
 
 def sim_config(cfg: dict, **overrides) -> SimConfig:

@@ -61,6 +61,10 @@ class FilterParams(NamedTuple):
     noise: NoiseParams
     gate_prob: Float[Array, ""]  # fuse a return when D^2 < chi2_2(gate_prob)
     new_landmark_prob: Float[Array, ""]  # start a landmark when D^2 > chi2_2(this) for all
+    max_nodes: Int[Array, ""] = 1000  # JCBB: hypotheses evaluated per step at most
+    # A new landmark not re-observed within this many seconds is removed (clutter
+    # rejection); 0 keeps every landmark.
+    tentative_window: Float[Array, ""] = 0.0
 
 
 class Counters(NamedTuple):
@@ -73,6 +77,8 @@ class Counters(NamedTuple):
     landmark_overflow: Int[Array, ""]
     return_overflow: Int[Array, ""]
     failed_updates: Int[Array, ""]
+    removed: Int[Array, ""]  # tentative landmarks removed (not re-observed in time)
+    search_truncated: Int[Array, ""]  # steps where JCBB hit its work bound
 
 
 class Belief(NamedTuple):
@@ -127,6 +133,7 @@ class StepOutputs(NamedTuple):
     pose_cov: Float[Array, "5 5"]
     assoc_slot: Int[Array, " M"]  # landmark slot fused with or started, else -1
     assoc_kind: Int[Array, " M"]  # Assoc codes
+    assoc_nodes: Int[Array, ""]  # JCBB hypotheses evaluated this step
     nis_nav: Float[Array, ""]
     dof_nav: Int[Array, ""]
     nis_sonar: Float[Array, ""]
@@ -156,7 +163,13 @@ def default_noise(dtype=None) -> NoiseParams:
 
 def default_params(dtype=None) -> FilterParams:
     f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
-    return FilterParams(default_noise(dtype), gate_prob=f(0.99), new_landmark_prob=f(0.9999))
+    return FilterParams(
+        default_noise(dtype),
+        gate_prob=f(0.99),
+        new_landmark_prob=f(0.9999),
+        max_nodes=jnp.asarray(1000, jnp.int32),
+        tentative_window=f(0.0),
+    )
 
 
 def init_belief(
@@ -415,6 +428,33 @@ def add_landmarks(
     return belief, jnp.where(placed, slot, -1), overflow, failed
 
 
+def remove_tentative(belief: Belief, window: Float[Array, ""]) -> tuple[Belief, Array]:
+    """Drop landmarks seen once and not re-observed within ``window`` seconds (0: never).
+
+    Removing a landmark marginalizes it out: its rows and columns are zeroed and its slot is
+    free again. O(n^2) only in steps that remove something.
+    """
+    stale = (
+        belief.active
+        & (belief.obs_count < 2)
+        & (belief.t - belief.first_seen_t > window)
+        & (window > 0)
+    )
+
+    def drop(b: Belief) -> Belief:
+        keep = jnp.concatenate([jnp.ones(models.POSE_DIM, bool), jnp.repeat(~stale, 2)])
+        return b._replace(
+            mean=jnp.where(keep, b.mean, 0.0),
+            cov=jnp.where(keep[:, None] & keep[None, :], b.cov, 0.0),
+            active=b.active & ~stale,
+            label=jnp.where(stale, -1, b.label),
+            obs_count=jnp.where(stale, 0, b.obs_count),
+        )
+
+    belief = jax.lax.cond(jnp.any(stale), drop, lambda b: b, belief)
+    return belief, jnp.sum(stale).astype(jnp.int32)
+
+
 def step(
     params: FilterParams, belief: Belief, inputs: StepInputs, *, association: str = "nn"
 ) -> tuple[Belief, StepOutputs]:
@@ -436,6 +476,10 @@ def step(
         belief.label,
         params.gate_prob,
         params.new_landmark_prob,
+        cov=belief.cov,
+        r_range=noise.r_range,
+        r_bearing=noise.r_bearing,
+        max_nodes=params.max_nodes,
     )
     fuse = assoc.kind == Assoc.FUSED
     belief, nis_sonar, dof_sonar, ll_sonar = update_sonar(
@@ -455,6 +499,7 @@ def step(
     kind = jnp.where(init_failed, Assoc.REJECTED, kind).astype(jnp.int32)
     any_init_failed = jnp.any(init_failed)
     slot = jnp.where(fuse, assoc.slot, new_slot)
+    belief, n_removed = remove_tentative(belief, params.tentative_window)
 
     c = belief.counts
 
@@ -470,6 +515,8 @@ def step(
         landmark_overflow=c.landmark_overflow + n_overflow,
         return_overflow=c.return_overflow + inputs.sonar_overflow.astype(jnp.int32),
         failed_updates=c.failed_updates + any_init_failed.astype(jnp.int32),
+        removed=c.removed + n_removed,
+        search_truncated=c.search_truncated + assoc.truncated.astype(jnp.int32),
     )
     status = (
         belief.status
@@ -484,6 +531,7 @@ def step(
         pose_cov=belief.cov[:5, :5],
         assoc_slot=slot.astype(jnp.int32),
         assoc_kind=kind,
+        assoc_nodes=assoc.nodes,
         nis_nav=nis_nav,
         dof_nav=dof_nav,
         nis_sonar=nis_sonar,
@@ -538,7 +586,11 @@ def _as_dtype(tree, dtype):
 
     def cast(x):
         x = jnp.asarray(x)
-        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+        if jnp.issubdtype(x.dtype, jnp.floating):
+            return x.astype(dtype)
+        if jnp.issubdtype(x.dtype, jnp.integer):  # also drops weak typing of Python ints
+            return x.astype(jnp.int32)
+        return x
 
     return jax.tree.map(cast, tree)
 

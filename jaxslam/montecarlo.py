@@ -22,6 +22,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxslam import batching, models, sim
 from jaxslam import filter as filt
+from jaxslam.association import Assoc
 
 SCALARS = (
     "ate",
@@ -40,6 +41,15 @@ SCALARS = (
     "failed_updates",
     "landmarks",
     "status",
+    "removed",
+    "search_truncated",
+    "jcbb_nodes_max",
+    "pairings_correct",  # fused with the landmark the return's true identity started
+    "pairings_wrong",  # fused with another landmark (or a clutter-made one), or clutter fused
+    "pairings_possible",  # returns of true landmarks already in the map
+    "duplicates",  # returns of a mapped landmark that started a new one
+    "assoc_precision",
+    "assoc_recall",
 )
 
 
@@ -69,12 +79,35 @@ class MonteCarloResult(NamedTuple):
 def _scored_scan(params, belief0, inputs, true_pose, association):
     def scored(belief, xs):
         inp, truth = xs
+        ids = inp.sonar_id
+        real = inp.sonar_valid & (ids >= 0)
+        seen = belief.active[None, :] & (belief.label[None, :] == ids[:, None])
+        mapped = real & jnp.any(seen, axis=1)
         belief, out = filt.step(params, belief, inp, association=association)
         e = out.pose[:3] - truth[:3]
         e = e.at[2].set(models.wrap_angle(e[2]))
         c = out.pose_cov[:3, :3]
         nees = e @ jnp.linalg.solve(c, e)
-        ys = (nees, out.nis_sonar, out.dof_sonar, out.nis_nav, out.dof_nav, e[0] ** 2 + e[1] ** 2)
+        fused = out.assoc_kind == Assoc.FUSED
+        right = fused & real & (belief.label[jnp.maximum(out.assoc_slot, 0)] == ids)
+        pairing = jnp.stack(
+            [
+                jnp.sum(right),
+                jnp.sum(fused & ~right),
+                jnp.sum(mapped),
+                jnp.sum(mapped & (out.assoc_kind == Assoc.NEW)),
+            ]
+        ).astype(jnp.int32)
+        ys = (
+            nees,
+            out.nis_sonar,
+            out.dof_sonar,
+            out.nis_nav,
+            out.dof_nav,
+            e[0] ** 2 + e[1] ** 2,
+            pairing,
+            out.assoc_nodes,
+        )
         return belief, ys
 
     return jax.lax.scan(scored, belief0, (inputs, true_pose))
@@ -85,7 +118,7 @@ def _one_mission(params, key, scenario, sim_config, n_max, association, initial_
     dtype = mission.true_pose.dtype
     std = jnp.asarray(initial_std, dtype)
     belief0 = filt.init_belief(mission.initial_pose, std, n_max, dtype)
-    final, (nees, nis_s, dof_s, nis_n, dof_n, sq) = _scored_scan(
+    final, (nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes) = _scored_scan(
         params, belief0, mission.inputs, mission.true_pose, association
     )
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
@@ -110,7 +143,19 @@ def _one_mission(params, key, scenario, sim_config, n_max, association, initial_
         "failed_updates": c.failed_updates,
         "landmarks": jnp.sum(final.active),
         "status": final.status,
+        "removed": c.removed,
+        "search_truncated": c.search_truncated,
+        "jcbb_nodes_max": jnp.max(nodes),
     }
+    right, wrong, possible, dup = jnp.sum(pairing, axis=0)
+    scalars.update(
+        pairings_correct=right,
+        pairings_wrong=wrong,
+        pairings_possible=possible,
+        duplicates=dup,
+        assoc_precision=right / jnp.maximum(right + wrong, 1),
+        assoc_recall=right / jnp.maximum(possible, 1),
+    )
     series = (nees, nis_s, dof_s.astype(dtype), nis_n, dof_n.astype(dtype), sq)
     return scalars, series
 

@@ -721,15 +721,16 @@ def test_failed_update_contributes_no_loglik():
 # ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("method", ["nn", "icnn", "jcbb"])
 @pytest.mark.parametrize("seed", [0, 2, 7, 11])
-def test_nn_association_equals_known_on_clean_mission(seed):
+def test_unknown_association_equals_known_on_clean_mission(seed, method):
     ms = make_mission(seed, clutter=0.0, n_landmarks=6)
     lms = ms["landmarks"]
     sep = np.hypot(*(lms[:, None, :] - lms[None, :, :]).transpose(2, 0, 1))
     sep = sep[~np.eye(len(lms), dtype=bool)].min()
     assert sep > 3.0, sep  # premise: well separated (seed 4, at 0.85 m, does not qualify)
     b0, inputs = belief0_for(ms), missions.to_inputs(ms)
-    f_nn, out_nn = F.run_filter(PARAMS, b0, inputs, association="nn")
+    f_nn, out_nn = F.run_filter(PARAMS, b0, inputs, association=method)
     f_kn, out_kn = F.run_filter(PARAMS, b0, inputs, association="known")
     np.testing.assert_array_equal(np.asarray(out_nn.assoc_kind), np.asarray(out_kn.assoc_kind))
     np.testing.assert_array_equal(np.asarray(out_nn.assoc_slot), np.asarray(out_kn.assoc_slot))
@@ -743,3 +744,72 @@ def test_nn_association_equals_known_on_clean_mission(seed):
         label[np.asarray(out_nn.assoc_slot)[fused]], ms["sonar_id"][fused]
     )
     np.testing.assert_allclose(np.asarray(f_nn.mean), np.asarray(f_kn.mean), atol=1e-12)
+
+
+def _by_label(belief):
+    """{true id: (slot mean, slot cov rows over pose + that slot)} of the active landmarks."""
+    mean, cov = np.asarray(belief.mean), np.asarray(belief.cov)
+    out = {}
+    for slot in np.flatnonzero(np.asarray(belief.active)):
+        idx = [0, 1, 2, 3, 4, 5 + 2 * slot, 6 + 2 * slot]
+        out[int(belief.label[slot])] = (mean[idx], cov[np.ix_(idx, idx)])
+    return out
+
+
+@pytest.mark.parametrize("method", ["nn", "icnn", "jcbb"])
+def test_tentative_landmark_never_reobserved_is_marginalized_out(method):
+    """A clutter return far from everything starts a landmark; never seen again, it is removed
+    after the window, and then the belief is exactly that of the run without the return (a
+    landmark that was never fused carries no information about the rest)."""
+    ms = make_mission(3, clutter=0.0, n_landmarks=6, steps=80)
+    window = 2.0
+    params = PARAMS._replace(tentative_window=jnp.asarray(window))
+    with_clutter = {k: np.copy(v) for k, v in ms.items()}
+    k0 = 20
+    free = np.flatnonzero(~ms["sonar_valid"][k0])
+    if free.size == 0:
+        free = np.array([ms["sonar_valid"].shape[1] - 1])
+        with_clutter["sonar_id"][k0, free[0]] = -1
+    j = free[0]
+    with_clutter["sonar_range"][k0, j] = 60.0  # far beyond every landmark
+    with_clutter["sonar_bearing"][k0, j] = 2.5
+    with_clutter["sonar_valid"][k0, j] = True
+    with_clutter["sonar_id"][k0, j] = -1
+    clean = {k: np.copy(v) for k, v in with_clutter.items()}
+    clean["sonar_valid"][k0, j] = False
+    b0 = belief0_for(ms)
+    fa, out_a = F.run_filter(params, b0, missions.to_inputs(with_clutter), association=method)
+    fb, out_b = F.run_filter(params, b0, missions.to_inputs(clean), association=method)
+    assert int(out_a.assoc_kind[k0, j]) == Assoc.NEW
+    assert int(fa.counts.removed) == int(fb.counts.removed) + 1
+    # gone within the window (+1 step), and its slot is all zeros
+    slot = int(out_a.assoc_slot[k0, j])
+    t0, dt = float(out_a.t[k0]), float(ms["dt"][0])
+    gone = np.asarray(out_a.t) > t0 + window + dt
+    extra = np.asarray(out_a.n_landmarks) - np.asarray(out_b.n_landmarks)
+    assert np.all(extra[gone] == 0) and extra[k0] == 1
+    assert slot >= 0
+    a, b = _by_label(fa), _by_label(fb)
+    assert set(a) == set(b) and -1 not in a
+    for lid in b:
+        np.testing.assert_allclose(a[lid][0], b[lid][0], atol=1e-10)
+        np.testing.assert_allclose(a[lid][1], b[lid][1], atol=1e-10)
+    np.testing.assert_allclose(np.asarray(fa.cov[:5, :5]), np.asarray(fb.cov[:5, :5]), atol=1e-12)
+
+
+def test_tentative_window_zero_keeps_every_landmark():
+    ms = make_mission(5, clutter=0.3, n_landmarks=6)
+    b0, inputs = belief0_for(ms, n_max=60), missions.to_inputs(ms)
+    f0, _ = F.run_filter(PARAMS, b0, inputs, association="icnn")
+    f1, _ = F.run_filter(
+        PARAMS._replace(tentative_window=jnp.asarray(0.5)), b0, inputs, association="icnn"
+    )
+    assert int(f0.counts.removed) == 0
+    assert int(f1.counts.removed) > 0
+    assert int(jnp.sum(f1.active)) < int(jnp.sum(f0.active))
+    # a removed slot is exactly zero in the mean and in its rows and columns
+    n_max = f1.active.shape[0]
+    for slot in range(n_max):
+        if not bool(f1.active[slot]):
+            rows = [5 + 2 * slot, 6 + 2 * slot]
+            assert np.all(np.asarray(f1.cov)[rows] == 0) and np.all(np.asarray(f1.mean)[rows] == 0)

@@ -1,0 +1,268 @@
+"""Data association in clutter: nn, icnn and jcbb against the simulator's true identities.
+
+    python experiments/association.py                 # 50 missions per setting
+    python experiments/association.py --missions 8    # a quick look
+
+Part 1, quality: for each clutter rate (returns per step) and method, a Monte-Carlo batch of
+missions (jaxslam.montecarlo) gives association precision (fused pairings that hit the
+landmark the return's true identity started), recall (of returns of landmarks already in the
+map), wrong pairings, duplicates, map size and ATE. Two sonars: the paper's mechanically
+scanning sonar (few returns a step) and a fast-scanning one with many returns a step, where
+joint compatibility has something to work with. Tentative landmarks on and off.
+
+Part 2, cost: the association of one step (gating, NN, ICNN, JCBB) timed alone at N = 16, 64,
+256 active landmarks and m = 4 returns, per problem: 64 problems one after the other in one
+jitted lax.map (what one mission or a CPU batch does; dispatch amortized) and vmapped (what a
+GPU batch does: JCBB's while_loop runs until the slowest member is done and lax.cond runs both
+branches), median of repeats. Two regimes: "typical" (landmark std ~0.5 m, one or two
+candidates a return) and "ambiguous" (std ~2 m, many candidates a return).
+
+Writes experiments/results/association.json, association.png and prints markdown tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from jaxslam import montecarlo, sim  # noqa: E402
+from jaxslam.association import associate, gate  # noqa: E402
+from jaxslam.filter import default_params  # noqa: E402
+
+METHODS = ("nn", "icnn", "jcbb")
+CLUTTER_PER_STEP = (0.0, 0.03, 0.1)
+SONARS = {
+    # the paper's MSIS: a beam sweeping +-60 deg at 60 deg/s, at most 4 returns a step
+    "scanning": {},
+    # a fast sector scan: the whole sector ten times a second, up to 8 returns a step
+    "fast": {"sonar_scan_rate_deg": 1200.0, "m_max": 8, "clutter_slots": 4},
+}
+KEYS = (
+    "assoc_precision",
+    "assoc_recall",
+    "pairings_wrong",
+    "duplicates",
+    "landmarks",
+    "ate",
+    "removed",
+    "jcbb_nodes_max",
+    "search_truncated",
+)
+
+
+def quality(missions: int, duration: float, n_max: int, seed: int) -> list[dict]:
+    rows = []
+    for sonar, extra in SONARS.items():
+        for clutter in CLUTTER_PER_STEP:
+            cfg = sim.SimConfig(max_duration=duration, **extra)
+            cfg = cfg.replace(clutter_rate=clutter / cfg.dt)
+            for window in (0.0, 15.0):
+                for method in METHODS:
+                    params = default_params()._replace(tentative_window=jnp.asarray(window))
+                    t0 = time.perf_counter()
+                    res = montecarlo.run_montecarlo(
+                        params,
+                        "one_loop",
+                        missions,
+                        seed=seed,
+                        sim_config=cfg,
+                        n_max=n_max,
+                        association=method,
+                    )
+                    m = res.missions
+                    row = {
+                        "sonar": sonar,
+                        "clutter_per_step": clutter,
+                        "tentative_window_s": window,
+                        "method": method,
+                        "missions": missions,
+                        "seconds": time.perf_counter() - t0,
+                        "fused_per_mission": float(np.mean(m["fused"])),
+                    }
+                    row.update({k: float(np.mean(m[k])) for k in KEYS})
+                    row["jcbb_nodes_max"] = float(np.max(m["jcbb_nodes_max"]))
+                    row["search_truncated"] = float(np.sum(m["search_truncated"]))
+                    row["landmark_overflow"] = float(np.mean(m["landmark_overflow"]))
+                    rows.append(row)
+                    print(json.dumps(row), flush=True)
+    return rows
+
+
+def _problem(rng, n_active, n_max, m, dtype, scale=0.3):
+    """A belief with ``n_active`` landmarks around the vehicle and ``m`` returns of them."""
+    n = 5 + 2 * n_max
+    lm = rng.uniform(-40, 40, (n_max, 2))
+    mean = np.concatenate([[0.0, 0.0, 0.3, 1.0, 0.0], lm.reshape(-1)])
+    a = rng.standard_normal((n, 6)) * scale
+    cov = a @ a.T + np.diag(np.full(n, 2 * scale**2))
+    active = np.arange(n_max) < n_active
+    cov[:, 5:][:, ~np.repeat(active, 2)] = 0.0
+    cov[5:, :][~np.repeat(active, 2), :] = 0.0
+    pick = rng.choice(n_active, m, replace=False)
+    d = lm[pick]
+    z = np.stack([np.hypot(d[:, 0], d[:, 1]), np.arctan2(d[:, 1], d[:, 0]) - 0.3], 1)
+    z += rng.standard_normal(z.shape) * [0.5, 0.02]
+    return tuple(jnp.asarray(v, dtype) for v in (mean, cov)) + (
+        jnp.asarray(active),
+        jnp.asarray(z, dtype),
+    )
+
+
+def cost(repeats: int) -> list[dict]:
+    params = default_params()
+    noise = params.noise
+    m, batch_size = 4, 64
+    rows = []
+
+    def one(method, mean, cov, active, z):
+        g = gate(mean, cov, active, z, noise.r_range, noise.r_bearing)
+        if method == "gate":
+            return g.d2, jnp.zeros((), jnp.int32)
+        a = associate(
+            method,
+            g,
+            z,
+            jnp.ones(m, bool),
+            jnp.full(m, -1),
+            active,
+            jnp.full(active.shape[0], -1),
+            params.gate_prob,
+            params.new_landmark_prob,
+            cov=cov,
+            r_range=noise.r_range,
+            r_bearing=noise.r_bearing,
+        )
+        return a.slot, a.nodes
+
+    rng = np.random.default_rng(0)
+    for regime, scale in (("typical", 0.05), ("ambiguous", 0.3)):
+        for n_max in (16, 64, 256):
+            probs = [_problem(rng, n_max, n_max, m, jnp.float64, scale) for _ in range(batch_size)]
+            batch = jax.tree.map(lambda *xs: jnp.stack(xs), *probs)
+            for method in ("gate", "nn", "icnn", "jcbb"):
+                fn = partial(one, method)
+                sequential = jax.jit(lambda b, fn=fn: jax.lax.map(lambda a: fn(*a), b))
+                vectorized = jax.jit(jax.vmap(fn))
+                row = {"regime": regime, "N": n_max, "method": method}
+                for name, f in (("sequential", sequential), ("vmap", vectorized)):
+                    _, nodes = jax.block_until_ready(
+                        f(batch) if name == "sequential" else f(*batch)
+                    )
+                    times = []
+                    for _ in range(repeats):
+                        t0 = time.perf_counter()
+                        jax.block_until_ready(f(batch) if name == "sequential" else f(*batch))
+                        times.append(time.perf_counter() - t0)
+                    row[f"{name}_us_per_problem"] = 1e6 * statistics.median(times) / batch_size
+                row["nodes_mean"] = float(np.mean(nodes))
+                row["nodes_max"] = int(np.max(nodes))
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    return rows
+
+
+def tables(results: dict) -> str:
+    out = [
+        "| sonar | clutter / step | tentative [s] | method | precision | recall | wrong / mission "
+        "| duplicates | landmarks | ATE [m] | JCBB nodes (max) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results["quality"]:
+        out.append(
+            f"| {r['sonar']} | {r['clutter_per_step']} | {r['tentative_window_s']:.0f} | "
+            f"{r['method']} | {r['assoc_precision']:.4f} | {r['assoc_recall']:.4f} | "
+            f"{r['pairings_wrong']:.1f} | {r['duplicates']:.1f} | {r['landmarks']:.1f} | "
+            f"{r['ate']:.3f} | {r['jcbb_nodes_max']:.0f} |"
+        )
+    out += [
+        "",
+        "| regime | N | step | sequential [us / problem] | vmap [us / problem] | "
+        "JCBB nodes mean / max |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in results["cost"]:
+        nodes = f"{r['nodes_mean']:.1f} / {r['nodes_max']}" if r["method"] == "jcbb" else "-"
+        out.append(
+            f"| {r['regime']} | {r['N']} | {r['method']} | {r['sequential_us_per_problem']:.1f} | "
+            f"{r['vmap_us_per_problem']:.1f} | {nodes} |"
+        )
+    return "\n".join(out)
+
+
+def figure(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for ax, sonar in zip(axes, SONARS, strict=True):
+        for method, marker in zip(METHODS, "os^", strict=True):
+            for window, style in ((0.0, "--"), (15.0, "-")):
+                rows = [
+                    r
+                    for r in results["quality"]
+                    if r["sonar"] == sonar
+                    and r["method"] == method
+                    and r["tentative_window_s"] == window
+                ]
+                ax.plot(
+                    [r["clutter_per_step"] for r in rows],
+                    [r["assoc_precision"] for r in rows],
+                    style,
+                    marker=marker,
+                    label=f"{method}, tentative {'on' if window else 'off'}",
+                )
+        ax.set_title(f"{sonar} sonar")
+        ax.set_xlabel("clutter returns per step")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("association precision")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--missions", type=int, default=50)
+    ap.add_argument("--duration", type=float, default=400.0, help="seconds of each mission")
+    ap.add_argument("--n-max", type=int, default=128)
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-quality", action="store_true")
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    results = {
+        "scenario": "one_loop",
+        "duration_s": args.duration,
+        "n_max": args.n_max,
+        "quality": []
+        if args.skip_quality
+        else quality(args.missions, args.duration, args.n_max, args.seed),
+        "cost": cost(args.repeats),
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "association.json").write_text(json.dumps(results, indent=2))
+    if results["quality"]:
+        figure(results, out / "association.png")
+    print(tables(results))
+    print(f"wrote {out / 'association.json'}")
+
+
+if __name__ == "__main__":
+    main()
