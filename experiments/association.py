@@ -68,7 +68,8 @@ def quality(missions: int, duration: float, n_max: int, seed: int) -> list[dict]
         for clutter in CLUTTER_PER_STEP:
             cfg = sim.SimConfig(max_duration=duration, **extra)
             cfg = cfg.replace(clutter_rate=clutter / cfg.dt)
-            for window in (0.0, 15.0):
+            # tentative landmarks off and on for the paper's sonar; on for the fast one
+            for window in (0.0, 15.0) if sonar == "scanning" else (15.0,):
                 for method in METHODS:
                     params = default_params()._replace(tentative_window=jnp.asarray(window))
                     t0 = time.perf_counter()
@@ -218,6 +219,8 @@ def figure(results: dict, path: Path) -> None:
                     and r["method"] == method
                     and r["tentative_window_s"] == window
                 ]
+                if not rows:
+                    continue
                 ax.plot(
                     [r["clutter_per_step"] for r in rows],
                     [r["assoc_precision"] for r in rows],
@@ -238,8 +241,8 @@ def figure(results: dict, path: Path) -> None:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--missions", type=int, default=50)
-    ap.add_argument("--duration", type=float, default=400.0, help="seconds of each mission")
-    ap.add_argument("--n-max", type=int, default=128)
+    ap.add_argument("--duration", type=float, default=300.0, help="seconds of each mission")
+    ap.add_argument("--n-max", type=int, default=96)
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-quality", action="store_true")

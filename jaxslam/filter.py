@@ -134,6 +134,9 @@ class StepOutputs(NamedTuple):
     assoc_slot: Int[Array, " M"]  # landmark slot fused with or started, else -1
     assoc_kind: Int[Array, " M"]  # Assoc codes
     assoc_nodes: Int[Array, ""]  # JCBB hypotheses evaluated this step
+    assoc_first_t: Float[Array, " M"]  # first-observation time of each return's slot
+    assoc_first_xy: Float[Array, "M 2"]  # ... and the estimated vehicle position then
+    detect_xy: Float[Array, " 2"]  # estimated position before the sonar update (loop detector)
     nis_nav: Float[Array, ""]
     dof_nav: Int[Array, ""]
     nis_sonar: Float[Array, ""]
@@ -464,6 +467,7 @@ def step(
     belief, nis_nav, dof_nav, ll_nav = update_nav(
         noise, belief, inputs.compass, inputs.compass_count, inputs.dvl, inputs.dvl_count
     )
+    detect_xy = belief.mean[0:2]
     z = inputs.sonar
     gating = gate(belief.mean, belief.cov, belief.active, z, noise.r_range, noise.r_bearing)
     assoc = associate(
@@ -532,6 +536,9 @@ def step(
         assoc_slot=slot.astype(jnp.int32),
         assoc_kind=kind,
         assoc_nodes=assoc.nodes,
+        assoc_first_t=belief.first_seen_t[jnp.maximum(slot, 0)],
+        assoc_first_xy=belief.first_seen_pose[jnp.maximum(slot, 0), 0:2],
+        detect_xy=detect_xy,
         nis_nav=nis_nav,
         dof_nav=dof_nav,
         nis_sonar=nis_sonar,

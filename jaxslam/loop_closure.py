@@ -1,0 +1,417 @@
+"""The five-rule loop-closure detector of the paper (section III), hard and smooth.
+
+A loop is detected at time t when a sonar return of this step was fused with a landmark (rule
+3: it associates with an existing map landmark) whose anchor ``(T_i, [x_i, y_i])`` satisfies
+
+1. ``t - T0 >= dt1``: no loop within ``dt1`` of the start of the run (T0 = 0);
+2. ``t - T_i >= dt2``: the landmark's anchor is at least ``dt2`` old;
+4. ``|[x_t, y_t] - [x_i, y_i]| <= dist + dist_fraction * travelled`` (eq. 6), with
+   ``travelled`` the estimated path length so far (the paper suggests 0.5 %);
+5. ``t - t_last >= dt3``: no loop within ``dt3`` of the last detected one.
+
+When several returns qualify, the one with the smallest deviation defines the loop. The anchor
+is ``first`` (the paper: the time and estimated vehicle position when the landmark was first
+observed) or ``nearest`` (the closest of the estimated positions from which the landmark was
+observed at least ``dt2`` earlier, kept in a fixed-size per-landmark ring buffer, one entry per
+``anchor_spacing`` seconds at most).
+
+The detector is a pure kernel over the filter's per-step outputs (:class:`StepOutputs`), so
+re-scoring many threshold settings never re-runs the filter: ``detect(params, outputs)`` is one
+``lax.scan``; every threshold is a traced array (vmap over settings compiles once). Rules can be
+switched off one by one (``rules`` mask) to build the baselines.
+
+:func:`detect_smooth` replaces each rule's indicator by a sigmoid of its margin at a
+temperature and the "any return" by a soft OR, giving a differentiable detection intensity per
+step; rule 5 uses the soft time since the last detection. As the temperature goes to zero it
+converges to :func:`detect`.
+
+Scoring is event based (:func:`score_events`): a detection inside ``[start - tol, end + tol]``
+of a true loop event is a true positive if it is the first for that event; any other detection
+is a false positive; events without a detection are false negatives.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxslam.association import Assoc
+
+ANCHORS = ("first", "nearest")
+RULES = 5
+TIME_SCALE = 10.0  # [s] per unit of temperature, for the smooth time margins
+DIST_SCALE = 1.0  # [m] per unit of temperature, for the smooth distance margin
+
+
+class DetectorParams(NamedTuple):
+    """Thresholds (all traced: sweeps and gradients need no recompilation)."""
+
+    dt1: Float[Array, ""]  # [s] no loop this soon after the start
+    dt2: Float[Array, ""]  # [s] minimum age of the anchor
+    dt3: Float[Array, ""]  # [s] no loop this soon after the last one
+    dist: Float[Array, ""]  # [m] absolute part of the deviation threshold
+    dist_fraction: Float[Array, ""]  # part proportional to the distance travelled
+    anchor_spacing: Float[Array, ""] = 5.0  # [s] between entries of the "nearest" buffer
+    rules: Bool[Array, " 5"] = (True, True, True, True, True)  # rule k+1 is used
+
+
+def default_detector(dtype=None) -> DetectorParams:
+    f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
+    # Chosen on simulated missions of all five scenarios (experiments/loops.py): dt3 must
+    # outlast a loop's re-observation phase, or one loop is reported several times.
+    return DetectorParams(
+        dt1=f(60.0),
+        dt2=f(120.0),
+        dt3=f(300.0),
+        dist=f(0.0),
+        dist_fraction=f(0.005),
+        anchor_spacing=f(5.0),
+        rules=jnp.ones(RULES, bool),
+    )
+
+
+class DetectorInputs(NamedTuple):
+    """What the detector reads of one filter step (a leading time axis in :func:`detect`)."""
+
+    t: Float[Array, ""]
+    xy: Float[Array, " 2"]  # estimated vehicle position the detector uses
+    kind: Int[Array, " M"]  # Assoc code of each return
+    slot: Int[Array, " M"]  # landmark slot fused with / started, else -1
+    first_t: Float[Array, " M"]  # the slot's first-observation time
+    first_xy: Float[Array, "M 2"]  # ... and the estimated vehicle position then
+
+
+def inputs_from_outputs(out) -> DetectorInputs:
+    """Detector inputs from :class:`jaxslam.filter.StepOutputs` (any leading axes)."""
+    return DetectorInputs(
+        t=out.t,
+        xy=out.detect_xy,
+        kind=out.assoc_kind,
+        slot=out.assoc_slot,
+        first_t=out.assoc_first_t,
+        first_xy=out.assoc_first_xy,
+    )
+
+
+class DetectorState(NamedTuple):
+    last_loop_t: Float[Array, ""]  # -inf before the first detection
+    travelled: Float[Array, ""]
+    prev_xy: Float[Array, " 2"]
+    started: Bool[Array, ""]  # prev_xy is set
+    anchor_xy: Float[Array, "N K 2"]  # "nearest" buffer (K = 0 for "first")
+    anchor_t: Float[Array, "N K"]  # +inf = empty entry
+    anchor_next: Int[Array, " N"]  # ring position of the next entry
+    last_stored_t: Float[Array, " N"]
+
+
+class Detection(NamedTuple):
+    detected: Bool[Array, ""]
+    t: Float[Array, ""]
+    xy: Float[Array, " 2"]
+    slot: Int[Array, ""]  # landmark slot that defines the loop (-1 if none)
+    return_index: Int[Array, ""]  # which return of the step
+    loop_start_t: Float[Array, ""]  # T_i
+    loop_start_xy: Float[Array, " 2"]  # [x_i, y_i]
+    deviation: Float[Array, ""]
+
+
+def init_detector(n_max: int, buffer: int = 8, dtype=None) -> DetectorState:
+    """A fresh detector for ``n_max`` landmark slots; ``buffer`` entries per slot for the
+    ``nearest`` anchor (pass 0 for ``first``)."""
+    dtype = dtype or jnp.asarray(1.0).dtype
+    return DetectorState(
+        last_loop_t=jnp.asarray(-jnp.inf, dtype),
+        travelled=jnp.zeros((), dtype),
+        prev_xy=jnp.zeros(2, dtype),
+        started=jnp.zeros((), bool),
+        anchor_xy=jnp.zeros((n_max, buffer, 2), dtype),
+        anchor_t=jnp.full((n_max, buffer), jnp.inf, dtype),
+        anchor_next=jnp.zeros(n_max, jnp.int32),
+        last_stored_t=jnp.full(n_max, -jnp.inf, dtype),
+    )
+
+
+def _anchors(params, state, inp, anchor):
+    """Per return: (anchor time, anchor xy, deviation, rule-2 ok) of its best anchor."""
+    m = inp.kind.shape[0]
+    if anchor == "first":
+        dev = _norm(inp.xy[None, :] - inp.first_xy)
+        return inp.first_t, inp.first_xy, dev, inp.t - inp.first_t >= params.dt2
+    s = jnp.clip(inp.slot, 0, state.anchor_t.shape[0] - 1)
+    a_t, a_xy = state.anchor_t[s], state.anchor_xy[s]  # (M, K), (M, K, 2)
+    rule2_on = jnp.asarray(params.rules, bool)[1]
+    old = jnp.isfinite(a_t) & ((inp.t - a_t >= params.dt2) | ~rule2_on)
+    dev = _norm(inp.xy[None, None, :] - a_xy)
+    best = jnp.argmin(jnp.where(old, dev, jnp.inf), axis=1)
+    idx = jnp.arange(m)
+    return a_t[idx, best], a_xy[idx, best], dev[idx, best], jnp.any(old, axis=1)
+
+
+def _norm(v):
+    # sqrt guarded at 0 so gradients stay finite
+    sq = jnp.sum(v * v, axis=-1)
+    safe = jnp.where(sq > 0, sq, 1.0)
+    return jnp.where(sq > 0, jnp.sqrt(safe), 0.0)
+
+
+def _advance(state: DetectorState, inp: DetectorInputs, params, anchor) -> DetectorState:
+    """Path length and the ``nearest`` buffer after this step's returns."""
+    step_len = jnp.where(state.started, _norm(inp.xy - state.prev_xy), 0.0)
+    state = state._replace(
+        travelled=state.travelled + step_len, prev_xy=inp.xy, started=jnp.ones((), bool)
+    )
+    if anchor == "first" or state.anchor_t.shape[1] == 0:
+        return state
+    n, k = state.anchor_t.shape
+    new = inp.kind == Assoc.NEW
+    fused = inp.kind == Assoc.FUSED
+    s_new = jnp.where(new, inp.slot, n)  # n: dropped by the scatter
+    # A (re)started slot forgets what it held.
+    anchor_t = state.anchor_t.at[s_new].set(jnp.inf, mode="drop")
+    anchor_next = state.anchor_next.at[s_new].set(0, mode="drop")
+    last = state.last_stored_t.at[s_new].set(-jnp.inf, mode="drop")
+    s = jnp.clip(inp.slot, 0, n - 1)
+    store = (new | fused) & (inp.slot >= 0) & (inp.t - last[s] >= params.anchor_spacing)
+    s_store = jnp.where(store, inp.slot, n)
+    pos = anchor_next[s]
+    anchor_t = anchor_t.at[s_store, pos].set(inp.t, mode="drop")
+    anchor_xy = state.anchor_xy.at[s_store, pos].set(
+        jnp.broadcast_to(inp.xy, (inp.kind.shape[0], 2)), mode="drop"
+    )
+    anchor_next = anchor_next.at[s_store].set((pos + 1) % k, mode="drop")
+    last = last.at[s_store].set(inp.t, mode="drop")
+    return state._replace(
+        anchor_xy=anchor_xy, anchor_t=anchor_t, anchor_next=anchor_next, last_stored_t=last
+    )
+
+
+def detector_step(
+    params: DetectorParams, state: DetectorState, inp: DetectorInputs, *, anchor: str = "first"
+) -> tuple[DetectorState, Detection]:
+    """Apply the five rules to one step's returns; then update the path length and buffers."""
+    if anchor not in ANCHORS:
+        raise ValueError(f"unknown anchor {anchor!r}; expected one of {ANCHORS}")
+    on = jnp.asarray(params.rules, bool)
+    a_t, a_xy, dev, r2 = _anchors(params, state, inp, anchor)
+    threshold = params.dist + params.dist_fraction * state.travelled
+    r1 = inp.t >= params.dt1
+    r3 = (inp.kind == Assoc.FUSED) & (inp.slot >= 0)
+    r4 = dev <= threshold
+    r5 = inp.t - state.last_loop_t >= params.dt3
+    ok = (
+        (r2 | ~on[1])
+        & (r3 | ~on[2])
+        & (r4 | ~on[3])
+        & (inp.slot >= 0)
+        & ((r1 | ~on[0]) & (r5 | ~on[4]))
+    )
+    i = jnp.argmin(jnp.where(ok, dev, jnp.inf)).astype(jnp.int32)
+    detected = jnp.any(ok)
+    det = Detection(
+        detected=detected,
+        t=inp.t,
+        xy=inp.xy,
+        slot=jnp.where(detected, inp.slot[i], -1).astype(jnp.int32),
+        return_index=jnp.where(detected, i, -1).astype(jnp.int32),
+        loop_start_t=a_t[i],
+        loop_start_xy=a_xy[i],
+        deviation=dev[i],
+    )
+    state = state._replace(last_loop_t=jnp.where(detected, inp.t, state.last_loop_t))
+    return _advance(state, inp, params, anchor), det
+
+
+@partial(jax.jit, static_argnames=("n_max", "anchor", "buffer"))
+def detect(
+    params: DetectorParams,
+    inputs: DetectorInputs,
+    *,
+    n_max: int,
+    anchor: str = "first",
+    buffer: int = 8,
+) -> Detection:
+    """Run the hard detector over a whole mission (inputs with a leading time axis)."""
+    dtype = inputs.xy.dtype
+    params = jax.tree.map(lambda x: jnp.asarray(x).astype(_param_dtype(x, dtype)), params)
+    state = init_detector(n_max, buffer if anchor == "nearest" else 0, dtype)
+    _, det = jax.lax.scan(partial(detector_step, params, anchor=anchor), state, inputs)
+    return det
+
+
+def _param_dtype(x, dtype):
+    return bool if jnp.asarray(x).dtype == bool else dtype
+
+
+# ---------------------------------------------------------------------------------------------
+# Smooth detector
+
+
+class _SmoothState(NamedTuple):
+    since_loop: Float[Array, ""]  # soft time since the last detection
+    prev_t: Float[Array, ""]
+    hard: DetectorState  # path length and buffers (independent of the thresholds' smoothing)
+
+
+def _sig(margin, scale, temperature):
+    return jax.nn.sigmoid(margin / (scale * temperature))
+
+
+def smooth_step(params, temperature, state: _SmoothState, inp: DetectorInputs, *, anchor):
+    on = jnp.asarray(params.rules, bool)
+    hard = state.hard
+    threshold = params.dist + params.dist_fraction * hard.travelled
+    since = state.since_loop + (inp.t - state.prev_t)
+
+    def soft(flag, value):  # a switched-off rule is always satisfied
+        return jnp.where(flag, value, 1.0)
+
+    if anchor == "first":
+        age = inp.t - inp.first_t
+        dev = _norm(inp.xy[None, :] - inp.first_xy)
+        per_return = soft(on[1], _sig(age - params.dt2, TIME_SCALE, temperature)) * soft(
+            on[3], _sig(threshold - dev, DIST_SCALE, temperature)
+        )
+    else:
+        s = jnp.clip(inp.slot, 0, hard.anchor_t.shape[0] - 1)
+        a_t, a_xy = hard.anchor_t[s], hard.anchor_xy[s]
+        filled = jnp.isfinite(a_t)
+        age = jnp.where(filled, inp.t - a_t, -1e6)
+        dev = _norm(inp.xy[None, None, :] - a_xy)
+        per_entry = soft(on[1], _sig(age - params.dt2, TIME_SCALE, temperature)) * soft(
+            on[3], _sig(threshold - dev, DIST_SCALE, temperature)
+        )
+        per_return = jnp.max(jnp.where(filled, per_entry, 0.0), axis=1)
+    fused = (inp.kind == Assoc.FUSED) & (inp.slot >= 0)
+    usable = jnp.where(on[2], fused, inp.slot >= 0)
+    q = jnp.where(usable, per_return, 0.0)
+    p_any = 1.0 - jnp.prod(1.0 - q)
+    p = (
+        p_any
+        * soft(on[0], _sig(inp.t - params.dt1, TIME_SCALE, temperature))
+        * soft(on[4], _sig(since - params.dt3, TIME_SCALE, temperature))
+    )
+    state = _SmoothState(
+        since_loop=(1.0 - p) * since, prev_t=inp.t, hard=_advance(hard, inp, params, anchor)
+    )
+    return state, p
+
+
+@partial(jax.jit, static_argnames=("anchor", "buffer", "n_max"))
+def detect_smooth(
+    params: DetectorParams,
+    inputs: DetectorInputs,
+    temperature: Float[Array, ""],
+    *,
+    n_max: int,
+    anchor: str = "first",
+    buffer: int = 8,
+) -> Float[Array, " T"]:
+    """Differentiable detection intensity in [0, 1] per step; -> :func:`detect` as
+    ``temperature -> 0``. Time margins are scaled by 10 s and distances by 1 m per unit."""
+    dtype = inputs.xy.dtype
+    params = jax.tree.map(lambda x: jnp.asarray(x).astype(_param_dtype(x, dtype)), params)
+    hard = init_detector(n_max, buffer if anchor == "nearest" else 0, dtype)
+    state = _SmoothState(jnp.asarray(1e6, dtype), jnp.asarray(inputs.t[0], dtype), hard)
+    step = partial(smooth_step, params, jnp.asarray(temperature, dtype), anchor=anchor)
+    _, p = jax.lax.scan(step, state, inputs)
+    return p
+
+
+# ---------------------------------------------------------------------------------------------
+# Event-based scoring
+
+
+class Score(NamedTuple):
+    tp: Int[Array, ""]
+    fp: Int[Array, ""]
+    fn: Int[Array, ""]
+    precision: Float[Array, ""]
+    recall: Float[Array, ""]
+    f1: Float[Array, ""]
+
+
+def _padded(events, event_valid):
+    events = jnp.asarray(events).reshape(-1, 2)
+    if event_valid is None:
+        event_valid = jnp.ones(events.shape[0], bool)
+    if events.shape[0] == 0:  # no events: one masked-out placeholder keeps shapes non-empty
+        return jnp.zeros((1, 2), events.dtype), jnp.zeros(1, bool)
+    return events, jnp.asarray(event_valid, bool)
+
+
+def _windows(events, event_valid, tol):
+    lo = events[:, 0] - tol
+    hi = events[:, 1] + tol
+    return lo, hi, event_valid
+
+
+def score_events(
+    detected: Bool[Array, " T"],
+    t: Float[Array, " T"],
+    events: Float[Array, "E 2"],
+    event_valid: Bool[Array, " E"] | None = None,
+    tol: float | Array = 15.0,
+) -> Score:
+    """Event-based precision / recall / F1 (traced; events padded to a fixed E with a mask).
+
+    A detection belongs to the earliest event whose window ``[start - tol, end + tol]`` holds
+    it; an event with at least one detection is a true positive (its first detection), every
+    other detection is a false positive, an event without one is a false negative. Precision
+    with no detections and recall with no events are 1 (nothing claimed, nothing missed).
+    """
+    events, event_valid = _padded(events, event_valid)
+    lo, hi, valid = _windows(events, event_valid, tol)
+    inside = valid[None, :] & (t[:, None] >= lo[None, :]) & (t[:, None] <= hi[None, :])
+    first = jnp.argmax(inside, axis=1)
+    assigned = detected & jnp.any(inside, axis=1)
+    hit = jnp.zeros(events.shape[0], bool).at[first].max(assigned)
+    tp = jnp.sum(hit & valid).astype(jnp.int32)
+    n_det = jnp.sum(detected).astype(jnp.int32)
+    n_ev = jnp.sum(valid).astype(jnp.int32)
+    fp, fn = n_det - tp, n_ev - tp
+    precision = jnp.where(n_det > 0, tp / jnp.maximum(n_det, 1), 1.0)
+    recall = jnp.where(n_ev > 0, tp / jnp.maximum(n_ev, 1), 1.0)
+    f1 = jnp.where(n_det + n_ev > 0, 2 * tp / jnp.maximum(n_det + n_ev, 1), 1.0)
+    return Score(tp, fp, fn, precision, recall, f1)
+
+
+def smooth_f1(
+    intensity: Float[Array, " T"],
+    t: Float[Array, " T"],
+    events: Float[Array, "E 2"],
+    event_valid: Bool[Array, " E"] | None = None,
+    tol: float | Array = 15.0,
+) -> Float[Array, ""]:
+    """Smooth counterpart of F1: soft true positives ``sum_e 1 - prod_{t in W_e} (1 - p_t)``,
+    soft detections ``sum_t p_t``; F1 = 2 TP / (detections + events)."""
+    events, event_valid = _padded(events, event_valid)
+    lo, hi, valid = _windows(events, event_valid, tol)
+    inside = valid[None, :] & (t[:, None] >= lo[None, :]) & (t[:, None] <= hi[None, :])
+    log_miss = jnp.sum(
+        jnp.where(inside, jnp.log1p(-jnp.clip(intensity, 0.0, 1 - 1e-7))[:, None], 0), 0
+    )
+    tp = jnp.sum(jnp.where(valid, 1.0 - jnp.exp(log_miss), 0.0))
+    n_det = jnp.sum(intensity)
+    n_ev = jnp.sum(valid)
+    return 2 * tp / jnp.maximum(n_det + n_ev, 1e-9)
+
+
+def detections_table(det: Detection) -> dict[str, np.ndarray]:
+    """The detected steps of a (numpy-converted) :class:`Detection` as columns for loops.csv."""
+    d = jax.tree.map(np.asarray, det)
+    k = np.flatnonzero(d.detected)
+    return {
+        "t": d.t[k],
+        "x": d.xy[k, 0],
+        "y": d.xy[k, 1],
+        "landmark": d.slot[k],
+        "loop_start_t": d.loop_start_t[k],
+        "loop_start_x": d.loop_start_xy[k, 0],
+        "loop_start_y": d.loop_start_xy[k, 1],
+        "deviation": d.deviation[k],
+    }
