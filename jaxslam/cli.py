@@ -18,6 +18,7 @@ import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from jaxslam import config as config_mod
@@ -167,10 +168,20 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
             for j, xy, c in zip(active, lm_xy, lm_cov, strict=True)
         ),
     )
+    loops, loop_report, loop_xy = _detect_loops(result, cfg)
     _write_csv(
         out_dir / "loops.csv",
         ["t", "x", "y", "landmark", "loop_start_t", "loop_start_x", "loop_start_y", "deviation"],
-        [],
+        (
+            [
+                repr(float(loops["t"][i])),
+                *_fmt([loops["x"][i], loops["y"][i]]),
+                int(loops["landmark"][i]),
+                repr(float(loops["loop_start_t"][i])),
+                *_fmt([loops["loop_start_x"][i], loops["loop_start_y"][i], loops["deviation"][i]]),
+            ]
+            for i in range(len(loops["t"]))
+        ),
     )
     # associations.csv: one row per sonar return of the log, in file order.
     kinds = {int(k): k.name.lower() for k in Assoc}
@@ -228,6 +239,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
             "invalid_in_filter": int(c.invalid),  # non-finite or non-positive range
             "nonfinite_in_log": info.nonfinite,
         },
+        "loops": loop_report,
         "status": int(fin.status),
         "run_time_s": result.run_time,
         "run_time_note": "one batched call for all logs of this run, compilation included",
@@ -266,8 +278,52 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
         truth_xy=truth_xy,
         true_landmarks=true_lm,
         dead_reckoning_xy=dr_pose[:, :2],
+        loop_landmarks=loop_xy,
     )
     return report
+
+
+def _detect_loops(result, cfg: dict):
+    """The five-rule detector over this log's filter outputs: (loops.csv columns in log time,
+    report entry, final map position of the landmark that defines each loop)."""
+    import jax.numpy as jnp
+
+    from jaxslam import loop_closure
+
+    info, o, fin = result.info, result.outputs, result.final
+    d = cfg["detector"]
+    dtype = o.pose.dtype
+    inputs = jax.tree.map(jnp.asarray, loop_closure.inputs_from_outputs(o))
+    det = loop_closure.detect(
+        config_mod.detector_params(cfg, dtype),
+        inputs,
+        n_max=int(fin.active.shape[0]),
+        anchor=d["anchor"],
+        buffer=d["buffer"],
+    )
+    table = loop_closure.detections_table(det)
+    offset = float(info.t[0]) - float(o.t[0]) if result.steps else 0.0  # filter t -> log t
+    table["t"] = table["t"] + offset
+    table["loop_start_t"] = table["loop_start_t"] + offset
+    landmarks = fin.mean[5:].reshape(-1, 2)
+    loop_xy = landmarks[table["landmark"]].astype(float) if len(table["t"]) else None
+    report = {
+        "detections": int(len(table["t"])),
+        "anchor": d["anchor"],
+        "settings": {k: d[k] for k in ("dt1", "dt2", "dt3", "dist", "dist_fraction")},
+    }
+    gt = result.log.loops_gt
+    if gt is not None:
+        events = np.stack([gt["start"], gt["end"]], axis=1).reshape(-1, 2)
+        score = loop_closure.score_events(
+            jnp.asarray(table["t"] >= -np.inf),
+            jnp.asarray(table["t"]),
+            jnp.asarray(events),
+            tol=d["tol"],
+        )
+        report["score"] = {k: float(v) for k, v in score._asdict().items()}
+        report["true_events"] = int(len(events))
+    return table, report, loop_xy
 
 
 def _warnings(report: dict) -> list[str]:

@@ -10,6 +10,9 @@ Every setting, its default and its unit (SI, radians; process sigmas per sqrt(se
                 "r_vel": [0.02, 0.02]},
       "association": {"method": "nn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
                       "max_nodes": 1000, "tentative_window": 0.0},
+      "detector": {"dt1": 60.0, "dt2": 120.0, "dt3": 300.0, "dist": 0.0,
+                   "dist_fraction": 0.005, "anchor": "nearest", "anchor_spacing": 5.0,
+                   "buffer": 8, "tol": 15.0},
       "filter": {"n_max": 256, "m_max": null, "dt": null, "dtype": "float64",
                  "initial_std": [0.1, 0.1, 0.01745, 0.05, 0.05]},
       "sim": {... any field of jaxslam.sim.SimConfig ...}
@@ -25,6 +28,7 @@ import copy
 import dataclasses
 import json
 import math
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +36,7 @@ import jax.numpy as jnp
 
 from jaxslam.association import METHODS
 from jaxslam.filter import FilterParams, NoiseParams
+from jaxslam.loop_closure import ANCHORS, DetectorParams
 from jaxslam.sim import SimConfig
 
 _DEG = math.radians(1.0)
@@ -53,6 +58,17 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "max_nodes": 1000,
         "tentative_window": 0.0,
     },
+    "detector": {
+        "dt1": 60.0,
+        "dt2": 120.0,
+        "dt3": 300.0,
+        "dist": 0.0,
+        "dist_fraction": 0.005,
+        "anchor": "nearest",
+        "anchor_spacing": 5.0,
+        "buffer": 8,
+        "tol": 15.0,
+    },
     "filter": {
         "n_max": 256,
         "m_max": None,
@@ -68,6 +84,12 @@ HELP = {
     "association": (
         f"method one of {METHODS}; chi-square gate probabilities (2 dof); max_nodes: JCBB "
         "work bound per step; tentative_window [s]: drop landmarks not re-observed (0: off)"
+    ),
+    "detector": (
+        "loop-closure rules (jaxslam.loop_closure): dt1, dt2, dt3 [s]; deviation threshold "
+        "dist [m] + dist_fraction * distance travelled; anchor 'first' (the paper) or "
+        "'nearest'; anchor_spacing [s] and buffer (entries per landmark) of 'nearest'; tol [s] "
+        "of the event scoring"
     ),
     "filter": "capacities (n_max landmarks, m_max returns per step), grid dt [s], dtype",
     "sim": "simulator settings (jaxslam.sim.SimConfig)",
@@ -157,6 +179,16 @@ def _validate(cfg: dict, where: str) -> None:
         raise ConfigError(f"{where}: 'association.max_nodes' must be at least 1")
     if a["tentative_window"] < 0:
         raise ConfigError(f"{where}: 'association.tentative_window' must be >= 0 (0: off)")
+    d = cfg["detector"]
+    for key in ("dt1", "dt2", "dt3", "dist", "dist_fraction", "tol"):
+        if d[key] < 0:
+            raise ConfigError(f"{where}: 'detector.{key}' must be >= 0, got {d[key]!r}")
+    if d["anchor"] not in ANCHORS:
+        raise ConfigError(f"{where}: 'detector.anchor' must be one of {ANCHORS}")
+    if d["anchor_spacing"] <= 0 or d["buffer"] < 1:
+        raise ConfigError(
+            f"{where}: 'detector.anchor_spacing' must be positive and 'detector.buffer' >= 1"
+        )
     f = cfg["filter"]
     if f["n_max"] < 1:
         raise ConfigError(f"{where}: 'filter.n_max' must be at least 1")
@@ -220,6 +252,23 @@ def filter_params(cfg: dict, dtype=None) -> FilterParams:
         new_landmark_prob=f(a["new_landmark_prob"]),
         max_nodes=jnp.asarray(a["max_nodes"], jnp.int32),
         tentative_window=f(a["tentative_window"]),
+    )
+
+
+def detector_params(cfg: dict, dtype=None) -> DetectorParams:
+    """Traced loop-detector thresholds from a merged config (anchor and buffer are static:
+    ``cfg['detector']['anchor']``, ``cfg['detector']['buffer']``)."""
+    dtype = dtype or cfg["filter"]["dtype"]
+    d = cfg["detector"]
+    f = partial(jnp.asarray, dtype=dtype)
+    return DetectorParams(
+        dt1=f(d["dt1"]),
+        dt2=f(d["dt2"]),
+        dt3=f(d["dt3"]),
+        dist=f(d["dist"]),
+        dist_fraction=f(d["dist_fraction"]),
+        anchor_spacing=f(d["anchor_spacing"]),
+        rules=jnp.ones(5, bool),
     )
 
 

@@ -132,6 +132,10 @@ def test_bad_config_key_is_one_line_and_writes_nothing(tmp_path, capsys):
         ('{"filter": {"n_max": 2.5}}', "filter.n_max"),
         ('{"filter": ', "row 1"),
         ('{"bogus": {}}', "bogus"),
+        ('{"detector": {"anchor": "last"}}', "detector.anchor"),
+        ('{"detector": {"dt3": -5}}', "detector.dt3"),
+        ('{"association": {"max_nodes": 0}}', "association.max_nodes"),
+        ('{"association": {"tentative_window": -1}}', "association.tentative_window"),
     ],
 )
 def test_bad_configs_fail_with_one_line(tmp_path, capsys, content, problem):
@@ -264,3 +268,41 @@ def test_bench_subcommand_forwards_to_the_experiment_script():
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "--full" in proc.stdout and "dynamax" in proc.stdout
+
+
+def test_run_detects_the_loop_of_a_one_loop_log_in_the_logs_own_time(tmp_path):
+    """A whole one_loop mission, its clock shifted by 5000 s: loops.csv holds the detection in
+    log time, inside the true event, with a consistent anchor; report.json scores it."""
+    cfg = sim.SimConfig()
+    m = sim.simulate_jit(jax.random.key(1), "one_loop", cfg)
+    log = sim.mission_to_log(m, "one_loop", 1, cfg)
+    shift = 5000.0
+
+    def shifted(table):
+        return None if table is None else {**table, "t": table["t"] + shift}
+
+    log = io.MissionLog(
+        name="loop",
+        meta={**log.meta, "name": "loop"},
+        initial_pose=log.initial_pose,
+        imu=shifted(log.imu),
+        compass=shifted(log.compass),
+        dvl=shifted(log.dvl),
+        sonar=shifted(log.sonar),
+        groundtruth=shifted(log.groundtruth),
+        landmarks=log.landmarks,
+        loops_gt={"start": log.loops_gt["start"] + shift, "end": log.loops_gt["end"] + shift},
+    )
+    io.write_log(tmp_path / "loop", log)
+    assert cli.main(["run", str(tmp_path / "loop"), "--out", str(tmp_path / "out")]) == 0
+    out = tmp_path / "out" / "loop"
+    loops = np.atleast_2d(np.loadtxt(out / "loops.csv", delimiter=",", skiprows=1))
+    assert loops.shape[0] >= 1 and loops.shape[1] == 8
+    t, x, y, _, t0, x0, y0, dev = loops.T
+    lo, hi = log.loops_gt["start"] - 15.0, log.loops_gt["end"] + 15.0
+    assert np.all((t[:, None] >= lo) & (t[:, None] <= hi))  # every detection is a true loop
+    assert np.all(t - t0 >= 120.0) and np.all(t0 >= shift)  # rule 2, in log time
+    np.testing.assert_allclose(np.hypot(x - x0, y - y0), dev, atol=1e-6)
+    report = json.loads((out / "report.json").read_text())
+    assert report["loops"]["detections"] == loops.shape[0]
+    assert report["loops"]["score"]["tp"] == len(log.loops_gt["start"])
