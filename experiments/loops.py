@@ -1,0 +1,247 @@
+"""Loop-closure detection over Monte-Carlo missions: the five rules against baselines and an
+oracle, per scenario, nominal and realistic sensors.
+
+    python experiments/loops.py                    # 100 missions per scenario and sensor set
+    python experiments/loops.py --missions 10      # a quick look
+
+For every mission: simulate (jaxslam.sim), filter once (jaxslam.filter, ICNN association,
+tentative landmarks), then score every detector variant on the filter's per-step outputs
+(the filter is not re-run per variant) against the simulator's true loop events
+(event-based, tol 15 s):
+- five rules, anchor ``first`` (the paper, exactly) and ``nearest``;
+- baseline "re-observation": any return fused with a landmark first seen >= dt2 ago (rule 3
+  with the age of rule 2), rule 5 kept so that one loop is not reported every step;
+- baseline "deviation": the estimated position within the rule-4 distance of the estimated
+  track >= dt2 ago (no sonar at all), rule 5 kept likewise;
+- oracle: the five rules (anchor ``nearest``) on the true poses and true associations, which
+  shows how much of the gap is the rules and how much the estimate.
+
+Writes experiments/results/loops.json, loops.png and prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from jaxslam import batching, sim  # noqa: E402
+from jaxslam import loop_closure as lc  # noqa: E402
+from jaxslam.association import Assoc  # noqa: E402
+from jaxslam.filter import default_params, init_belief, run_filter  # noqa: E402
+
+INITIAL_STD = (0.1, 0.1, np.deg2rad(1.0), 0.05, 0.05)
+VARIANTS = ("five_rules_first", "five_rules_nearest", "reobservation", "deviation", "oracle")
+
+
+def oracle_inputs(mission: sim.SimMission) -> lc.DetectorInputs:
+    """Detector inputs from the truth: true positions and true landmark identities (a return
+    of an id seen before is FUSED with it, the first one is NEW)."""
+    inp = jax.tree.map(np.asarray, mission.inputs)
+    t = np.asarray(mission.t)
+    xy = np.asarray(mission.true_pose)[:, :2]
+    ids = np.where(inp.sonar_valid, inp.sonar_id, -1)
+    kind = np.zeros(ids.shape, np.int32)
+    first_t = np.zeros(ids.shape)
+    first_xy = np.zeros(ids.shape + (2,))
+    seen: dict[int, int] = {}
+    for k, j in zip(*np.nonzero(ids >= 0), strict=True):
+        lid = int(ids[k, j])
+        if lid not in seen:
+            seen[lid] = k
+            kind[k, j] = Assoc.NEW
+        else:
+            kind[k, j] = Assoc.FUSED
+        first_t[k, j] = t[seen[lid]]
+        first_xy[k, j] = xy[seen[lid]]
+    return lc.DetectorInputs(
+        jnp.asarray(t),
+        jnp.asarray(xy),
+        jnp.asarray(kind),
+        jnp.asarray(ids),
+        jnp.asarray(first_t),
+        jnp.asarray(first_xy),
+    )
+
+
+def deviation_baseline(t, xy, params: dict) -> np.ndarray:
+    """Detections (bool per step) of "the track comes back within the rule-4 distance of where
+    it was >= dt2 ago", with rules 1 and 5; the track is subsampled to 1 s for the search."""
+    t, xy = np.asarray(t), np.asarray(xy)
+    stride = max(1, int(round(1.0 / max(np.median(np.diff(t)), 1e-9))))
+    ts, xys = t[::stride], xy[::stride]
+    travelled = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    out = np.zeros(t.shape, bool)
+    last = -np.inf
+    for k in range(t.size):
+        if t[k] < params["dt1"] or t[k] - last < params["dt3"]:
+            continue
+        old = ts <= t[k] - params["dt2"]
+        if not old.any():
+            continue
+        threshold = params["dist"] + params["dist_fraction"] * travelled[max(k - 1, 0)]
+        if np.min(np.hypot(*(xys[old] - xy[k]).T)) <= threshold:
+            out[k] = True
+            last = t[k]
+    return out
+
+
+def _settings(rules) -> lc.DetectorParams:
+    return lc.default_detector(jnp.float64)._replace(rules=jnp.asarray(rules))
+
+
+@partial(jax.jit, static_argnames=("n_max", "mode"))
+def _filter_batch(params, belief0, inputs, n_max, mode):
+    run = partial(run_filter, params, association="icnn")
+    return batching.over_missions(run, mode)(belief0, inputs)[1]
+
+
+def run(missions: int, chunk: int, n_max: int, seed: int) -> dict:
+    params = default_params(jnp.float64)._replace(tentative_window=jnp.asarray(15.0))
+    settings = {k: float(v) for k, v in lc.default_detector()._asdict().items() if k != "rules"}
+    rows = []
+    for realistic in (False, True):
+        cfg = sim.SimConfig(realistic=realistic)
+        for scenario in sim.SCENARIOS:
+            t0 = time.perf_counter()
+            counts = {v: np.zeros(3, int) for v in VARIANTS}  # tp, fp, fn
+            detections = {v: [] for v in VARIANTS}
+            n_events = []
+            for start in range(0, missions, chunk):
+                idx = np.arange(start, min(missions, start + chunk))
+                keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
+                batch = sim.simulate_batch(keys, scenario, cfg)
+                b0 = jax.vmap(lambda p: init_belief(p, jnp.asarray(INITIAL_STD), n_max))(
+                    batch.initial_pose
+                )
+                out = _filter_batch(
+                    params, b0, batch.inputs, n_max, batching.resolve("auto", n_max)
+                )
+                inputs = lc.inputs_from_outputs(out)
+                det = {}
+                for name, anchor, rules in (
+                    ("five_rules_first", "first", [True] * 5),
+                    ("five_rules_nearest", "nearest", [True] * 5),
+                    ("reobservation", "first", [False, True, True, False, True]),
+                ):
+                    fn = jax.vmap(
+                        lambda i, a=anchor, r=rules: lc.detect(
+                            _settings(r), i, n_max=n_max, anchor=a
+                        )
+                    )
+                    det[name] = np.asarray(fn(inputs).detected)
+                for b in range(idx.size):
+                    mission = jax.tree.map(lambda a, b=b: a[b], batch)
+                    truth = sim.mission_loop_truth(mission, cfg)
+                    t = np.asarray(mission.t)
+                    oracle = lc.detect(
+                        _settings([True] * 5), oracle_inputs(mission), n_max=512, anchor="nearest"
+                    )
+                    per = {
+                        **{k: v[b] for k, v in det.items()},
+                        "deviation": deviation_baseline(t, np.asarray(out.detect_xy[b]), settings),
+                        "oracle": np.asarray(oracle.detected),
+                    }
+                    n_events.append(len(truth.events))
+                    for name, d in per.items():
+                        s = lc.score_events(
+                            jnp.asarray(d), jnp.asarray(t), jnp.asarray(truth.events), tol=15.0
+                        )
+                        counts[name] += [int(s.tp), int(s.fp), int(s.fn)]
+                        detections[name].append(int(np.sum(d)))
+            for name in VARIANTS:
+                tp, fp, fn = counts[name]
+                row = {
+                    "scenario": scenario,
+                    "realistic": realistic,
+                    "variant": name,
+                    "missions": missions,
+                    "events_per_mission": float(np.mean(n_events)),
+                    "detections_per_mission": float(np.mean(detections[name])),
+                    "tp": int(tp),
+                    "fp": int(fp),
+                    "fn": int(fn),
+                    "precision": tp / max(tp + fp, 1) if tp + fp else 1.0,
+                    "recall": tp / max(tp + fn, 1) if tp + fn else 1.0,
+                    "f1": 2 * tp / max(2 * tp + fp + fn, 1) if 2 * tp + fp + fn else 1.0,
+                    "seconds": time.perf_counter() - t0,
+                }
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    return {"settings": settings, "n_max": n_max, "association": "icnn", "rows": rows}
+
+
+def table(results: dict) -> str:
+    out = [
+        f"Settings: {results['settings']}; ICNN association, tentative landmarks (15 s).",
+        "",
+        "| scenario | sensors | variant | events / mission | detections / mission | precision "
+        "| recall | F1 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results["rows"]:
+        out.append(
+            f"| {r['scenario']} | {'realistic' if r['realistic'] else 'nominal'} | "
+            f"{r['variant']} | {r['events_per_mission']:.2f} | {r['detections_per_mission']:.2f} | "
+            f"{r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} |"
+        )
+    return "\n".join(out)
+
+
+def figure(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    width = 0.16
+    for ax, realistic in zip(axes, (False, True), strict=True):
+        rows = [r for r in results["rows"] if r["realistic"] == realistic]
+        scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+        for i, v in enumerate(VARIANTS):
+            f1 = [
+                next(r["f1"] for r in rows if r["scenario"] == s and r["variant"] == v)
+                for s in scenarios
+            ]
+            ax.bar(np.arange(len(scenarios)) + (i - 2) * width, f1, width, label=v)
+        ax.set_xticks(np.arange(len(scenarios)), scenarios, rotation=20)
+        ax.set_title(f"{'realistic' if realistic else 'nominal'} sensors")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].set_ylabel("event F1")
+    axes[1].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--missions", type=int, default=100)
+    ap.add_argument("--chunk", type=int, default=20)
+    ap.add_argument("--n-max", type=int, default=128)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    results = run(args.missions, args.chunk, args.n_max, args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "loops.json").write_text(json.dumps(results, indent=2))
+    figure(results, out / "loops.png")
+    print(table(results))
+    print(f"wrote {out / 'loops.json'}")
+
+
+if __name__ == "__main__":
+    main()
