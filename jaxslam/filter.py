@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from jaxslam import models
+from jaxslam import loop_closure, models
 from jaxslam.association import Assoc, associate, gate
 
 # ---------------------------------------------------------------------------------------------
@@ -137,6 +137,7 @@ class StepOutputs(NamedTuple):
     assoc_first_t: Float[Array, " M"]  # first-observation time of each return's slot
     assoc_first_xy: Float[Array, "M 2"]  # ... and the estimated vehicle position then
     detect_xy: Float[Array, " 2"]  # estimated position before the sonar update (loop detector)
+    loop_detected: Bool[Array, ""]  # a loop was detected (gate mode only; else False)
     nis_nav: Float[Array, ""]
     dof_nav: Int[Array, ""]
     nis_sonar: Float[Array, ""]
@@ -462,6 +463,28 @@ def step(
     params: FilterParams, belief: Belief, inputs: StepInputs, *, association: str = "nn"
 ) -> tuple[Belief, StepOutputs]:
     """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks."""
+    belief, out, _ = _step(params, belief, inputs, association, None)
+    return belief, out
+
+
+def gated_step(
+    params: FilterParams,
+    detector: loop_closure.DetectorParams,
+    carry: tuple[Belief, loop_closure.DetectorState],
+    inputs: StepInputs,
+    *,
+    association: str = "nn",
+    anchor: str = "first",
+) -> tuple[tuple[Belief, loop_closure.DetectorState], StepOutputs]:
+    """:func:`step` with the loop detector in ``gate`` mode: a return associated with a
+    landmark first seen more than ``dt2`` ago is fused only at a detected loop and for ``dt3``
+    seconds after it (the loop's re-observation phase); otherwise it is rejected."""
+    belief, state = carry
+    belief, out, state = _step(params, belief, inputs, association, (detector, state, anchor))
+    return (belief, state), out
+
+
+def _step(params, belief, inputs, association, loop):
     noise = params.noise
     belief = predict(noise, belief, inputs.control, inputs.dt)
     belief, nis_nav, dof_nav, ll_nav = update_nav(
@@ -485,6 +508,9 @@ def step(
         r_bearing=noise.r_bearing,
         max_nodes=params.max_nodes,
     )
+    loop_detected = jnp.zeros((), bool)
+    if loop is not None:
+        assoc, loop_detected, loop = _loop_gate(belief, assoc, detect_xy, loop)
     fuse = assoc.kind == Assoc.FUSED
     belief, nis_sonar, dof_sonar, ll_sonar = update_sonar(
         noise, belief, gating, assoc.slot, fuse, z
@@ -539,6 +565,7 @@ def step(
         assoc_first_t=belief.first_seen_t[jnp.maximum(slot, 0)],
         assoc_first_xy=belief.first_seen_pose[jnp.maximum(slot, 0), 0:2],
         detect_xy=detect_xy,
+        loop_detected=loop_detected,
         nis_nav=nis_nav,
         dof_nav=dof_nav,
         nis_sonar=nis_sonar,
@@ -547,7 +574,28 @@ def step(
         n_landmarks=jnp.sum(belief.active).astype(jnp.int32),
         status=belief.status,
     )
-    return belief, out
+    return belief, out, None if loop is None else loop[1]
+
+
+def _loop_gate(belief: Belief, assoc, detect_xy, loop):
+    """Detect on this step's provisional associations, then drop the fusion of old landmarks
+    unless a loop is detected now or was within the last ``dt3`` seconds."""
+    detector, state, anchor = loop
+    slot = jnp.maximum(assoc.slot, 0)
+    inputs = loop_closure.DetectorInputs(
+        t=belief.t,
+        xy=detect_xy,
+        kind=assoc.kind,
+        slot=assoc.slot,
+        first_t=belief.first_seen_t[slot],
+        first_xy=belief.first_seen_pose[slot, 0:2],
+    )
+    state, det = loop_closure.detector_step(detector, state, inputs, anchor=anchor)
+    in_loop = det.detected | (belief.t - state.last_loop_t < detector.dt3)
+    old = (assoc.kind == Assoc.FUSED) & (belief.t - belief.first_seen_t[slot] > detector.dt2)
+    kind = jnp.where(old & ~in_loop, Assoc.REJECTED, assoc.kind).astype(jnp.int32)
+    assoc = assoc._replace(kind=kind, slot=jnp.where(old & ~in_loop, -1, assoc.slot))
+    return assoc, det.detected, (detector, state, anchor)
 
 
 def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
@@ -576,12 +624,19 @@ def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
             raise ValueError(f"StepInputs.{name} has shape {got}, expected {shape} (T={t})")
 
 
-@partial(jax.jit, static_argnames=("association", "throw"))
-def _run_filter_jit(params, belief0, inputs, association, throw):
+@partial(jax.jit, static_argnames=("association", "throw", "anchor", "buffer"))
+def _run_filter_jit(params, belief0, inputs, association, throw, loop_gate, anchor, buffer):
     if inputs.dt.ndim != 1:
         raise ValueError(f"inputs need one leading time axis; dt has shape {inputs.dt.shape}")
     _check_shapes(belief0, inputs)
-    final, out = jax.lax.scan(partial(step, params, association=association), belief0, inputs)
+    if loop_gate is None:
+        final, out = jax.lax.scan(partial(step, params, association=association), belief0, inputs)
+    else:
+        state0 = loop_closure.init_detector(
+            belief0.n_max, buffer if anchor == "nearest" else 0, belief0.mean.dtype
+        )
+        kernel = partial(gated_step, params, loop_gate, association=association, anchor=anchor)
+        (final, _), out = jax.lax.scan(kernel, (belief0, state0), inputs)
     if throw:
         final = eqx.error_if(final, final.status != 0, "jaxslam: filter status is not SUCCESSFUL")
     return final, out
@@ -609,6 +664,9 @@ def run_filter(
     *,
     association: str = "nn",
     throw: bool = False,
+    loop_gate: loop_closure.DetectorParams | None = None,
+    anchor: str = "first",
+    buffer: int = 8,
 ) -> tuple[Belief, StepOutputs]:
     """Run the EKF-SLAM over a whole mission: ``lax.scan(partial(step, params), belief0, inputs)``.
 
@@ -617,11 +675,21 @@ def run_filter(
     ``throw=True`` a non-zero status raises instead. Floating parameters and inputs are cast to
     the belief's dtype, so the caller picks float32 or float64 through ``init_belief``.
     Compiled once per shape, dtype and ``association``; jit, vmap and grad compose with it.
+
+    ``loop_gate`` (loop-detector thresholds) switches on the detector's ``gate`` mode (see
+    :func:`gated_step`; ``anchor`` and ``buffer`` as in :func:`jaxslam.loop_closure.detect`);
+    by default the filter fuses every association and loops are detected afterwards from the
+    outputs (``monitor`` mode).
     """
     dtype = jnp.asarray(belief0.mean).dtype
     params = _as_dtype(params, dtype)
     inputs = _as_dtype(inputs, dtype)
-    return _run_filter_jit(params, belief0, inputs, association, throw)
+    if loop_gate is not None:
+        loop_gate = loop_gate._replace(
+            **{k: jnp.asarray(v, dtype) for k, v in loop_gate._asdict().items() if k != "rules"},
+            rules=jnp.asarray(loop_gate.rules, bool),
+        )
+    return _run_filter_jit(params, belief0, inputs, association, throw, loop_gate, anchor, buffer)
 
 
 def no_sonar(inputs: StepInputs) -> StepInputs:

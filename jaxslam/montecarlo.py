@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxslam import batching, models, sim
+from jaxslam import batching, loop_closure, models, sim
 from jaxslam import filter as filt
 from jaxslam.association import Assoc
 
@@ -50,6 +50,7 @@ SCALARS = (
     "duplicates",  # returns of a mapped landmark that started a new one
     "assoc_precision",
     "assoc_recall",
+    "loops_detected",
 )
 
 
@@ -76,14 +77,28 @@ class MonteCarloResult(NamedTuple):
     compile_seconds: float
 
 
-def _scored_scan(params, belief0, inputs, true_pose, association):
-    def scored(belief, xs):
+def _scored_scan(params, belief0, inputs, true_pose, association, loop_gate=None, anchor="first"):
+    if loop_gate is None:
+        carry0 = belief0
+
+        def kernel(belief, inp):
+            return filt.step(params, belief, inp, association=association)
+    else:
+        state0 = loop_closure.init_detector(
+            belief0.n_max, 8 if anchor == "nearest" else 0, belief0.mean.dtype
+        )
+        carry0 = (belief0, state0)
+        kernel = partial(filt.gated_step, params, loop_gate, association=association, anchor=anchor)
+
+    def scored(carry, xs):
         inp, truth = xs
+        belief = carry if loop_gate is None else carry[0]
         ids = inp.sonar_id
         real = inp.sonar_valid & (ids >= 0)
         seen = belief.active[None, :] & (belief.label[None, :] == ids[:, None])
         mapped = real & jnp.any(seen, axis=1)
-        belief, out = filt.step(params, belief, inp, association=association)
+        carry, out = kernel(carry, inp)
+        belief = carry if loop_gate is None else carry[0]
         e = out.pose[:3] - truth[:3]
         e = e.at[2].set(models.wrap_angle(e[2]))
         c = out.pose_cov[:3, :3]
@@ -107,19 +122,22 @@ def _scored_scan(params, belief0, inputs, true_pose, association):
             e[0] ** 2 + e[1] ** 2,
             pairing,
             out.assoc_nodes,
+            out.loop_detected,
         )
-        return belief, ys
+        return carry, ys
 
-    return jax.lax.scan(scored, belief0, (inputs, true_pose))
+    final, ys = jax.lax.scan(scored, carry0, (inputs, true_pose))
+    return (final if loop_gate is None else final[0]), ys
 
 
-def _one_mission(params, key, scenario, sim_config, n_max, association, initial_std):
+def _one_mission(packed, key, scenario, sim_config, n_max, association, initial_std, anchor):
+    params, loop_gate = packed  # loop_gate: detector thresholds of gate mode, or None
     mission = sim.simulate(key, scenario, sim_config)
     dtype = mission.true_pose.dtype
     std = jnp.asarray(initial_std, dtype)
     belief0 = filt.init_belief(mission.initial_pose, std, n_max, dtype)
-    final, (nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes) = _scored_scan(
-        params, belief0, mission.inputs, mission.true_pose, association
+    final, (nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops) = _scored_scan(
+        params, belief0, mission.inputs, mission.true_pose, association, loop_gate, anchor
     )
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
     dr0 = filt.init_belief(mission.initial_pose, std, 1, dtype)
@@ -146,6 +164,7 @@ def _one_mission(params, key, scenario, sim_config, n_max, association, initial_
         "removed": c.removed,
         "search_truncated": c.search_truncated,
         "jcbb_nodes_max": jnp.max(nodes),
+        "loops_detected": jnp.sum(loops),  # gate mode only (0 in monitor mode)
     }
     right, wrong, possible, dup = jnp.sum(pairing, axis=0)
     scalars.update(
@@ -161,7 +180,8 @@ def _one_mission(params, key, scenario, sim_config, n_max, association, initial_
 
 
 @partial(
-    jax.jit, static_argnames=("scenario", "sim_config", "n_max", "association", "mode", "mesh")
+    jax.jit,
+    static_argnames=("scenario", "sim_config", "n_max", "association", "mode", "mesh", "anchor"),
 )
 def run_chunk(
     params,
@@ -176,6 +196,7 @@ def run_chunk(
     association,
     mode,
     mesh,
+    anchor="first",
 ):
     """Score the missions ``indices`` (mission i uses ``fold_in(key(seed), i)``); returns
     (per-mission scalars, Series summed over the missions with index below ``n_real``; the
@@ -197,6 +218,7 @@ def run_chunk(
             n_max=n_max,
             association=association,
             initial_std=initial_std,
+            anchor=anchor,
         )
         scalars, series = batching.over_missions(one, mode)(keys)
         w = weights.astype(series[0].dtype)
@@ -267,8 +289,13 @@ def run_montecarlo(
     devices: int | None = 1,
     batch: str = "auto",
     progress: Callable[[int, int, float], None] | None = None,
+    loop_gate: loop_closure.DetectorParams | None = None,
+    anchor: str = "first",
 ) -> MonteCarloResult:
     """Simulate, filter and score ``missions`` missions of ``scenario``.
+
+    ``loop_gate`` runs the filter with the loop detector in gate mode
+    (:func:`jaxslam.filter.gated_step`, with ``anchor``).
 
     Mission ``i`` always uses key ``fold_in(key(seed), i)``, so results do not depend on the
     chunk size or the device count. ``devices`` shards each chunk's mission axis over a mesh
@@ -290,8 +317,14 @@ def run_montecarlo(
         association=association,
         mode=batching.resolve(batch, n_max),
         mesh=mesh,
+        anchor=anchor,
     )
     std = jnp.asarray(initial_std, dtype)
+    gate = None
+    if loop_gate is not None:
+        gate = jax.tree.map(
+            lambda x: jnp.asarray(x).astype(x.dtype if x.dtype == bool else dtype), loop_gate
+        )
     scalars_all: list[dict] = []
     total: Series | None = None
     start = time.perf_counter()
@@ -303,7 +336,7 @@ def run_montecarlo(
         host_idx = np.arange(done, done + padded, dtype=np.int32)
         # Each process fills only its own devices' shards (works across hosts too).
         idx = jax.make_array_from_callback((padded,), sharding, host_idx.__getitem__)
-        args = (params, idx, np.int32(done + n), np.int32(seed), std)
+        args = ((params, gate), idx, np.int32(done + n), np.int32(seed), std)
         if done == 0:
             t0 = time.perf_counter()
             run_chunk.lower(*args, **kwargs).compile()

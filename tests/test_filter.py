@@ -813,3 +813,61 @@ def test_tentative_window_zero_keeps_every_landmark():
         if not bool(f1.active[slot]):
             rows = [5 + 2 * slot, 6 + 2 * slot]
             assert np.all(np.asarray(f1.cov)[rows] == 0) and np.all(np.asarray(f1.mean)[rows] == 0)
+
+
+# ------------------------------------------------------------------------------------------
+# Loop detector in gate mode
+# ------------------------------------------------------------------------------------------
+
+
+def _detector(**kw):
+    from jaxslam import loop_closure
+
+    return loop_closure.default_detector(jnp.float64)._replace(
+        **{k: jnp.asarray(v, jnp.float64) for k, v in kw.items()}
+    )
+
+
+def test_gate_mode_without_old_landmarks_equals_monitor_mode():
+    ms = make_mission(2, clutter=0.1, n_landmarks=6)
+    b0, inputs = belief0_for(ms), missions.to_inputs(ms)
+    f_mon, o_mon = F.run_filter(PARAMS, b0, inputs, association="icnn")
+    f_gate, o_gate = F.run_filter(
+        PARAMS, b0, inputs, association="icnn", loop_gate=_detector(dt2=1e9)
+    )
+    np.testing.assert_array_equal(np.asarray(o_gate.assoc_kind), np.asarray(o_mon.assoc_kind))
+    np.testing.assert_allclose(np.asarray(f_gate.mean), np.asarray(f_mon.mean), atol=1e-12)
+    assert not np.any(np.asarray(o_gate.loop_detected))
+
+
+@pytest.mark.parametrize("anchor", ["first", "nearest"])
+def test_gate_mode_fuses_old_landmarks_only_in_a_loop(anchor):
+    ms = make_mission(2, clutter=0.0, n_landmarks=6, steps=120)
+    b0, inputs = belief0_for(ms), missions.to_inputs(ms)
+    dt2 = 4.0
+    _, o_mon = F.run_filter(PARAMS, b0, inputs, association="icnn")
+    # No loop can be detected (dt1 beyond the mission): old landmarks are never fused.
+    never = _detector(dt1=1e9, dt2=dt2)
+    f_no, o_no = F.run_filter(
+        PARAMS, b0, inputs, association="icnn", loop_gate=never, anchor=anchor
+    )
+    kinds, t = np.asarray(o_no.assoc_kind), np.asarray(o_no.t)
+    first = np.asarray(o_no.assoc_first_t)
+    fused = kinds == Assoc.FUSED
+    assert fused.any()
+    assert np.all(t[:, None].repeat(kinds.shape[1], 1)[fused] - first[fused] <= dt2 + 1e-9)
+    mon_old = (np.asarray(o_mon.assoc_kind) == Assoc.FUSED) & (
+        t[:, None] - np.asarray(o_mon.assoc_first_t) > dt2
+    )
+    assert mon_old.any()  # premise: monitor mode does fuse old landmarks
+    # Loops allowed anywhere (no deviation limit): old landmarks are fused from the first loop.
+    always = _detector(dt1=0.0, dt2=dt2, dt3=1e9, dist=1e9)
+    _, o_yes = F.run_filter(PARAMS, b0, inputs, association="icnn", loop_gate=always, anchor=anchor)
+    detected = np.asarray(o_yes.loop_detected)
+    assert detected.sum() == 1  # dt3 = inf: exactly one loop
+    k = int(np.argmax(detected))
+    after = np.arange(len(t)) >= k
+    np.testing.assert_array_equal(
+        np.asarray(o_yes.assoc_kind)[after] == Assoc.FUSED,
+        np.asarray(o_mon.assoc_kind)[after] == Assoc.FUSED,
+    )

@@ -1,0 +1,108 @@
+"""Does the loop detector's ``gate`` mode protect the map in clutter, or cost accuracy?
+
+    python experiments/loop_gate.py                 # 50 missions per setting
+    python experiments/loop_gate.py --missions 8
+
+In ``monitor`` mode (the default) the filter fuses every association and loops are reported
+from its outputs; in ``gate`` mode a re-observation of a landmark first seen more than dt2 ago
+is fused only at a detected loop and for dt3 seconds after it (jaxslam.filter.gated_step).
+Monte-Carlo missions (jaxslam.montecarlo, ICNN, tentative landmarks) at two clutter rates:
+ATE, final error, wrong pairings, association precision, loops detected, NEES.
+
+Writes experiments/results/loop_gate.json and prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from jaxslam import loop_closure, montecarlo, sim  # noqa: E402
+from jaxslam.filter import default_params  # noqa: E402
+
+
+def run(missions: int, seed: int) -> list[dict]:
+    params = default_params(jnp.float64)._replace(tentative_window=jnp.asarray(15.0))
+    rows = []
+    for scenario in ("one_loop", "three_loops"):
+        for clutter in (0.02, 0.1):
+            cfg = sim.SimConfig(clutter_rate=clutter / 0.1)
+            for mode in ("monitor", "gate"):
+                t0 = time.perf_counter()
+                res = montecarlo.run_montecarlo(
+                    params,
+                    scenario,
+                    missions,
+                    seed=seed,
+                    sim_config=cfg,
+                    n_max=128,
+                    association="icnn",
+                    loop_gate=None if mode == "monitor" else loop_closure.default_detector(),
+                    anchor="nearest",
+                )
+                m = res.missions
+                row = {
+                    "scenario": scenario,
+                    "clutter_per_step": clutter,
+                    "mode": mode,
+                    "missions": missions,
+                    "seconds": time.perf_counter() - t0,
+                }
+                for key in (
+                    "ate",
+                    "final_error",
+                    "pairings_wrong",
+                    "assoc_precision",
+                    "loops_detected",
+                    "nees_mean",
+                    "landmarks",
+                ):
+                    row[key] = float(np.mean(m[key]))
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    out = [
+        "| scenario | clutter / step | mode | ATE [m] | final error [m] | wrong pairings | "
+        "precision | loops detected | NEES |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        loops = f"{r['loops_detected']:.2f}" if r["mode"] == "gate" else "(after the run)"
+        out.append(
+            f"| {r['scenario']} | {r['clutter_per_step']} | {r['mode']} | {r['ate']:.3f} | "
+            f"{r['final_error']:.3f} | {r['pairings_wrong']:.1f} | {r['assoc_precision']:.4f} | "
+            f"{loops} | {r['nees_mean']:.2f} |"
+        )
+    return "\n".join(out)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--missions", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    rows = run(args.missions, args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "loop_gate.json").write_text(json.dumps(rows, indent=2))
+    print(table(rows))
+    print(f"wrote {out / 'loop_gate.json'}")
+
+
+if __name__ == "__main__":
+    main()
