@@ -6,7 +6,9 @@ The public API (see README.md):
 - filter: :func:`init_belief`, :func:`predict`, :func:`update_nav`, :func:`step`,
   :func:`run_filter`, pytrees :class:`Belief`, :class:`StepInputs`, :class:`StepOutputs`,
   :class:`FilterParams`, :class:`NoiseParams`, status bits :class:`RESULTS`
-- association: :mod:`jaxslam.association`
+- association: :mod:`jaxslam.association` (gating, NN, ICNN, JCBB)
+- loop closure: :mod:`jaxslam.loop_closure` (the five rules, hard and smooth, event scoring);
+  :func:`gated_step` runs the filter with the detector in gate mode
 - simulation: :mod:`jaxslam.sim`; logs: :mod:`jaxslam.io`, :mod:`jaxslam.grid`
 - evaluation: :mod:`jaxslam.metrics`
 
@@ -14,7 +16,7 @@ Importing jaxslam never changes JAX's global configuration: enable float64 yours
 ``jax.config.update("jax_enable_x64", True)`` when you want it.
 """
 
-from jaxslam import association, grid, io, metrics, models, sim
+from jaxslam import association, grid, io, loop_closure, metrics, models, sim
 from jaxslam.filter import (
     RESULTS,
     Belief,
@@ -25,6 +27,7 @@ from jaxslam.filter import (
     StepOutputs,
     default_noise,
     default_params,
+    gated_step,
     init_belief,
     no_sonar,
     predict,
@@ -45,9 +48,11 @@ __all__ = [
     "association",
     "default_noise",
     "default_params",
+    "gated_step",
     "grid",
     "init_belief",
     "io",
+    "loop_closure",
     "metrics",
     "models",
     "no_sonar",

@@ -460,7 +460,7 @@ def remove_tentative(belief: Belief, window: Float[Array, ""]) -> tuple[Belief, 
 
 
 def step(
-    params: FilterParams, belief: Belief, inputs: StepInputs, *, association: str = "nn"
+    params: FilterParams, belief: Belief, inputs: StepInputs, *, association: str = "icnn"
 ) -> tuple[Belief, StepOutputs]:
     """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks."""
     belief, out, _ = _step(params, belief, inputs, association, None)
@@ -473,7 +473,7 @@ def gated_step(
     carry: tuple[Belief, loop_closure.DetectorState],
     inputs: StepInputs,
     *,
-    association: str = "nn",
+    association: str = "icnn",
     anchor: str = "first",
 ) -> tuple[tuple[Belief, loop_closure.DetectorState], StepOutputs]:
     """:func:`step` with the loop detector in ``gate`` mode: a return associated with a
@@ -662,7 +662,7 @@ def run_filter(
     belief0: Belief,
     inputs: StepInputs,
     *,
-    association: str = "nn",
+    association: str = "icnn",
     throw: bool = False,
     loop_gate: loop_closure.DetectorParams | None = None,
     anchor: str = "first",

@@ -282,7 +282,7 @@ def run_montecarlo(
     seed: int = 0,
     sim_config: sim.SimConfig | None = None,
     n_max: int = 128,
-    association: str = "nn",
+    association: str = "icnn",
     initial_std=_INITIAL_STD,
     memory_gb: float = 2.0,
     chunk: int | None = None,
