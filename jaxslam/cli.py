@@ -165,7 +165,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
         ["id", "x", "y", "cov_xx", "cov_xy", "cov_yy"],
         (
             [int(j), *_fmt([*xy, c[0, 0], c[0, 1], c[1, 1]])]
-            for j, xy, c in zip(active, lm_xy, lm_cov, strict=True)
+            for j, xy, c in zip(fin.uid[active], lm_xy, lm_cov, strict=True)
         ),
     )
     loops, loop_report, loop_xy = _detect_loops(result, cfg)
@@ -192,7 +192,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     rows = info.sonar_row[steps_, slots]
     kind = o.assoc_kind[steps_, slots]
     status[rows] = [kinds[int(k)] for k in kind]
-    map_id[rows] = o.assoc_slot[steps_, slots]  # the filter leaves -1 unless fused or new
+    map_id[rows] = o.assoc_uid[steps_, slots]  # the filter leaves -1 unless fused or new
     status[info.sonar_dropped_rows] = "overflow"
     if n_sonar:
         s = log.sonar
@@ -307,6 +307,8 @@ def _detect_loops(result, cfg: dict):
     table["loop_start_t"] = table["loop_start_t"] + offset
     landmarks = fin.mean[5:].reshape(-1, 2)
     loop_xy = landmarks[table["landmark"]].astype(float) if len(table["t"]) else None
+    # map.csv and associations.csv name landmarks by their unique number, not their slot
+    table["landmark"] = o.assoc_uid[table["step"], table["return_index"]]
     report = {
         "detections": int(len(table["t"])),
         "anchor": d["anchor"],

@@ -86,6 +86,7 @@ class Belief(NamedTuple):
     cov: Float[Array, "n n"]
     active: Bool[Array, " N"]
     label: Int[Array, " N"]  # true id of the return that started the slot (scoring only; -1)
+    uid: Int[Array, " N"]  # landmark number in order of creation (unique over a run; -1 free)
     first_seen_t: Float[Array, " N"]
     first_seen_pose: Float[Array, "N 3"]
     obs_count: Int[Array, " N"]
@@ -132,6 +133,7 @@ class StepOutputs(NamedTuple):
     pose: Float[Array, " 5"]
     pose_cov: Float[Array, "5 5"]
     assoc_slot: Int[Array, " M"]  # landmark slot fused with or started, else -1
+    assoc_uid: Int[Array, " M"]  # ... and that landmark's unique number (Belief.uid), else -1
     assoc_kind: Int[Array, " M"]  # Assoc codes
     assoc_nodes: Int[Array, ""]  # JCBB hypotheses evaluated this step
     assoc_first_t: Float[Array, " M"]  # first-observation time of each return's slot
@@ -203,6 +205,7 @@ def init_belief(
         cov=cov,
         active=jnp.zeros(n_max, bool),
         label=jnp.full(n_max, -1, jnp.int32),
+        uid=jnp.full(n_max, -1, jnp.int32),
         first_seen_t=jnp.zeros(n_max, dtype),
         first_seen_pose=jnp.zeros((n_max, 3), dtype),
         obs_count=jnp.zeros(n_max, jnp.int32),
@@ -425,6 +428,11 @@ def add_landmarks(
         cov=cov,
         active=belief.active.at[slot].set(True, mode="drop"),
         label=belief.label.at[slot].set(ids, mode="drop"),
+        # slots are reused after a removal; uid names the landmark itself (counts.new is
+        # incremented by the caller for exactly the placed returns)
+        uid=belief.uid.at[slot].set(
+            (belief.counts.new + jnp.cumsum(placed) - 1).astype(jnp.int32), mode="drop"
+        ),
         first_seen_t=belief.first_seen_t.at[slot].set(belief.t, mode="drop"),
         first_seen_pose=belief.first_seen_pose.at[slot].set(first_pose, mode="drop"),
         obs_count=belief.obs_count.at[slot].set(1, mode="drop"),
@@ -452,6 +460,7 @@ def remove_tentative(belief: Belief, window: Float[Array, ""]) -> tuple[Belief, 
             cov=jnp.where(keep[:, None] & keep[None, :], b.cov, 0.0),
             active=b.active & ~stale,
             label=jnp.where(stale, -1, b.label),
+            uid=jnp.where(stale, -1, b.uid),
             obs_count=jnp.where(stale, 0, b.obs_count),
         )
 
@@ -560,6 +569,7 @@ def _step(params, belief, inputs, association, loop):
         pose=belief.mean[:5],
         pose_cov=belief.cov[:5, :5],
         assoc_slot=slot.astype(jnp.int32),
+        assoc_uid=jnp.where(slot >= 0, belief.uid[jnp.maximum(slot, 0)], -1).astype(jnp.int32),
         assoc_kind=kind,
         assoc_nodes=assoc.nodes,
         assoc_first_t=belief.first_seen_t[jnp.maximum(slot, 0)],

@@ -402,10 +402,13 @@ def smooth_f1(
 
 
 def detections_table(det: Detection) -> dict[str, np.ndarray]:
-    """The detected steps of a (numpy-converted) :class:`Detection` as columns for loops.csv."""
+    """The detected steps of a :class:`Detection` as columns for loops.csv (``landmark`` is the
+    slot; ``step`` and ``return_index`` locate the detection in the filter's outputs)."""
     d = jax.tree.map(np.asarray, det)
     k = np.flatnonzero(d.detected)
     return {
+        "step": k,
+        "return_index": d.return_index[k],
         "t": d.t[k],
         "x": d.xy[k, 0],
         "y": d.xy[k, 1],

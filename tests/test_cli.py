@@ -105,10 +105,15 @@ def test_associations_cover_every_return_and_agree_with_the_map(run_dir):
     assert len(body) == len(log.sonar["t"])
     np.testing.assert_array_equal([float(r[0]) for r in body], log.sonar["t"])
     statuses = [r[5] for r in body]
-    assert statuses.count("new") == report["counts"]["new"] == report["landmarks"]
-    assert statuses.count("fused") == report["counts"]["fused"]
+    c = report["counts"]
+    assert statuses.count("new") == c["new"] == report["landmarks"] + c["removed"]
+    assert statuses.count("fused") == c["fused"]
     map_ids = {int(r.split(",")[0]) for r in (out / "map.csv").read_text().splitlines()[1:]}
-    assert {int(r[4]) for r in body if r[5] == "new"} == map_ids
+    new_ids = [int(r[4]) for r in body if r[5] == "new"]
+    # every landmark has its own number (slots are reused after a removal, numbers are not)
+    assert sorted(new_ids) == list(range(c["new"]))
+    assert map_ids <= set(new_ids) and len(map_ids) == report["landmarks"]
+    # a landmark that was fused was re-observed, so it is never removed as tentative
     assert all(int(r[3]) in map_ids for r in body if r[5] == "fused")
 
 

@@ -807,6 +807,10 @@ def test_tentative_window_zero_keeps_every_landmark():
     assert int(f0.counts.removed) == 0
     assert int(f1.counts.removed) > 0
     assert int(jnp.sum(f1.active)) < int(jnp.sum(f0.active))
+    # slots are reused after removals; the landmark numbers stay unique, in creation order
+    uid = np.asarray(f1.uid)[np.asarray(f1.active)]
+    assert len(set(uid)) == len(uid) and uid.max() < int(f1.counts.new)
+    assert np.all(np.asarray(f1.uid)[~np.asarray(f1.active)] == -1)
     # a removed slot is exactly zero in the mean and in its rows and columns
     n_max = f1.active.shape[0]
     for slot in range(n_max):
