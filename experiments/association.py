@@ -62,7 +62,20 @@ KEYS = (
 )
 
 
-def quality(missions: int, duration: float, n_max: int, seed: int) -> list[dict]:
+def quality(
+    missions: int,
+    fast_missions: int,
+    duration: float,
+    n_max: int,
+    seed: int,
+    done: list[dict] | None = None,
+) -> list[dict]:
+    """``done``: rows of an earlier (interrupted) run; settings found there are not re-run."""
+
+    def key(r):
+        return (r["sonar"], r["clutter_per_step"], r["tentative_window_s"], r["method"])
+
+    previous = {key(r): r for r in done or []}
     rows = []
     for sonar, extra in SONARS.items():
         for clutter in CLUTTER_PER_STEP:
@@ -71,12 +84,17 @@ def quality(missions: int, duration: float, n_max: int, seed: int) -> list[dict]
             # tentative landmarks off and on for the paper's sonar; on for the fast one
             for window in (0.0, 15.0) if sonar == "scanning" else (15.0,):
                 for method in METHODS:
+                    n = missions if sonar == "scanning" else fast_missions
+                    k = (sonar, clutter, window, method)
+                    if k in previous and previous[k]["missions"] == n:
+                        rows.append(previous[k])
+                        continue
                     params = default_params()._replace(tentative_window=jnp.asarray(window))
                     t0 = time.perf_counter()
                     res = montecarlo.run_montecarlo(
                         params,
                         "one_loop",
-                        missions,
+                        n,
                         seed=seed,
                         sim_config=cfg,
                         n_max=n_max,
@@ -88,7 +106,7 @@ def quality(missions: int, duration: float, n_max: int, seed: int) -> list[dict]
                         "clutter_per_step": clutter,
                         "tentative_window_s": window,
                         "method": method,
-                        "missions": missions,
+                        "missions": n,
                         "seconds": time.perf_counter() - t0,
                         "fused_per_mission": float(np.mean(m["fused"])),
                     }
@@ -240,7 +258,11 @@ def figure(results: dict, path: Path) -> None:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--missions", type=int, default=50)
+    ap.add_argument("--missions", type=int, default=50, help="per setting, scanning sonar")
+    ap.add_argument("--fast-missions", type=int, default=20, help="per setting, fast sonar")
+    ap.add_argument(
+        "--resume", help="JSON list of rows of an interrupted run (its JSON lines): kept as is"
+    )
     ap.add_argument("--duration", type=float, default=300.0, help="seconds of each mission")
     ap.add_argument("--n-max", type=int, default=96)
     ap.add_argument("--repeats", type=int, default=20)

@@ -106,13 +106,15 @@ def _filter_batch(params, belief0, inputs, n_max, mode):
     return batching.over_missions(run, mode)(belief0, inputs)[1]
 
 
-def run(missions: int, chunk: int, n_max: int, seed: int) -> dict:
+def run(missions: int, chunk: int, n_max_arg: int | None, seed: int) -> dict:
     params = default_params(jnp.float64)._replace(tentative_window=jnp.asarray(15.0))
     settings = {k: float(v) for k, v in lc.default_detector()._asdict().items() if k != "rules"}
     rows = []
     for realistic in (False, True):
         cfg = sim.SimConfig(realistic=realistic)
         for scenario in sim.SCENARIOS:
+            # room for the true landmarks plus tentative clutter ones, per scenario
+            n_max = n_max_arg or 16 * ((sim.n_landmarks(scenario, cfg) + 40) // 16 + 1)
             t0 = time.perf_counter()
             counts = {v: np.zeros(3, int) for v in VARIANTS}  # tp, fp, fn
             detections = {v: [] for v in VARIANTS}
@@ -121,7 +123,7 @@ def run(missions: int, chunk: int, n_max: int, seed: int) -> dict:
                 idx = np.arange(start, min(missions, start + chunk))
                 keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
                 batch = sim.simulate_batch(keys, scenario, cfg)
-                b0 = jax.vmap(lambda p: init_belief(p, jnp.asarray(INITIAL_STD), n_max))(
+                b0 = jax.vmap(lambda p, n=n_max: init_belief(p, jnp.asarray(INITIAL_STD), n))(
                     batch.initial_pose
                 )
                 out = _filter_batch(
@@ -135,8 +137,8 @@ def run(missions: int, chunk: int, n_max: int, seed: int) -> dict:
                     ("reobservation", "first", [False, True, True, False, True]),
                 ):
                     fn = jax.vmap(
-                        lambda i, a=anchor, r=rules: lc.detect(
-                            _settings(r), i, n_max=n_max, anchor=a
+                        lambda i, a=anchor, r=rules, n=n_max: lc.detect(
+                            _settings(r), i, n_max=n, anchor=a
                         )
                     )
                     det[name] = np.asarray(fn(inputs).detected)
@@ -164,6 +166,7 @@ def run(missions: int, chunk: int, n_max: int, seed: int) -> dict:
                 row = {
                     "scenario": scenario,
                     "realistic": realistic,
+                    "n_max": n_max,
                     "variant": name,
                     "missions": missions,
                     "events_per_mission": float(np.mean(n_events)),
@@ -178,7 +181,7 @@ def run(missions: int, chunk: int, n_max: int, seed: int) -> dict:
                 }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    return {"settings": settings, "n_max": n_max, "association": "icnn", "rows": rows}
+    return {"settings": settings, "association": "icnn", "rows": rows}
 
 
 def table(results: dict) -> str:
@@ -229,7 +232,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--missions", type=int, default=100)
     ap.add_argument("--chunk", type=int, default=20)
-    ap.add_argument("--n-max", type=int, default=128)
+    ap.add_argument("--n-max", type=int, default=None, help="default: per scenario")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = ap.parse_args(argv)
