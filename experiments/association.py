@@ -69,6 +69,7 @@ def quality(
     n_max: int,
     seed: int,
     done: list[dict] | None = None,
+    fast_clutter: tuple[float, ...] = CLUTTER_PER_STEP,
 ) -> list[dict]:
     """``done``: rows of an earlier (interrupted) run; settings found there are not re-run."""
 
@@ -78,7 +79,7 @@ def quality(
     previous = {key(r): r for r in done or []}
     rows = []
     for sonar, extra in SONARS.items():
-        for clutter in CLUTTER_PER_STEP:
+        for clutter in CLUTTER_PER_STEP if sonar == "scanning" else fast_clutter:
             cfg = sim.SimConfig(max_duration=duration, **extra)
             cfg = cfg.replace(clutter_rate=clutter / cfg.dt)
             # tentative landmarks off and on for the paper's sonar; on for the fast one
@@ -228,7 +229,7 @@ def figure(results: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     for ax, sonar in zip(axes, SONARS, strict=True):
-        for method, marker in zip(METHODS, "os^", strict=True):
+        for method, marker, color in zip(METHODS, "os^", ("C0", "C1", "C2"), strict=True):
             for window, style in ((0.0, "--"), (15.0, "-")):
                 rows = [
                     r
@@ -244,13 +245,14 @@ def figure(results: dict, path: Path) -> None:
                     [r["assoc_precision"] for r in rows],
                     style,
                     marker=marker,
+                    color=color,
                     label=f"{method}, tentative {'on' if window else 'off'}",
                 )
         ax.set_title(f"{sonar} sonar")
         ax.set_xlabel("clutter returns per step")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("association precision")
-    axes[1].legend(fontsize=8)
+    axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -260,6 +262,9 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--missions", type=int, default=50, help="per setting, scanning sonar")
     ap.add_argument("--fast-missions", type=int, default=20, help="per setting, fast sonar")
+    ap.add_argument(
+        "--fast-clutter", default="0.0,0.03,0.1", help="clutter rates (per step), fast sonar"
+    )
     ap.add_argument(
         "--resume", help="JSON list of rows of an interrupted run (its JSON lines): kept as is"
     )
@@ -277,7 +282,15 @@ def main(argv=None) -> None:
         "n_max": args.n_max,
         "quality": []
         if args.skip_quality
-        else quality(args.missions, args.duration, args.n_max, args.seed),
+        else quality(
+            args.missions,
+            args.fast_missions,
+            args.duration,
+            args.n_max,
+            args.seed,
+            json.loads(Path(args.resume).read_text()) if args.resume else None,
+            tuple(float(c) for c in args.fast_clutter.split(",")),
+        ),
         "cost": cost(args.repeats),
     }
     out = Path(args.out)
