@@ -31,10 +31,10 @@ from jaxslam import loop_closure, montecarlo, sim  # noqa: E402
 from jaxslam.filter import default_params  # noqa: E402
 
 
-def run(missions: int, seed: int) -> list[dict]:
+def run(missions: int, seed: int, scenarios: tuple[str, ...]) -> list[dict]:
     params = default_params(jnp.float64)._replace(tentative_window=jnp.asarray(15.0))
     rows = []
-    for scenario in ("one_loop", "three_loops"):
+    for scenario in scenarios:
         for clutter in (0.02, 0.1):
             cfg = sim.SimConfig(clutter_rate=clutter / 0.1)
             for mode in ("monitor", "gate"):
@@ -93,10 +93,11 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--missions", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenarios", default="one_loop,three_loops")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    rows = run(args.missions, args.seed)
+    rows = run(args.missions, args.seed, tuple(args.scenarios.split(",")))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "loop_gate.json").write_text(json.dumps(rows, indent=2))
