@@ -165,13 +165,14 @@ def stack(ms: dict, b: int, steps: int) -> dict:
     }
 
 
-def time_batched_reference(ms: dict, b: int, steps: int, noise: dict) -> float:
-    """Mission-steps/s of the batch-vectorized numpy float64 reference."""
+def time_batched_reference(ms: dict, b: int, steps: int, noise: dict, capacity: int) -> float:
+    """Mission-steps/s of the batch-vectorized numpy float64 reference, with the same state
+    size (``capacity`` landmark slots) as the jaxslam run."""
     s = stack(ms, b, steps)
     valid = np.ones(s["ids"].shape, bool)
     args = [s[k] for k in ("x0", "P0", "dt", "u", "compass", "compass_count", "dvl")]
     t0 = time.perf_counter()
-    batched_reference(*args, s["dvl_count"], s["z"], valid, s["ids"], noise)
+    batched_reference(*args, s["dvl_count"], s["z"], valid, s["ids"], noise, capacity)
     return b * steps / (time.perf_counter() - t0)
 
 
@@ -265,7 +266,7 @@ def run(full: bool, steps: int, repeats: int, batch_steps: int) -> dict:
                     row[f"jaxslam_{tag}_batch{b}_{mode}_mission_steps_s"] = b * nb / med
                 if tag == "float64":
                     row[f"numpy_reference_batch{b}_mission_steps_s"] = time_batched_reference(
-                        ms, b, nb, noise
+                        ms, b, nb, noise, n_lm
                     )
         results["rows"].append(row)
         print(json.dumps(row), flush=True)

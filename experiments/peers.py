@@ -159,17 +159,23 @@ def _joint_update(x, P, nu, H, R, wrap_rows=()):
     return x, P
 
 
-def batched_reference(x0, P0, dt, u, compass, compass_count, dvl, dvl_count, z, valid, ids, noise):
+def batched_reference(
+    x0, P0, dt, u, compass, compass_count, dvl, dvl_count, z, valid, ids, noise, capacity=None
+):
     """The tests' float64 reference model (same order: predict, nav update, joint sonar update
     of mapped landmarks, then new landmarks one by one) vectorized over a batch of missions.
 
     All inputs carry a leading batch axis B; ids are known landmark ids < capacity, and the
     state has a fixed slot per id (slot = id) with an active mask, so all missions share
-    one array. Plain numpy float64, batched matmuls: the way a numpy user would run many
-    missions at once. Returns the final means (B, 5 + 2 * capacity) and covariances.
+    one array of ``capacity`` slots (default: the largest id + 1; pass the jaxslam run's
+    N_max when timing against it, so both carry the same state size). Plain numpy float64,
+    batched matmuls: the way a numpy user would run many missions at once. Returns the final
+    means (B, 5 + 2 * capacity) and covariances.
     """
     B, T, M = ids.shape
-    cap = int(ids.max()) + 1
+    cap = int(ids.max()) + 1 if capacity is None else int(capacity)
+    if cap <= int(ids.max()):
+        raise ValueError(f"capacity {cap} is too small for landmark id {int(ids.max())}")
     n = 5 + 2 * cap
     x = np.zeros((B, n))
     x[:, :5] = x0
