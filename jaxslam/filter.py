@@ -699,10 +699,7 @@ def run_filter(
     params = _as_dtype(params, dtype)
     inputs = _as_dtype(inputs, dtype)
     if loop_gate is not None:
-        loop_gate = loop_gate._replace(
-            **{k: jnp.asarray(v, dtype) for k, v in loop_gate._asdict().items() if k != "rules"},
-            rules=jnp.asarray(loop_gate.rules, bool),
-        )
+        loop_gate = loop_closure.cast_params(loop_gate, dtype)
     return _run_filter_jit(params, belief0, inputs, association, throw, loop_gate, anchor, buffer)
 
 

@@ -237,14 +237,19 @@ def detect(
 ) -> Detection:
     """Run the hard detector over a whole mission (inputs with a leading time axis)."""
     dtype = inputs.xy.dtype
-    params = jax.tree.map(lambda x: jnp.asarray(x).astype(_param_dtype(x, dtype)), params)
+    params = cast_params(params, dtype)
     state = init_detector(n_max, buffer if anchor == "nearest" else 0, dtype)
     _, det = jax.lax.scan(partial(detector_step, params, anchor=anchor), state, inputs)
     return det
 
 
-def _param_dtype(x, dtype):
-    return bool if jnp.asarray(x).dtype == bool else dtype
+def cast_params(params: DetectorParams, dtype) -> DetectorParams:
+    """Thresholds as ``dtype`` arrays and ``rules`` as a bool array: one compile per dtype,
+    whatever mix of Python numbers and arrays the caller passes."""
+    return params._replace(
+        **{k: jnp.asarray(v, dtype) for k, v in params._asdict().items() if k != "rules"},
+        rules=jnp.asarray(params.rules, bool),
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -314,7 +319,7 @@ def detect_smooth(
     """Differentiable detection intensity in [0, 1] per step; -> :func:`detect` as
     ``temperature -> 0``. Time margins are scaled by 10 s and distances by 1 m per unit."""
     dtype = inputs.xy.dtype
-    params = jax.tree.map(lambda x: jnp.asarray(x).astype(_param_dtype(x, dtype)), params)
+    params = cast_params(params, dtype)
     hard = init_detector(n_max, buffer if anchor == "nearest" else 0, dtype)
     state = _SmoothState(jnp.asarray(1e6, dtype), jnp.asarray(inputs.t[0], dtype), hard)
     step = partial(smooth_step, params, jnp.asarray(temperature, dtype), anchor=anchor)

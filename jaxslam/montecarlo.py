@@ -320,11 +320,7 @@ def run_montecarlo(
         anchor=anchor,
     )
     std = jnp.asarray(initial_std, dtype)
-    gate = None
-    if loop_gate is not None:
-        gate = jax.tree.map(
-            lambda x: jnp.asarray(x).astype(x.dtype if x.dtype == bool else dtype), loop_gate
-        )
+    gate = None if loop_gate is None else loop_closure.cast_params(loop_gate, dtype)
     scalars_all: list[dict] = []
     total: Series | None = None
     start = time.perf_counter()
