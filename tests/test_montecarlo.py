@@ -235,3 +235,18 @@ def test_two_processes_with_jax_distributed_agree_with_one(tmp_path):
     for o in outs:  # every process sees the whole sweep
         np.testing.assert_allclose(o["ate"], single.missions["ate"], rtol=1e-12)
         np.testing.assert_allclose(o["nees"], single.series.nees, rtol=1e-12)
+
+
+def test_gate_mode_with_nothing_old_equals_monitor_mode():
+    """loop_gate with dt2 beyond the mission never holds a fusion back: same scores."""
+    from jaxslam import loop_closure
+
+    cfg = sim.SimConfig(max_duration=30.0)
+    monitor = montecarlo.run_montecarlo(default_params(), "no_loop", 2, sim_config=cfg, n_max=16)
+    gate = loop_closure.default_detector()._replace(dt2=1e9)  # Python float: cast inside
+    gated = montecarlo.run_montecarlo(
+        default_params(), "no_loop", 2, sim_config=cfg, n_max=16, loop_gate=gate
+    )
+    for key in ("ate", "fused", "new", "pairings_wrong"):
+        np.testing.assert_allclose(gated.missions[key], monitor.missions[key], err_msg=key)
+    assert np.all(gated.missions["loops_detected"] == 0)
