@@ -22,25 +22,31 @@ def short_log(path: Path, seconds=120.0) -> Path:
     log = sim.mission_to_log(m, "one_loop", 7, cfg)
 
     def cut(table):
-        if table is None:
-            return None
         keep = table["t"] <= seconds
         return {k: v[keep] for k, v in table.items()}
 
-    log = io.MissionLog(
-        name="short",
-        meta={**log.meta, "name": "short"},
-        initial_pose=log.initial_pose,
-        imu=cut(log.imu),
-        compass=cut(log.compass),
-        dvl=cut(log.dvl),
-        sonar=cut(log.sonar),
-        groundtruth=cut(log.groundtruth),
-        landmarks=log.landmarks,
-        loops_gt={"start": np.zeros(0), "end": np.zeros(0)},
-    )
-    io.write_log(path, log)
+    io.write_log(path, derived_log(log, "short", cut, {"start": np.zeros(0), "end": np.zeros(0)}))
     return path
+
+
+def derived_log(log: io.MissionLog, name: str, change, loops_gt) -> io.MissionLog:
+    """``log`` renamed, with ``change`` applied to each time-stamped sensor and truth table."""
+
+    def apply(table):
+        return None if table is None else change(table)
+
+    return io.MissionLog(
+        name=name,
+        meta={**log.meta, "name": name},
+        initial_pose=log.initial_pose,
+        imu=apply(log.imu),
+        compass=apply(log.compass),
+        dvl=apply(log.dvl),
+        sonar=apply(log.sonar),
+        groundtruth=apply(log.groundtruth),
+        landmarks=log.landmarks,
+        loops_gt=loops_gt,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -283,20 +289,11 @@ def test_run_detects_the_loop_of_a_one_loop_log_in_the_logs_own_time(tmp_path):
     log = sim.mission_to_log(m, "one_loop", 1, cfg)
     shift = 5000.0
 
-    def shifted(table):
-        return None if table is None else {**table, "t": table["t"] + shift}
-
-    log = io.MissionLog(
-        name="loop",
-        meta={**log.meta, "name": "loop"},
-        initial_pose=log.initial_pose,
-        imu=shifted(log.imu),
-        compass=shifted(log.compass),
-        dvl=shifted(log.dvl),
-        sonar=shifted(log.sonar),
-        groundtruth=shifted(log.groundtruth),
-        landmarks=log.landmarks,
-        loops_gt={"start": log.loops_gt["start"] + shift, "end": log.loops_gt["end"] + shift},
+    log = derived_log(
+        log,
+        "loop",
+        lambda table: {**table, "t": table["t"] + shift},
+        {"start": log.loops_gt["start"] + shift, "end": log.loops_gt["end"] + shift},
     )
     io.write_log(tmp_path / "loop", log)
     assert cli.main(["run", str(tmp_path / "loop"), "--out", str(tmp_path / "out")]) == 0
