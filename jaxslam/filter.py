@@ -282,12 +282,31 @@ def sparse_joseph_update(
     w = jnp.where(ok, w, 0.0)
     kt = jax.scipy.linalg.cho_solve((jnp.where(ok, chol, eye), True), w)  # K' = S^-1 H P
     a = w - 0.5 * (jnp.where(ok, s, eye) @ kt)
-    b = kt.T @ a
-    new_cov = cov - b - b.T
+    new_cov = symmetric_rank_update(cov, kt, a)
     new_mean = _wrap_heading(mean + kt.T @ jnp.where(ok, innovation, 0.0))
     white = jax.scipy.linalg.solve_triangular(chol, innovation, lower=True)
     logdet = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diag(chol))))
     return _Update(new_mean, new_cov, jnp.sum(white * white), logdet, ok)
+
+
+def symmetric_rank_update(
+    cov: Float[Array, "n n"], u: Float[Array, "R n"], v: Float[Array, "R n"]
+) -> Float[Array, "n n"]:
+    """``cov - u'v - v'u``, symmetric by construction, in a single pass over ``cov``.
+
+    Written as a sum of R outer products (R is a static row count), which XLA fuses into one
+    elementwise loop that reads and writes ``cov`` in place. The equivalent ``b = u.T @ v``
+    materializes an n x n temporary that doubles the working set: measured on a 2-core CPU at
+    n = 357, 250-300 us against 85 us a step.
+    """
+    # The barrier materializes u and v first; fused into the n x n loop, XLA would recompute
+    # them (gathers, selects) per element.
+    u, v = jax.lax.optimization_barrier((u, v))
+    out = cov
+    for r in range(u.shape[0]):  # static rank, unrolled at trace time: one fused loop
+        # one bracket per term: its (i, j) and (j, i) entries round identically
+        out = out - (u[r][:, None] * v[r][None, :] + v[r][:, None] * u[r][None, :])
+    return out
 
 
 def _apply(belief: Belief, upd: _Update, any_rows: Array):
@@ -422,10 +441,17 @@ def add_landmarks(
     block = block.reshape(2 * m, 2 * m)
     block = 0.5 * (block + block.T)
 
-    cov = belief.cov.at[rows, :].set(cross, mode="drop")
-    cov = cov.at[:, rows].set(cross.T, mode="drop")
-    cov = cov.at[rows[:, None], rows[None, :]].set(block, mode="drop")
-    mean = belief.mean.at[rows].set(lm.reshape(2 * m), mode="drop")
+    def write(mean, cov):
+        cov = cov.at[rows, :].set(cross, mode="drop")
+        cov = cov.at[:, rows].set(cross.T, mode="drop")
+        cov = cov.at[rows[:, None], rows[None, :]].set(block, mode="drop")
+        return mean.at[rows].set(lm.reshape(2 * m), mode="drop"), cov
+
+    # Even with every index dropped the scatters cost a pass over P (measured 150 us a step
+    # at n = 357), so steps without a new landmark skip them.
+    mean, cov = jax.lax.cond(
+        jnp.any(placed), write, lambda mean, cov: (mean, cov), belief.mean, belief.cov
+    )
     first_pose = jnp.broadcast_to(pose3[None, :], (m, 3))
     belief = belief._replace(
         mean=mean,

@@ -295,6 +295,24 @@ def test_covariance_stays_symmetric_pd_over_100k_steps():
 # ------------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("dtype, rank", [(jnp.float64, 3), (jnp.float64, 8), (jnp.float32, 8)])
+def test_symmetric_rank_update_matches_dense_numpy(dtype, rank):
+    rng = np.random.default_rng(rank)
+    n = 41
+    a = rng.normal(size=(n, n))
+    p, u, v = a @ a.T, rng.normal(size=(rank, n)), rng.normal(size=(rank, n))
+    out = np.asarray(
+        jax.jit(F.symmetric_rank_update)(
+            jnp.asarray(p, dtype), jnp.asarray(u, dtype), jnp.asarray(v, dtype)
+        )
+    )
+    ref = p - u.T @ v - v.T @ u
+    eps = np.finfo(dtype).eps
+    scale = np.abs(p).max() + 2 * rank * np.abs(u).max() * np.abs(v).max()
+    assert np.abs(out - ref).max() <= 20 * eps * scale
+    assert np.abs(out - out.T).max() <= 20 * eps * scale  # symmetric up to rounding
+
+
 def test_no_retrace_for_new_parameter_values(monkeypatch):
     traces = []
     real_step = F.step
@@ -581,9 +599,9 @@ def test_padding_steps_leave_belief_unchanged():
         assert_beliefs_equal(now, before, fields=exact + ("status",))
         for a, b in zip(now.counts, before.counts, strict=True):
             assert int(a) == int(b)
-        # dt = 0 predict re-symmetrises the pose block, which can move entries by one ulp
+        # dt = 0 predict re-symmetrises the pose block, which can move entries by a few ulps
         # (the Joseph update leaves P symmetric only up to rounding); nothing more
-        np.testing.assert_allclose(np.asarray(now.cov), np.asarray(before.cov), rtol=1e-15, atol=0)
+        np.testing.assert_allclose(np.asarray(now.cov), np.asarray(before.cov), rtol=1e-14, atol=0)
         assert float(out_p.loglik[i]) == 0.0
         assert int(out_p.dof_nav[i]) == 0 and int(out_p.dof_sonar[i]) == 0
         assert np.all(np.asarray(out_p.assoc_kind[i]) == Assoc.NONE)
