@@ -137,11 +137,13 @@ def init_detector(n_max: int, buffer: int = 8, dtype=None) -> DetectorState:
 
 
 def _anchors(params, state, inp, anchor):
-    """Per return: (anchor time, anchor xy, deviation, rule-2 ok) of its best anchor."""
+    """Per return: (anchor time, anchor xy, deviation, rule-2 ok, has an anchor) of its best
+    anchor."""
     m = inp.kind.shape[0]
     if anchor == "first":
         dev = _norm(inp.xy[None, :] - inp.first_xy)
-        return inp.first_t, inp.first_xy, dev, inp.t - inp.first_t >= params.dt2
+        exists = jnp.ones(m, bool)
+        return inp.first_t, inp.first_xy, dev, inp.t - inp.first_t >= params.dt2, exists
     s = jnp.clip(inp.slot, 0, state.anchor_t.shape[0] - 1)
     a_t, a_xy = state.anchor_t[s], state.anchor_xy[s]  # (M, K), (M, K, 2)
     rule2_on = jnp.asarray(params.rules, bool)[1]
@@ -149,7 +151,9 @@ def _anchors(params, state, inp, anchor):
     dev = _norm(inp.xy[None, None, :] - a_xy)
     best = jnp.argmin(jnp.where(old, dev, jnp.inf), axis=1)
     idx = jnp.arange(m)
-    return a_t[idx, best], a_xy[idx, best], dev[idx, best], jnp.any(old, axis=1)
+    # a return needs an anchor even with rule 2 off (then any stored entry will do)
+    exists = jnp.any(old, axis=1)
+    return a_t[idx, best], a_xy[idx, best], dev[idx, best], exists, exists
 
 
 def _norm(v):
@@ -197,7 +201,7 @@ def detector_step(
     if anchor not in ANCHORS:
         raise ValueError(f"unknown anchor {anchor!r}; expected one of {ANCHORS}")
     on = jnp.asarray(params.rules, bool)
-    a_t, a_xy, dev, r2 = _anchors(params, state, inp, anchor)
+    a_t, a_xy, dev, r2, exists = _anchors(params, state, inp, anchor)
     threshold = params.dist + params.dist_fraction * state.travelled
     r1 = inp.t >= params.dt1
     r3 = (inp.kind == Assoc.FUSED) & (inp.slot >= 0)
@@ -208,6 +212,7 @@ def detector_step(
         & (r3 | ~on[2])
         & (r4 | ~on[3])
         & (inp.slot >= 0)
+        & exists
         & ((r1 | ~on[0]) & (r5 | ~on[4]))
     )
     i = jnp.argmin(jnp.where(ok, dev, jnp.inf)).astype(jnp.int32)
@@ -385,15 +390,16 @@ def score_events(
     return Score(tp, fp, fn, precision, recall, f1)
 
 
-def smooth_f1(
+def smooth_counts(
     intensity: Float[Array, " T"],
     t: Float[Array, " T"],
     events: Float[Array, "E 2"],
     event_valid: Bool[Array, " E"] | None = None,
     tol: float | Array = 15.0,
-) -> Float[Array, ""]:
-    """Smooth counterpart of F1: soft true positives ``sum_e 1 - prod_{t in W_e} (1 - p_t)``,
-    soft detections ``sum_t p_t``; F1 = 2 TP / (detections + events)."""
+) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
+    """Soft (true positives, detections, events): ``sum_e 1 - prod_{t in W_e} (1 - p_t)``,
+    ``sum_t p_t`` and the number of events; the hard counts when ``p`` is 0/1 and the windows
+    do not overlap."""
     events, event_valid = _padded(events, event_valid)
     lo, hi, valid = _windows(events, event_valid, tol)
     inside = valid[None, :] & (t[:, None] >= lo[None, :]) & (t[:, None] <= hi[None, :])
@@ -401,8 +407,18 @@ def smooth_f1(
         jnp.where(inside, jnp.log1p(-jnp.clip(intensity, 0.0, 1 - 1e-7))[:, None], 0), 0
     )
     tp = jnp.sum(jnp.where(valid, 1.0 - jnp.exp(log_miss), 0.0))
-    n_det = jnp.sum(intensity)
-    n_ev = jnp.sum(valid)
+    return tp, jnp.sum(intensity), jnp.sum(valid).astype(intensity.dtype)
+
+
+def smooth_f1(
+    intensity: Float[Array, " T"],
+    t: Float[Array, " T"],
+    events: Float[Array, "E 2"],
+    event_valid: Bool[Array, " E"] | None = None,
+    tol: float | Array = 15.0,
+) -> Float[Array, ""]:
+    """Smooth counterpart of F1 from :func:`smooth_counts`: 2 TP / (detections + events)."""
+    tp, n_det, n_ev = smooth_counts(intensity, t, events, event_valid, tol)
     return 2 * tp / jnp.maximum(n_det + n_ev, 1e-9)
 
 
@@ -423,3 +439,166 @@ def detections_table(det: Detection) -> dict[str, np.ndarray]:
         "loop_start_y": d.loop_start_xy[k, 1],
         "deviation": d.deviation[k],
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# Threshold-independent tables: re-scoring thousands of settings at the cost of a few
+
+
+class DetectionTable(NamedTuple):
+    """What the detector needs of one mission, whatever the thresholds (``dt1``-``dt3``,
+    ``dist``, ``dist_fraction``, ``rules``): the steps with at least one return placed on a
+    landmark (only they can detect), padded to a fixed capacity S. Built once per mission by
+    :func:`build_table`; :func:`detect_table` and :func:`smooth_table` then cost O(S M E) per
+    setting instead of a scan over every step with the anchor buffers.
+
+    ``anchor_spacing`` decides what the ``nearest`` buffers hold, so it is fixed at build time.
+    """
+
+    t: Float[Array, " S"]  # time of the kept step (padding: the last kept time)
+    valid: Bool[Array, " S"]  # a kept step, not padding
+    step: Int[Array, " S"]  # its index in the mission's steps (padding: -1)
+    travelled: Float[Array, " S"]  # estimated path length before the step
+    placed: Bool[Array, "S M"]  # the return is on a landmark slot
+    fused: Bool[Array, "S M"]  # ... and was fused with it (rule 3)
+    age: Float[Array, "S M E"]  # t - anchor time, per anchor entry (E = 1 for "first")
+    deviation: Float[Array, "S M E"]  # |xy - anchor xy|
+    filled: Bool[Array, "S M E"]  # the entry holds an anchor
+    t0: Float[Array, ""]  # time of the mission's first step (rule 5 of the smooth detector)
+    overflow: Bool[Array, ""]  # more steps with returns than S: the table is truncated
+
+
+def table_capacity(inputs: DetectorInputs) -> int:
+    """The smallest capacity that keeps every step with a placed return (numpy, not traced);
+    ``inputs`` may carry leading mission axes."""
+    placed = np.asarray(inputs.slot) >= 0
+    return max(1, int(np.max(np.sum(np.any(placed, axis=-1), axis=-1))))
+
+
+@partial(jax.jit, static_argnames=("capacity", "n_max", "anchor", "buffer"))
+def build_table(
+    inputs: DetectorInputs,
+    *,
+    capacity: int,
+    n_max: int,
+    anchor: str = "first",
+    buffer: int = 8,
+    anchor_spacing: Float[Array, ""] | float = 5.0,
+) -> DetectionTable:
+    """The :class:`DetectionTable` of one mission (``inputs`` with a leading time axis)."""
+    if anchor not in ANCHORS:
+        raise ValueError(f"unknown anchor {anchor!r}; expected one of {ANCHORS}")
+    dtype = inputs.xy.dtype
+    params = default_detector(dtype)._replace(anchor_spacing=jnp.asarray(anchor_spacing, dtype))
+    state0 = init_detector(n_max, buffer if anchor == "nearest" else 0, dtype)
+
+    def row(state, inp):
+        placed = inp.slot >= 0
+        if anchor == "first":
+            age = (inp.t - inp.first_t)[:, None]
+            dev = _norm(inp.xy[None, :] - inp.first_xy)[:, None]
+            filled = placed[:, None]
+        else:
+            s = jnp.clip(inp.slot, 0, n_max - 1)
+            a_t, a_xy = state.anchor_t[s], state.anchor_xy[s]
+            filled = jnp.isfinite(a_t) & placed[:, None]
+            age = jnp.where(filled, inp.t - a_t, -jnp.inf)
+            dev = jnp.where(filled, _norm(inp.xy[None, None, :] - a_xy), jnp.inf)
+        fused = placed & (inp.kind == Assoc.FUSED)
+        out = (state.travelled, placed, fused, age, dev, filled)
+        return _advance(state, inp, params, anchor), out
+
+    _, (travelled, placed, fused, age, dev, filled) = jax.lax.scan(row, state0, inputs)
+    keep = jnp.any(placed, axis=1)
+    n_keep = jnp.sum(keep)
+    steps = inputs.t.shape[0]
+    idx = jnp.nonzero(keep, size=capacity, fill_value=steps)[0]
+    valid = idx < steps
+    last = jnp.where(n_keep > 0, inputs.t[idx[jnp.clip(n_keep - 1, 0, capacity - 1)]], inputs.t[0])
+    safe = jnp.minimum(idx, steps - 1)
+
+    def take(a, fill):
+        got = a[safe]
+        mask = valid.reshape(valid.shape + (1,) * (got.ndim - 1))
+        return jnp.where(mask, got, fill)
+
+    return DetectionTable(
+        t=jnp.where(valid, inputs.t[safe], last),
+        valid=valid,
+        step=jnp.where(valid, idx, -1).astype(jnp.int32),
+        travelled=take(travelled, 0.0),
+        placed=take(placed, False),
+        fused=take(fused, False),
+        age=take(age, -jnp.inf),
+        deviation=take(dev, jnp.inf),
+        filled=take(filled, False),
+        t0=inputs.t[0],
+        overflow=n_keep > capacity,
+    )
+
+
+def _candidates(params: DetectorParams, table: DetectionTable):
+    """Per kept step: rules 1-4 hold for some return (bool), before rule 5."""
+    on = jnp.asarray(params.rules, bool)
+    threshold = params.dist + params.dist_fraction * table.travelled
+    entry = (
+        table.filled
+        & ((table.age >= params.dt2) | ~on[1])
+        & ((table.deviation <= threshold[:, None, None]) | ~on[3])
+    )
+    ret = table.placed & (table.fused | ~on[2]) & jnp.any(entry, axis=2)
+    return table.valid & jnp.any(ret, axis=1) & ((table.t >= params.dt1) | ~on[0])
+
+
+def detect_table(params: DetectorParams, table: DetectionTable) -> Bool[Array, " S"]:
+    """Hard detections at the table's kept steps; equal to ``detect(...).detected`` at
+    ``table.step`` (and no detection elsewhere). Traced in every threshold; vmap over
+    settings and missions."""
+    params = cast_params(params, table.t.dtype)
+    on5 = jnp.asarray(params.rules, bool)[4]
+    q = _candidates(params, table)
+
+    def rule5(last, x):
+        q_k, t_k = x
+        d = q_k & ((t_k - last >= params.dt3) | ~on5)
+        return jnp.where(d, t_k, last), d
+
+    _, detected = jax.lax.scan(rule5, jnp.asarray(-jnp.inf, table.t.dtype), (q, table.t))
+    return detected
+
+
+def smooth_table(
+    params: DetectorParams, table: DetectionTable, temperature: Float[Array, ""]
+) -> Float[Array, " S"]:
+    """The smooth detector's intensity at the kept steps; equal to :func:`detect_smooth` there
+    (it is exactly 0 at the other steps)."""
+    dtype = table.t.dtype
+    params = cast_params(params, dtype)
+    temperature = jnp.asarray(temperature, dtype)
+    on = jnp.asarray(params.rules, bool)
+    threshold = params.dist + params.dist_fraction * table.travelled
+
+    def soft(flag, value):
+        return jnp.where(flag, value, 1.0)
+
+    age = jnp.where(table.filled, table.age, 0.0)  # finite margins keep gradients finite
+    dev = jnp.where(table.filled, table.deviation, 0.0)
+    per_entry = soft(on[1], _sig(age - params.dt2, TIME_SCALE, temperature)) * soft(
+        on[3], _sig(threshold[:, None, None] - dev, DIST_SCALE, temperature)
+    )
+    per_return = jnp.max(jnp.where(table.filled, per_entry, 0.0), axis=2)
+    usable = jnp.where(on[2], table.fused, table.placed)
+    q = jnp.where(usable & table.valid[:, None], per_return, 0.0)
+    p_any = 1.0 - jnp.prod(1.0 - q, axis=1)
+    p_rule1 = p_any * soft(on[0], _sig(table.t - params.dt1, TIME_SCALE, temperature))
+
+    def rule5(carry, x):
+        since_loop, prev_t = carry
+        p_k, t_k = x
+        since = since_loop + (t_k - prev_t)
+        p = p_k * soft(on[4], _sig(since - params.dt3, TIME_SCALE, temperature))
+        return ((1.0 - p) * since, t_k), p
+
+    init = (jnp.asarray(1e6, dtype), table.t0.astype(dtype))
+    _, p = jax.lax.scan(rule5, init, (p_rule1, table.t))
+    return p

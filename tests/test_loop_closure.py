@@ -221,3 +221,63 @@ def test_smooth_f1_of_hard_detections_is_f1_when_windows_do_not_overlap():
         hard = L.score_events(jnp.asarray(detected), jnp.asarray(t), jnp.asarray(events))
         soft = L.smooth_f1(jnp.asarray(detected, float), jnp.asarray(t), jnp.asarray(events))
         assert float(soft) == pytest.approx(float(hard.f1), abs=1e-6)
+
+
+def _expand(table: L.DetectionTable, values, steps: int) -> np.ndarray:
+    out = np.zeros(steps, np.asarray(values).dtype)
+    valid = np.asarray(table.valid)
+    out[np.asarray(table.step)[valid]] = np.asarray(values)[valid]
+    return out
+
+
+@pytest.mark.parametrize("anchor", ["first", "nearest"])
+@pytest.mark.parametrize("seed", range(4))
+def test_table_detector_equals_scan_detector_and_reference(seed, anchor):
+    tl = random_timeline(seed)
+    inputs = _inputs(tl)
+    steps = tl["t"].size
+    rng = np.random.default_rng(200 + seed)
+    capacity = L.table_capacity(inputs)
+    assert capacity == int(np.sum(np.any(tl["slot"] >= 0, axis=1)))
+    for _ in range(6):
+        settings = random_settings(rng)
+        buffer = int(rng.integers(1, 6))
+        table = L.build_table(
+            inputs,
+            capacity=capacity,
+            n_max=12,
+            anchor=anchor,
+            buffer=buffer,
+            anchor_spacing=settings["anchor_spacing"],
+        )
+        assert not bool(table.overflow)
+        ours = _expand(table, L.detect_table(_params(settings), table), steps)
+        scan = np.asarray(
+            L.detect(_params(settings), inputs, n_max=12, anchor=anchor, buffer=buffer).detected
+        )
+        theirs = ref.detect_reference(
+            **_ref_args(tl), params=settings, anchor=anchor, buffer=buffer, n_max=12
+        )
+        np.testing.assert_array_equal(ours, scan)
+        assert tl["t"][ours] == pytest.approx([d["t"] for d in theirs])
+        for temperature in (1.0, 0.05):
+            smooth = L.smooth_table(_params(settings), table, temperature)
+            full = np.asarray(
+                L.detect_smooth(
+                    _params(settings), inputs, temperature, n_max=12, anchor=anchor, buffer=buffer
+                )
+            )
+            np.testing.assert_allclose(_expand(table, smooth, steps), full, atol=1e-12)
+
+
+def test_table_overflow_is_flagged_and_keeps_the_first_steps():
+    tl = random_timeline(1)
+    inputs = _inputs(tl)
+    need = L.table_capacity(inputs)
+    table = L.build_table(inputs, capacity=need - 5, n_max=12)
+    assert bool(table.overflow)
+    kept = np.flatnonzero(np.any(tl["slot"] >= 0, axis=1))[: need - 5]
+    np.testing.assert_array_equal(np.asarray(table.step), kept)
+    padded = L.build_table(inputs, capacity=need + 3, n_max=12)
+    assert not bool(padded.overflow)
+    assert np.sum(np.asarray(padded.valid)) == need and np.all(np.asarray(padded.step)[-3:] == -1)
