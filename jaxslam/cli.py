@@ -1,4 +1,5 @@
-"""Command line: ``jaxslam simulate`` and ``jaxslam run``.
+"""Command line: ``jaxslam simulate``, ``run``, ``montecarlo`` and ``bench``, plus the commands
+of installed plugins (``tune`` and ``fit-noise`` from ``tuning``).
 
 Bad input ends with one line on stderr (``jaxslam: error: ...``) and exit status 2; output
 directories are written to a temporary sibling and renamed into place, so a failed run never
@@ -567,7 +568,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("bench_args", nargs=argparse.REMAINDER, help="e.g. -- --full --repeats 5")
     b.set_defaults(func=cmd_bench)
+    _register_plugins(sub)
     return p
+
+
+def _register_plugins(sub) -> None:
+    """Commands of other installed packages (group ``jaxslam.commands``, an entry point
+    ``register(subparsers)``): ``tune`` and ``fit-noise`` come from ``tuning`` this way, so
+    that ``jaxslam`` itself never imports it."""
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group="jaxslam.commands"):
+        ep.load()(sub)
 
 
 def main(argv=None) -> int:

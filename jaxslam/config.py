@@ -19,7 +19,11 @@ Every setting, its default and its unit (SI, radians; process sigmas per sqrt(se
     }
 
 ``m_max: null`` takes the largest number of returns in any grid step; ``dt: null`` the median
-IMU period of each log.
+IMU period of each log. The noise section also takes the descriptive names that
+``jaxslam fit-noise`` writes (:data:`NOISE_ALIASES`: ``compass_std``, ``dvl_std``,
+``range_std``, ``bearing_std``, ``position_process_std``, ``heading_process_std``,
+``velocity_process_std``; a scalar sets both components) and an informational
+``standard_errors`` object.
 """
 
 from __future__ import annotations
@@ -96,6 +100,19 @@ HELP = {
 }
 
 
+# Descriptive names accepted in the noise section (what `jaxslam fit-noise` writes); a scalar
+# for a two-component setting applies to both components.
+NOISE_ALIASES = {
+    "position_process_std": "q_xy",
+    "heading_process_std": "q_phi",
+    "velocity_process_std": "q_v",
+    "range_std": "r_range",
+    "bearing_std": "r_bearing",
+    "compass_std": "r_heading",
+    "dvl_std": "r_vel",
+}
+
+
 class ConfigError(ValueError):
     """A one-line problem with a configuration file."""
 
@@ -152,6 +169,8 @@ def merge(user: dict, where: str = "config") -> dict:
             )
         if not isinstance(values, dict):
             raise ConfigError(f"{where}: section '{section}' must be an object")
+        if section == "noise":
+            values = _noise_aliases(values, where)
         for key, value in values.items():
             if key not in cfg[section]:
                 known = ", ".join(cfg[section])
@@ -161,6 +180,30 @@ def merge(user: dict, where: str = "config") -> dict:
             )
     _validate(cfg, where)
     return cfg
+
+
+def _noise_aliases(values: dict, where: str) -> dict:
+    """The noise section with descriptive names mapped to the filter's; ``standard_errors``
+    (informational, written by fit-noise) is checked and dropped."""
+    out = {}
+    for key, value in values.items():
+        if key == "standard_errors":
+            if not isinstance(value, dict) or not all(
+                k in NOISE_ALIASES and (v is None or (_is_number(v) and v >= 0))
+                for k, v in value.items()
+            ):
+                raise ConfigError(
+                    f"{where}: 'noise.standard_errors' must map names of "
+                    f"{', '.join(NOISE_ALIASES)} to non-negative numbers or null"
+                )
+            continue
+        name = NOISE_ALIASES.get(key, key)
+        if name in out:
+            raise ConfigError(f"{where}: 'noise.{key}' sets '{name}' a second time")
+        if key in NOISE_ALIASES and isinstance(DEFAULTS["noise"][name], list) and _is_number(value):
+            value = [value] * len(DEFAULTS["noise"][name])
+        out[name] = value
+    return out
 
 
 def _validate(cfg: dict, where: str) -> None:

@@ -1,0 +1,153 @@
+"""``jaxslam tune`` and ``jaxslam fit-noise`` end to end (the commands come from the tuning
+package through the ``jaxslam.commands`` entry point), and the noise fit on simulated logs
+whose noise is known."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from jaxslam import cli, sim
+from jaxslam import config as config_mod
+from jaxslam import io as io_mod
+from tuning import noise as noise_mod
+
+TRUE_MEASUREMENT = {  # the simulator's nominal sensors (jaxslam.sim.SimConfig)
+    "range_std": 0.5,
+    "bearing_std": math.radians(1.0),
+    "compass_std": math.radians(1.0),
+    "dvl_std": 0.02,
+}
+START = {  # every measurement sigma wrong by a factor of 2
+    "noise": {
+        "r_range": 1.0,
+        "r_bearing": math.radians(2.0),
+        "r_heading": math.radians(0.5),
+        "r_vel": [0.04, 0.04],
+    },
+    "filter": {"n_max": 32},
+}
+
+
+def test_tune_writes_a_config_run_accepts_and_a_report(tmp_path):
+    cfg = tmp_path / "start.json"
+    cfg.write_text(json.dumps({"association": {"method": "nn"}}))
+    out = tmp_path / "tuned.json"
+    argv = [
+        "tune",
+        "--scenario",
+        "one_loop",
+        "--missions",
+        "2",
+        "--candidates",
+        "48",
+        "--n-max",
+        "64",
+        "--config",
+        str(cfg),
+        "--out",
+        str(out),
+    ]
+    assert cli.main(argv) == 0
+    tuned = config_mod.load(out)  # loads as a run config
+    report = json.loads((tmp_path / "tuned.report.json").read_text())
+    for k, v in report["tuned"].items():
+        assert tuned["detector"][k] == pytest.approx(v)
+    assert tuned["association"]["method"] == "nn"  # the rest of the start config is kept
+    assert report["train"]["tuned"]["objective"] >= report["train"]["default"]["objective"]
+    assert set(report["test"]) == {"default", "tuned"}
+    assert report["missions"]["test_seed"] != report["missions"]["train_seed"]
+    assert report["evaluations"] == len(report["history"]["score"]) >= 48
+    assert (tmp_path / "tuned.png").stat().st_size > 0
+    assert not (tmp_path / "tuned.json.work").exists()  # work removed once finished
+
+
+def test_tune_refuses_resume_with_other_settings_and_bad_options(tmp_path, capsys):
+    out = tmp_path / "t.json"
+    work = tmp_path / "t.json.work"
+    work.mkdir()
+    (work / "fingerprint.json").write_text(json.dumps({"fingerprint": "something else"}))
+    argv = ["tune", "--scenario", "one_loop", "--missions", "2", "--out", str(out), "--resume"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "other settings" in err[0]
+    assert cli.main(["tune", "--scenario", "one_loop", "--missions", "0", "--out", str(out)]) == 2
+    assert "--missions must be at least 1" in capsys.readouterr().err
+    assert cli.main(["tune", "--scenario", "one_loop", "--out", str(tmp_path)]) == 2
+    assert not out.exists()
+
+
+def _log(seed: int, duration: float, sonar: bool = True) -> io_mod.MissionLog:
+    sc = sim.SimConfig(max_duration=duration)
+    log = sim.mission_to_log(
+        sim.simulate_jit(jax.random.key(seed), "one_loop", sc), "one_loop", seed, sc
+    )
+    if not sonar:
+        log = dataclasses.replace(log, sonar={k: v[:0] for k, v in log.sonar.items()})
+    return log
+
+
+def test_fit_noise_recovers_measurement_noise_within_its_standard_errors(tmp_path, capsys):
+    logs = []
+    for seed in (1,):
+        d = tmp_path / f"log{seed}"
+        io_mod.write_log(d, _log(seed, 60.0))
+        logs.append(str(d))
+    start = tmp_path / "start.json"
+    start.write_text(json.dumps(START))
+    out = tmp_path / "noise.json"
+    argv = ["fit-noise", *logs, "--out", str(out), "--config", str(start), "--max-rounds", "2"]
+    assert cli.main(argv) == 0
+    written = json.loads(out.read_text())
+    cfg = config_mod.load(out)  # `run --config` accepts it
+    report = json.loads((tmp_path / "noise.report.json").read_text())
+    for name, truth in TRUE_MEASUREMENT.items():
+        est, se = report["estimate"][name], report["std_error"][name]
+        assert se is not None and 0 < se < 0.2 * truth, (name, est, se)
+        assert abs(est - truth) <= 4 * se, (name, est, truth, se)  # a 4-sigma bound
+        assert written["noise"][name] == pytest.approx(est)
+        assert written["noise"]["standard_errors"][name] == pytest.approx(se)
+    assert cfg["noise"]["r_range"] == pytest.approx(report["estimate"]["range_std"])
+    assert cfg["noise"]["r_vel"] == pytest.approx([report["estimate"]["dvl_std"]] * 2)
+    assert report["negloglik"]["fitted"] < report["negloglik"]["start"]
+    assert report["nis"]["navigation"]["inside"] and report["nis"]["sonar"]["inside"]
+
+
+def test_fit_noise_on_a_navigation_only_log_holds_sonar_noise(tmp_path):
+    cfg = config_mod.merge(START)
+    fit = noise_mod.fit_noise([_log(3, 60.0, sonar=False)], cfg, max_rounds=1)
+    for name in ("range_std", "bearing_std", "position_process_std"):
+        assert not fit.identifiable[name] and fit.std_error[name] is None
+        start = math.exp(
+            noise_mod.theta_of(config_mod.filter_params(cfg).noise)[noise_mod.NAMES.index(name)]
+        )
+        assert fit.estimate[name] == pytest.approx(start)
+    for name in ("compass_std", "dvl_std"):
+        truth, se = TRUE_MEASUREMENT[name], fit.std_error[name]
+        assert fit.identifiable[name] and abs(fit.estimate[name] - truth) <= 4 * se
+    assert fit.nis["sonar"]["dof"] == 0
+
+
+def test_config_accepts_fit_noise_names_once():
+    cfg = config_mod.merge(
+        {"noise": {"dvl_std": 0.03, "compass_std": 0.01, "standard_errors": {"dvl_std": 0.001}}}
+    )
+    assert cfg["noise"]["r_vel"] == [0.03, 0.03] and cfg["noise"]["r_heading"] == 0.01
+    with pytest.raises(config_mod.ConfigError, match="second time"):
+        config_mod.merge({"noise": {"dvl_std": 0.03, "r_vel": [0.02, 0.02]}})
+    with pytest.raises(config_mod.ConfigError, match="standard_errors"):
+        config_mod.merge({"noise": {"standard_errors": {"dvl_std": -1}}})
+
+
+def test_chi2_interval_matches_simulation():
+    rng = np.random.default_rng(0)
+    for dof in (40, 400, 4000):
+        lo, hi = noise_mod.chi2_interval(dof)
+        x = rng.chisquare(dof, 200000)
+        assert np.mean(x < lo) == pytest.approx(0.025, abs=0.003)
+        assert np.mean(x > hi) == pytest.approx(0.025, abs=0.003)

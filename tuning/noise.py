@@ -1,0 +1,374 @@
+"""Noise models fitted to mission logs by maximum likelihood.
+
+The negative log-likelihood of the innovations (prediction-error decomposition, summed over
+the compass/DVL and sonar updates of every step of every log) is minimised over the log of
+seven standard deviations with optimistix's BFGS. Associations are held fixed while fitting:
+a first pass with the configured method (e.g. ICNN) labels each sonar return with its
+landmark, the fit runs with those labels (``known`` association), then the logs are
+re-associated with the fitted noise and the fit repeated until the labels stop changing.
+
+The filter's derivative is taken in forward mode (seven tangents carried through the scan):
+memory stays that of one filter run whatever the log length, where reverse mode would store
+the covariance of every step. Standard errors come from the Hessian of the negative
+log-likelihood in the log parameters (delta method for the standard deviations). A parameter
+no reading depends on (the sonar noise of a navigation-only log, or the position random walk
+without sonar) has an exactly zero gradient: it is held at its starting value and reported as
+not identifiable.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from jaxslam import config as config_mod
+from jaxslam import grid
+from jaxslam.association import Assoc
+from jaxslam.filter import NoiseParams, StepInputs, init_belief, run_filter
+from jaxslam.io import MissionLog
+from jaxslam.runner import initial_state
+
+# fitted quantity -> (NoiseParams field, unit); vector fields share one value (isotropic)
+PARAMETERS = {
+    "position_process_std": ("q_xy", "m/sqrt(s)"),
+    "heading_process_std": ("q_phi", "rad/sqrt(s)"),
+    "velocity_process_std": ("q_v", "m/s/sqrt(s)"),
+    "range_std": ("r_range", "m"),
+    "bearing_std": ("r_bearing", "rad"),
+    "compass_std": ("r_heading", "rad"),
+    "dvl_std": ("r_vel", "m/s"),
+}
+NAMES = tuple(PARAMETERS)
+
+
+def noise_of(theta: jnp.ndarray, template: NoiseParams) -> NoiseParams:
+    """NoiseParams from log standard deviations in the order of :data:`NAMES`."""
+    sig = jnp.exp(theta)
+    fields = {}
+    for i, (_, (field, _)) in enumerate(PARAMETERS.items()):
+        shape = jnp.shape(getattr(template, field))
+        fields[field] = jnp.broadcast_to(sig[i], shape).astype(theta.dtype)
+    return NoiseParams(**fields)
+
+
+def theta_of(noise: NoiseParams) -> np.ndarray:
+    """Log standard deviations (vector fields: the geometric mean of their components)."""
+    return np.array(
+        [np.mean(np.log(np.asarray(getattr(noise, f), float))) for f, _ in PARAMETERS.values()]
+    )
+
+
+class Prepared(NamedTuple):
+    inputs: StepInputs  # (L, T, ...) gridded and padded logs
+    pose0: np.ndarray  # (L, 5)
+    std0: np.ndarray  # (L, 5)
+    steps: list[int]
+
+
+def prepare(logs: list[MissionLog], cfg: dict) -> Prepared:
+    """Grid every log on its own IMU period and pad them to one shape."""
+    f = cfg["filter"]
+    gridded = [grid.grid_log(log, dt=f["dt"], m_max=f["m_max"]) for log in logs]
+    steps = [inp.dt.shape[0] for inp, _ in gridded]
+    m = max(inp.sonar_valid.shape[1] for inp, _ in gridded)
+    padded = [grid.pad_inputs(inp, max(steps), m) for inp, _ in gridded]
+    inputs = jax.tree.map(lambda *a: np.stack(a), *padded)
+    states = [initial_state(log, cfg) for log in logs]
+    return Prepared(
+        inputs, np.stack([s[0] for s in states]), np.stack([s[1] for s in states]), steps
+    )
+
+
+def _dtype(cfg):
+    return jnp.float64 if cfg["filter"]["dtype"] == "float64" else jnp.float32
+
+
+@partial(jax.jit, static_argnames=("association", "n_max"))
+def _associate_pass(params, inputs, pose0, std0, association, n_max):
+    def one(inp, p0, s0):
+        b0 = init_belief(p0, s0, n_max, dtype=p0.dtype)
+        return run_filter(params, b0, inp, association=association)[1]
+
+    out = jax.vmap(one)(inputs, pose0, std0)
+    return out.assoc_kind, out.assoc_uid
+
+
+def associate(prep: Prepared, cfg: dict, noise: NoiseParams) -> np.ndarray:
+    """Landmark label of every sonar return (L, T, M) under ``noise``; -1: not used.
+
+    A landmark seen only once carries no information about the noise and is dropped too."""
+    dtype = _dtype(cfg)
+    params = config_mod.filter_params(cfg, dtype)._replace(noise=noise)
+    kind, uid = _associate_pass(
+        params,
+        _cast(prep.inputs, dtype),
+        jnp.asarray(prep.pose0, dtype),
+        jnp.asarray(prep.std0, dtype),
+        cfg["association"]["method"],
+        cfg["filter"]["n_max"],
+    )
+    kind, uid = np.asarray(kind), np.asarray(uid)
+    labels = np.where((kind == Assoc.FUSED) | (kind == Assoc.NEW), uid, -1)
+    for i in range(labels.shape[0]):  # per log
+        ids, counts = np.unique(labels[i][labels[i] >= 0], return_counts=True)
+        once = ids[counts < 2]
+        labels[i][np.isin(labels[i], once)] = -1
+    return labels
+
+
+def canonical(labels: np.ndarray) -> np.ndarray:
+    """Labels renumbered by first appearance per log (equal partitions compare equal)."""
+    out = np.full_like(labels, -1)
+    for i in range(labels.shape[0]):
+        flat = labels[i].reshape(-1)
+        _, first = np.unique(flat[flat >= 0], return_index=True)
+        order = np.unique(flat[flat >= 0])[np.argsort(first)]
+        lut = {int(v): k for k, v in enumerate(order)}
+        out[i].reshape(-1)[:] = [lut.get(int(v), -1) for v in flat]
+    return out
+
+
+def _cast(tree, dtype):
+    return jax.tree.map(
+        lambda a: (
+            jnp.asarray(a, dtype)
+            if np.issubdtype(np.asarray(a).dtype, np.floating)
+            else jnp.asarray(a)
+        ),
+        tree,
+    )
+
+
+def labelled_inputs(prep: Prepared, labels: np.ndarray) -> StepInputs:
+    valid = np.asarray(prep.inputs.sonar_valid) & (labels >= 0)
+    return prep.inputs._replace(sonar_valid=valid, sonar_id=np.where(valid, labels, -1))
+
+
+def _nll(theta, params, inputs, pose0, std0, n_max):
+    """Total negative log-likelihood over the logs (known association, no tentative drops)."""
+    p = params._replace(
+        noise=noise_of(theta, params.noise), tentative_window=jnp.zeros((), theta.dtype)
+    )
+
+    def one(inp, p0, s0):
+        b0 = init_belief(p0, s0, n_max, dtype=theta.dtype)
+        return -jnp.sum(run_filter(p, b0, inp, association="known")[1].loglik)
+
+    return jnp.sum(jax.vmap(one)(inputs, pose0, std0))
+
+
+@partial(jax.jit, static_argnames=("n_max",))
+def _value_and_grad(theta, params, inputs, pose0, std0, n_max):
+    return value_and_forward_grad(lambda th: _nll(th, params, inputs, pose0, std0, n_max), theta)
+
+
+@partial(jax.jit, static_argnames=("n_max",))
+def _hessian(theta, params, inputs, pose0, std0, n_max):
+    def grad(th):
+        return value_and_forward_grad(lambda x: _nll(x, params, inputs, pose0, std0, n_max), th)[1]
+
+    basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+    return jax.lax.map(lambda v: jax.jvp(grad, (theta,), (v,))[1], basis).T
+
+
+@partial(jax.jit, static_argnames=("n_max", "max_steps", "rtol", "verbose"))
+def _fit_round(
+    theta0, free, scale, params, inputs, pose0, std0, n_max, max_steps, rtol, verbose=False
+):
+    """BFGS on the free log standard deviations (the others held at ``theta0``)."""
+
+    def nll(y):
+        return _nll(jnp.where(free, y, theta0), params, inputs, pose0, std0, n_max)
+
+    objective = _with_forward_grad(nll)
+    sol = optx.minimise(
+        lambda y, args: scale * objective(y),
+        optx.BFGS(rtol=rtol, atol=1e-9, verbose=verbose),
+        theta0,
+        max_steps=max_steps,
+        throw=False,
+    )
+    theta = jnp.where(free, sol.value, theta0)
+    return theta, nll(theta), sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+
+
+def value_and_forward_grad(f: Callable, x: jnp.ndarray):
+    """``f(x)`` and its gradient by forward mode (one tangent per coordinate, in one pass)."""
+    basis = jnp.eye(x.shape[0], dtype=x.dtype)
+    # One direction after another: vmapping the tangents through the filter's scan measured
+    # 50x slower than this on the CPU (and memory stays that of a single run).
+    values, grad = jax.lax.map(lambda v: jax.jvp(f, (x,), (v,)), basis)
+    return values[0], grad
+
+
+def _with_forward_grad(f: Callable) -> Callable:
+    """``f`` whose reverse-mode derivative is computed by forward mode (for optimistix)."""
+
+    @jax.custom_vjp
+    def g(x):
+        return f(x)
+
+    def fwd(x):
+        return value_and_forward_grad(f, x)
+
+    def bwd(grad, ct):
+        return (ct * grad,)
+
+    g.defvjp(fwd, bwd)
+    return g
+
+
+class NoiseFit(NamedTuple):
+    noise: NoiseParams
+    estimate: dict[str, float]  # standard deviation per name of NAMES
+    std_error: dict[str, float | None]  # None: not identifiable from these logs
+    identifiable: dict[str, bool]
+    negloglik: float
+    start_negloglik: float
+    rounds: int  # association rounds
+    labels_converged: bool
+    steps: int  # BFGS steps of the last round
+    nis: dict  # NIS check of the refitted filter per sensor group
+
+
+def chi2_interval(dof: float, prob: float = 0.95) -> tuple[float, float]:
+    """Two-sided interval of a chi-square(dof) variable (Wilson-Hilferty; dof >= ~30)."""
+    z = {0.95: 1.959963984540054, 0.99: 2.5758293035489}[prob]
+
+    def q(zz):
+        return dof * (1 - 2 / (9 * dof) + zz * math.sqrt(2 / (9 * dof))) ** 3
+
+    return q(-z), q(z)
+
+
+@partial(jax.jit, static_argnames=("n_max",))
+def _nis_pass(params, inputs, pose0, std0, n_max):
+    def one(inp, p0, s0):
+        b0 = init_belief(p0, s0, n_max, dtype=p0.dtype)
+        out = run_filter(params, b0, inp, association="known")[1]
+        return out.nis_nav, out.dof_nav, out.nis_sonar, out.dof_sonar
+
+    return jax.vmap(one)(inputs, pose0, std0)
+
+
+def nis_check(prep: Prepared, labels, cfg, noise: NoiseParams) -> dict:
+    """Summed NIS per sensor group against the 95 % chi-square interval of its total dof."""
+    dtype = _dtype(cfg)
+    params = config_mod.filter_params(cfg, dtype)._replace(
+        noise=noise, tentative_window=jnp.asarray(0.0, dtype)
+    )
+    nn, dn, ns, ds = (
+        np.asarray(a)
+        for a in _nis_pass(
+            params,
+            _cast(labelled_inputs(prep, labels), dtype),
+            jnp.asarray(prep.pose0, dtype),
+            jnp.asarray(prep.std0, dtype),
+            cfg["filter"]["n_max"],
+        )
+    )
+    out = {}
+    for name, nis, dof in (("navigation", nn, dn), ("sonar", ns, ds)):
+        total, k = float(np.sum(nis)), int(np.sum(dof))
+        if k == 0:
+            out[name] = {"dof": 0, "nis": 0.0, "interval": None, "inside": None}
+            continue
+        lo, hi = chi2_interval(k)
+        out[name] = {
+            "dof": k,
+            "nis": total,
+            "mean_nis_per_dof": total / k,
+            "interval": [lo, hi],
+            "inside": bool(lo <= total <= hi),
+        }
+    return out
+
+
+def fit_noise(
+    logs: list[MissionLog],
+    cfg: dict,
+    *,
+    max_rounds: int = 4,
+    max_steps: int = 100,
+    rtol: float = 1e-6,
+    progress: Callable[[str], None] | None = None,
+    verbose: bool = False,
+) -> NoiseFit:
+    """Fit the noise standard deviations of :data:`NAMES` to ``logs`` (``cfg``: a merged
+    :mod:`jaxslam.config`; its noise is the starting point). ``verbose`` prints every BFGS
+    step (optimistix)."""
+    say = progress or (lambda s: None)
+    dtype = _dtype(cfg)
+    prep = prepare(logs, cfg)
+    params = config_mod.filter_params(cfg, dtype)
+    pose0 = jnp.asarray(prep.pose0, dtype)
+    std0 = jnp.asarray(prep.std0, dtype)
+    theta = jnp.asarray(theta_of(params.noise), dtype)
+    n_max = cfg["filter"]["n_max"]
+    labels = canonical(associate(prep, cfg, params.noise))
+    start_nll = None
+    converged = False
+    rounds = 0
+    steps = 0
+    free = np.ones(len(NAMES), bool)
+    args = None
+    for rounds in range(1, max_rounds + 1):
+        args = (params, _cast(labelled_inputs(prep, labels), dtype), pose0, std0)
+        value, grad = _value_and_grad(theta, *args, n_max)
+        if start_nll is None:
+            start_nll = float(value)
+            # exactly zero at the start: no reading depends on the parameter
+            free = np.abs(np.asarray(grad)) > 1e-12 * (1.0 + abs(float(value)))
+        scale = jnp.asarray(1.0 / max(abs(float(value)), 1.0), dtype)  # well-scaled for BFGS
+        theta, final, n_steps, ok = _fit_round(
+            theta, jnp.asarray(free), scale, *args, n_max, max_steps, rtol, verbose
+        )
+        steps = int(n_steps)
+        say(
+            f"round {rounds}: -loglik {float(value):.3f} -> {float(final):.3f} in {steps} BFGS "
+            f"steps{'' if bool(ok) else ' (stopped at the step limit)'}"
+        )
+        new_labels = canonical(associate(prep, cfg, noise_of(theta, params.noise)))
+        if np.array_equal(new_labels, labels):
+            converged = True
+            break
+        changed = int(np.sum(new_labels != labels))
+        say(f"round {rounds}: {changed} return labels changed; refitting")
+        labels = new_labels
+        args = None
+    if args is None:  # the labels changed in the last round: score them
+        args = (params, _cast(labelled_inputs(prep, labels), dtype), pose0, std0)
+    final = float(_value_and_grad(theta, *args, n_max)[0])
+    hess = np.asarray(_hessian(theta, *args, n_max))
+    hess = 0.5 * (hess + hess.T)
+    se_theta = np.full(len(NAMES), np.nan)
+    sub = hess[np.ix_(free, free)]
+    try:
+        diag = np.diag(np.linalg.inv(sub))
+        se_theta[np.flatnonzero(free)] = np.where(diag > 0, np.sqrt(np.abs(diag)), np.nan)
+    except np.linalg.LinAlgError:
+        pass
+    sig = np.exp(np.asarray(theta, float))
+    noise = noise_of(theta, params.noise)
+    return NoiseFit(
+        noise=noise,
+        estimate={n: float(s) for n, s in zip(NAMES, sig, strict=True)},
+        std_error={
+            n: (float(s * e) if f and np.isfinite(e) else None)
+            for n, s, e, f in zip(NAMES, sig, se_theta, free, strict=True)
+        },
+        identifiable={n: bool(f) for n, f in zip(NAMES, free, strict=True)},
+        negloglik=final,
+        start_negloglik=start_nll,
+        rounds=rounds,
+        labels_converged=converged,
+        steps=steps,
+        nis=nis_check(prep, labels, cfg, noise),
+    )

@@ -1,0 +1,190 @@
+"""A tuning problem: B missions filtered once, reduced to what the detector needs.
+
+The filter runs once per mission (the detector thresholds do not change the estimate in
+``monitor`` mode); each mission is then reduced to a threshold-independent
+:class:`jaxslam.loop_closure.DetectionTable` plus its true loop events, so that scoring K
+settings costs K cheap passes over the tables, never K filter runs.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from jaxslam import batching, sim
+from jaxslam import config as config_mod
+from jaxslam import loop_closure as lc
+from jaxslam.filter import init_belief, run_filter
+
+
+class LoopProblem(NamedTuple):
+    tables: lc.DetectionTable  # leading mission axis B
+    events: Float[Array, "B E 2"]  # true loop events (start, end) [s], padded
+    event_valid: Bool[Array, "B E"]
+    tol: Float[Array, ""]  # [s] of the event scoring
+
+    @property
+    def missions(self) -> int:
+        return int(self.events.shape[0])
+
+    @property
+    def n_events(self) -> int:
+        return int(np.sum(np.asarray(self.event_valid)))
+
+
+def pad_tables(tables: list[lc.DetectionTable]) -> lc.DetectionTable:
+    """Stack per-mission (or per-chunk, with a leading axis) tables, padded to one capacity."""
+    tables = [jax.tree.map(np.asarray, t) for t in tables]
+    tables = [t if t.t.ndim == 2 else jax.tree.map(lambda a: a[None], t) for t in tables]
+    cap = max(t.t.shape[1] for t in tables)
+
+    def pad(t: lc.DetectionTable) -> lc.DetectionTable:
+        extra = cap - t.t.shape[1]
+        if extra == 0:
+            return t
+
+        def widen(a, fill):
+            shape = (a.shape[0], extra) + a.shape[2:]
+            return np.concatenate([a, np.full(shape, fill, a.dtype)], axis=1)
+
+        return t._replace(
+            t=np.concatenate([t.t, np.repeat(t.t[:, -1:], extra, axis=1)], axis=1),
+            valid=widen(t.valid, False),
+            step=widen(t.step, -1),
+            travelled=widen(t.travelled, 0.0),
+            placed=widen(t.placed, False),
+            fused=widen(t.fused, False),
+            age=widen(t.age, -np.inf),
+            deviation=widen(t.deviation, np.inf),
+            filled=widen(t.filled, False),
+        )
+
+    padded = [pad(t) for t in tables]
+    return jax.tree.map(lambda *a: np.concatenate(a), *padded)
+
+
+def pad_events(events: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    e_max = max(1, max(len(e) for e in events))
+    out = np.zeros((len(events), e_max, 2))
+    valid = np.zeros((len(events), e_max), bool)
+    for i, e in enumerate(events):
+        e = np.asarray(e, float).reshape(-1, 2)
+        out[i, : len(e)] = e
+        valid[i, : len(e)] = True
+    return out, valid
+
+
+def from_outputs(
+    outputs,
+    events: list[np.ndarray],
+    *,
+    n_max: int,
+    anchor: str,
+    buffer: int = 8,
+    anchor_spacing: float = 5.0,
+    tol: float = 15.0,
+) -> LoopProblem:
+    """A problem from filter outputs with a leading mission axis (``StepOutputs``)."""
+    inputs = lc.inputs_from_outputs(outputs)
+    capacity = lc.table_capacity(inputs)
+    build = jax.vmap(
+        partial(
+            lc.build_table,
+            capacity=capacity,
+            n_max=n_max,
+            anchor=anchor,
+            buffer=buffer,
+            anchor_spacing=anchor_spacing,
+        )
+    )
+    tables = build(inputs)
+    ev, valid = pad_events(events)
+    return LoopProblem(jax.tree.map(np.asarray, tables), ev, valid, np.asarray(tol, np.float64))
+
+
+def auto_n_max(scenario: str, config: sim.SimConfig) -> int:
+    """Room for the scenario's true landmarks and some tentative clutter ones."""
+    return 16 * ((sim.n_landmarks(scenario, config) + 40) // 16 + 1)
+
+
+@partial(jax.jit, static_argnames=("association", "mode"))
+def _filter(params, belief0, inputs, association, mode):
+    run = partial(run_filter, params, association=association)
+    return batching.over_missions(run, mode)(belief0, inputs)[1]
+
+
+def simulate(
+    scenario: str,
+    cfg: dict,
+    *,
+    missions: int,
+    seed: int,
+    n_max: int | None = None,
+    chunk: int = 16,
+    progress: Callable[[int, int, float], None] | None = None,
+) -> LoopProblem:
+    """Simulate ``missions`` missions of ``scenario`` (mission i: ``fold_in(key(seed), i)``),
+    filter each once with ``cfg`` (a merged :mod:`jaxslam.config`) and build the problem."""
+    sim_cfg = config_mod.sim_config(cfg)
+    dtype = jnp.float64 if cfg["filter"]["dtype"] == "float64" else jnp.float32
+    params = config_mod.filter_params(cfg, dtype)
+    det = cfg["detector"]
+    n_max = n_max or auto_n_max(scenario, sim_cfg)
+    std = jnp.asarray(cfg["filter"]["initial_std"], dtype)
+    mode = batching.resolve("auto", n_max)
+    tables, events = [], []
+    start = time.perf_counter()
+    for lo in range(0, missions, chunk):
+        idx = np.arange(lo, min(missions, lo + chunk))
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
+        batch = sim.simulate_batch(keys, scenario, sim_cfg)
+        b0 = jax.vmap(lambda p: init_belief(p, std, n_max, dtype=dtype))(batch.initial_pose)
+        inputs = jax.tree.map(
+            lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a,
+            batch.inputs,
+        )
+        out = _filter(params, b0, inputs, cfg["association"]["method"], mode)
+        for b in range(idx.size):
+            mission = jax.tree.map(lambda a, b=b: a[b], batch)
+            events.append(sim.mission_loop_truth(mission, sim_cfg).events)
+        part = from_outputs(
+            out,
+            events[-idx.size :],
+            n_max=n_max,
+            anchor=det["anchor"],
+            buffer=det["buffer"],
+            anchor_spacing=det["anchor_spacing"],
+            tol=det["tol"],
+        )
+        tables.append(part.tables)
+        if progress is not None:
+            progress(int(idx[-1]) + 1, missions, time.perf_counter() - start)
+    ev, valid = pad_events(events)
+    return LoopProblem(pad_tables(tables), ev, valid, np.asarray(det["tol"], np.float64))
+
+
+def save(problem: LoopProblem, path: Path) -> None:
+    """Write to ``path`` (.npz) atomically."""
+    arrays = {f"tables.{k}": np.asarray(v) for k, v in problem.tables._asdict().items()}
+    arrays.update(
+        events=np.asarray(problem.events),
+        event_valid=np.asarray(problem.event_valid),
+        tol=np.asarray(problem.tol),
+    )
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)
+
+
+def load(path: Path) -> LoopProblem:
+    with np.load(path, allow_pickle=False) as z:
+        tables = lc.DetectionTable(**{k: z[f"tables.{k}"] for k in lc.DetectionTable._fields})
+        return LoopProblem(tables, z["events"], z["event_valid"], z["tol"])
