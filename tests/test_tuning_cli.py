@@ -151,3 +151,31 @@ def test_chi2_interval_matches_simulation():
         x = rng.chisquare(dof, 200000)
         assert np.mean(x < lo) == pytest.approx(0.025, abs=0.003)
         assert np.mean(x > hi) == pytest.approx(0.025, abs=0.003)
+
+
+def test_jaxslam_never_imports_tuning_and_gets_its_commands_by_entry_point():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, jaxslam, jaxslam.cli; p = jaxslam.cli.build_parser(); "
+        "names = p._subparsers._group_actions[0].choices; "
+        "print(sorted(names)); "
+        "print(any(m == 'tuning' or m.startswith('tuning.') for m in sys.modules))"
+    )
+    # the parser is built with the plugins loaded; importing jaxslam alone must not pull tuning
+    plain = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "import sys, jaxslam, jaxslam.cli; "
+            "print(any(m.startswith('tuning') for m in sys.modules))",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert plain.stdout.strip() == "False"
+    full = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    names = full.stdout.splitlines()[0]
+    assert "'tune'" in names and "'fit-noise'" in names

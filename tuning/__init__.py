@@ -1,7 +1,29 @@
-"""Tuning of loop-detector thresholds and noise covariances (built on ``jaxslam``).
+"""Tuning of loop-detector thresholds and noise covariances (built on ``jaxslam``; ``jaxslam``
+never imports it).
 
-This package depends on ``jaxslam`` and never the reverse. The searchers and the noise fitter
-arrive with the tuner issue; the filter already exposes what they need: traced noise sigmas
-and gate probabilities (:class:`jaxslam.FilterParams`) and the per-step innovation
-log-likelihood (``StepOutputs.loglik``), differentiable with ``jax.grad``.
+- :mod:`tuning.problem`: B missions filtered once and reduced to threshold-independent
+  detection tables plus their true loop events (:class:`~tuning.problem.LoopProblem`);
+- :mod:`tuning.objectives`: F1, F-beta, recall at a minimum precision, hard and smooth;
+- :mod:`tuning.space`: the box of thresholds searched and its unit-cube map;
+- :mod:`tuning.search`: vectorized random / Latin-hypercube / grid search, gradient ascent on
+  the smooth detector (optax), a cross-entropy population search; resumable;
+- :mod:`tuning.noise`: maximum-likelihood noise standard deviations from logs (optimistix);
+- :mod:`tuning.cli`: ``jaxslam tune`` and ``jaxslam fit-noise`` (entry point
+  ``jaxslam.commands``).
 """
+
+from tuning.objectives import OBJECTIVES, Objective
+from tuning.problem import LoopProblem
+from tuning.search import METHODS, Evaluator, SearchResult, search
+from tuning.space import SearchSpace
+
+__all__ = [
+    "METHODS",
+    "OBJECTIVES",
+    "Evaluator",
+    "LoopProblem",
+    "Objective",
+    "SearchResult",
+    "SearchSpace",
+    "search",
+]

@@ -1,0 +1,115 @@
+"""Noise fitting on simulated logs whose noise is known (nominal sensors).
+
+    python experiments/fit_noise.py                       # 2 logs of 20 minutes
+    python experiments/fit_noise.py --logs 1 --duration 100
+
+Simulates ``--logs`` missions of ``--scenario`` cut to ``--duration`` seconds, starts every
+standard deviation off by a factor of two, fits them (tuning.noise.fit_noise: BFGS on the
+innovation likelihood, associations refreshed) and compares with the simulator's truth:
+measurement sigmas are the simulator's; the process ones follow from its IMU white noise per
+sample (velocity: sigma_acc * sqrt(dt); heading: sigma_gyro * sqrt(dt)); the simulator has no
+position random walk, so the position one has no true value. Writes
+experiments/results/fit_noise.json and prints a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from jaxslam import config as config_mod  # noqa: E402
+from jaxslam import sim  # noqa: E402
+from tuning import noise as noise_mod  # noqa: E402
+
+
+def truth(sc: sim.SimConfig) -> dict[str, float | None]:
+    return {
+        "position_process_std": None,
+        "heading_process_std": sc.sigma_gyro * math.sqrt(sc.dt),
+        "velocity_process_std": sc.sigma_acc * math.sqrt(sc.dt),
+        "range_std": sc.sigma_range,
+        "bearing_std": math.radians(sc.sigma_bearing_deg),
+        "compass_std": math.radians(sc.sigma_compass_deg),
+        "dvl_std": sc.sigma_dvl,
+    }
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--scenario", default="three_loops")
+    ap.add_argument("--logs", type=int, default=2)
+    ap.add_argument("--duration", type=float, default=1200.0, help="seconds per log")
+    ap.add_argument("--n-max", type=int, default=None, help="default: the scenario's")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    sc = sim.SimConfig(max_duration=args.duration)
+    logs = [
+        sim.mission_to_log(
+            sim.simulate_jit(jax.random.key(args.seed + i), args.scenario, sc),
+            args.scenario,
+            args.seed + i,
+            sc,
+        )
+        for i in range(args.logs)
+    ]
+    true = truth(sc)
+    start = {k: 2.0 * v if v is not None else 0.02 for k, v in true.items()}
+    start["compass_std"] = 0.5 * true["compass_std"]
+    n_max = args.n_max or 16 * ((sim.n_landmarks(args.scenario, sc) + 40) // 16 + 1)
+    cfg = config_mod.merge({"noise": start, "filter": {"n_max": n_max}})
+    t0 = time.perf_counter()
+    fit = noise_mod.fit_noise(logs, cfg, progress=print)
+    seconds = time.perf_counter() - t0
+    rows = []
+    for name in noise_mod.NAMES:
+        est, se, tv = fit.estimate[name], fit.std_error[name], true[name]
+        rows.append(
+            {
+                "parameter": name,
+                "truth": tv,
+                "start": start[name],
+                "estimate": est,
+                "std_error": se,
+                "relative_error": None if tv is None else (est - tv) / tv,
+            }
+        )
+    result = {
+        "scenario": args.scenario,
+        "logs": args.logs,
+        "duration": args.duration,
+        "rows": rows,
+        "nis": fit.nis,
+        "rounds": fit.rounds,
+        "labels_converged": fit.labels_converged,
+        "negloglik": {"start": fit.start_negloglik, "fitted": fit.negloglik},
+        "seconds": seconds,
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "fit_noise.json").write_text(json.dumps(result, indent=2))
+    print(f"{args.logs} logs x {args.duration:.0f} s of {args.scenario}, {seconds:.0f} s\n")
+    print("| parameter | truth | start | estimate | std. error | relative error |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        tv = "-" if r["truth"] is None else f"{r['truth']:.4g}"
+        se = "-" if r["std_error"] is None else f"{r['std_error']:.2g}"
+        rel = "-" if r["relative_error"] is None else f"{100 * r['relative_error']:+.1f}%"
+        print(
+            f"| {r['parameter']} | {tv} | {r['start']:.4g} | {r['estimate']:.4g} | {se} | {rel} |"
+        )
+    print(f"\nNIS: {json.dumps(fit.nis)}")
+
+
+if __name__ == "__main__":
+    main()
