@@ -106,13 +106,21 @@ def _filter_batch(params, belief0, inputs, n_max, mode):
     return batching.over_missions(run, mode)(belief0, inputs)[1]
 
 
-def run(missions: int, chunk: int, n_max_arg: int | None, seed: int) -> dict:
+def run(
+    missions: int,
+    chunk: int,
+    n_max_arg: int | None,
+    seed: int,
+    scenarios=sim.SCENARIOS,
+    sensors=("nominal", "realistic"),
+    on_row=None,
+) -> dict:
     params = default_params(jnp.float64)._replace(tentative_window=jnp.asarray(15.0))
     settings = {k: float(v) for k, v in lc.default_detector()._asdict().items() if k != "rules"}
     rows = []
-    for realistic in (False, True):
+    for realistic in [s == "realistic" for s in sensors]:
         cfg = sim.SimConfig(realistic=realistic)
-        for scenario in sim.SCENARIOS:
+        for scenario in scenarios:
             # room for the true landmarks plus tentative clutter ones, per scenario
             n_max = n_max_arg or 16 * ((sim.n_landmarks(scenario, cfg) + 40) // 16 + 1)
             t0 = time.perf_counter()
@@ -181,6 +189,8 @@ def run(missions: int, chunk: int, n_max_arg: int | None, seed: int) -> dict:
                 }
                 rows.append(row)
                 print(json.dumps(row), flush=True)
+            if on_row is not None:  # after every scenario: an interruption loses nothing
+                on_row({"settings": settings, "association": "icnn", "rows": rows})
     return {"settings": settings, "association": "icnn", "rows": rows}
 
 
@@ -234,13 +244,40 @@ def main(argv=None) -> None:
     ap.add_argument("--chunk", type=int, default=20)
     ap.add_argument("--n-max", type=int, default=None, help="default: per scenario")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS))
+    ap.add_argument(
+        "--sensors", nargs="+", default=["nominal", "realistic"], choices=["nominal", "realistic"]
+    )
+    ap.add_argument(
+        "--merge",
+        action="store_true",
+        help="keep the rows of loops.json for other scenarios / sensors",
+    )
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    results = run(args.missions, args.chunk, args.n_max, args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "loops.json").write_text(json.dumps(results, indent=2))
+    path = out / "loops.json"
+    kept = []
+    if args.merge and path.is_file():
+        mine = {(sc, se == "realistic") for sc in args.scenarios for se in args.sensors}
+        kept = [
+            r
+            for r in json.loads(path.read_text())["rows"]
+            if (r["scenario"], r["realistic"]) not in mine
+        ]
+
+    def save(partial):
+        merged = {**partial, "rows": kept + partial["rows"]}
+        tmp = path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(merged, indent=2))
+        tmp.replace(path)
+
+    results = run(
+        args.missions, args.chunk, args.n_max, args.seed, args.scenarios, args.sensors, on_row=save
+    )
+    results = {**results, "rows": kept + results["rows"]}
     figure(results, out / "loops.png")
     print(table(results))
     print(f"wrote {out / 'loops.json'}")
