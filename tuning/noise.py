@@ -10,7 +10,8 @@ re-associated with the fitted noise and the fit repeated until the labels stop c
 The filter's derivative is taken in forward mode (seven tangents carried through the scan):
 memory stays that of one filter run whatever the log length, where reverse mode would store
 the covariance of every step. Standard errors come from the Hessian of the negative
-log-likelihood in the log parameters (delta method for the standard deviations). A parameter
+log-likelihood in the log parameters (central differences of the exact gradient; delta method
+for the standard deviations). A parameter
 no reading depends on (the sonar noise of a navigation-only log, or the position random walk
 without sonar) has an exactly zero gradient: it is held at its starting value and reported as
 not identifiable.
@@ -169,13 +170,19 @@ def _value_and_grad(theta, params, inputs, pose0, std0, n_max):
     return value_and_forward_grad(lambda th: _nll(th, params, inputs, pose0, std0, n_max), theta)
 
 
-@partial(jax.jit, static_argnames=("n_max",))
-def _hessian(theta, params, inputs, pose0, std0, n_max):
-    def grad(th):
-        return value_and_forward_grad(lambda x: _nll(x, params, inputs, pose0, std0, n_max), th)[1]
-
-    basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
-    return jax.lax.map(lambda v: jax.jvp(grad, (theta,), (v,))[1], basis).T
+def _fd_hessian(theta, args, n_max, free, step: float = 1e-4) -> np.ndarray:
+    """Hessian of the negative log-likelihood by central differences of its exact (forward
+    mode) gradient, in the free coordinates. It reuses the compiled gradient: compiling a
+    second-order program through the filter took minutes and aborted XLA under memory
+    pressure on a 2-core CI machine."""
+    n = theta.shape[0]
+    hess = np.zeros((n, n))
+    for j in np.flatnonzero(free):
+        e = jnp.zeros(n, theta.dtype).at[j].set(step)
+        g_plus = np.asarray(_value_and_grad(theta + e, *args, n_max)[1])
+        g_minus = np.asarray(_value_and_grad(theta - e, *args, n_max)[1])
+        hess[:, j] = (g_plus - g_minus) / (2 * step)
+    return 0.5 * (hess + hess.T)
 
 
 @partial(jax.jit, static_argnames=("n_max", "max_steps", "rtol", "verbose"))
@@ -346,8 +353,7 @@ def fit_noise(
     if args is None:  # the labels changed in the last round: score them
         args = (params, _cast(labelled_inputs(prep, labels), dtype), pose0, std0)
     final = float(_value_and_grad(theta, *args, n_max)[0])
-    hess = np.asarray(_hessian(theta, *args, n_max))
-    hess = 0.5 * (hess + hess.T)
+    hess = _fd_hessian(theta, args, n_max, free)
     se_theta = np.full(len(NAMES), np.nan)
     sub = hess[np.ix_(free, free)]
     try:
