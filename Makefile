@@ -16,8 +16,11 @@ demo: $(BIN)/.installed
 	$(BIN)/jaxslam run $(DEMO)/log --out $(DEMO)/out
 	@echo "figure: $(DEMO)/out/one_loop_seed0/figure.png  report: $(DEMO)/out/one_loop_seed0/report.json"
 
+# The noise-fit tests compile large programs: a process of their own keeps XLA's compiler
+# within memory (it aborted once sharing a process with the whole suite).
 test: $(BIN)/.installed lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --ignore=tests/test_tuning_cli.py
+	$(BIN)/python -m pytest -q tests/test_tuning_cli.py
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .
