@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 from jaxslam import config as config_mod  # noqa: E402
 from jaxslam import sim  # noqa: E402
 from tuning import noise as noise_mod  # noqa: E402
+from tuning.problem import auto_n_max  # noqa: E402
 
 
 def truth(sc: sim.SimConfig) -> dict[str, float | None]:
@@ -66,7 +67,7 @@ def main(argv=None) -> None:
     true = truth(sc)
     start = {k: 2.0 * v if v is not None else 0.02 for k, v in true.items()}
     start["compass_std"] = 0.5 * true["compass_std"]
-    n_max = args.n_max or 16 * ((sim.n_landmarks(args.scenario, sc) + 40) // 16 + 1)
+    n_max = args.n_max or auto_n_max(args.scenario, sc)
     cfg = config_mod.merge({"noise": start, "filter": {"n_max": n_max}})
     t0 = time.perf_counter()
     fit = noise_mod.fit_noise(logs, cfg, progress=print)

@@ -25,7 +25,6 @@ import argparse
 import json
 import sys
 import time
-from functools import partial
 from pathlib import Path
 
 import jax
@@ -35,10 +34,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from jaxslam import batching, sim  # noqa: E402
+from jaxslam import batching, runner, sim  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
 from jaxslam.association import Assoc  # noqa: E402
-from jaxslam.filter import default_params, init_belief, run_filter  # noqa: E402
+from jaxslam.filter import default_params, init_belief  # noqa: E402
+from tuning.problem import auto_n_max  # noqa: E402
 
 INITIAL_STD = (0.1, 0.1, np.deg2rad(1.0), 0.05, 0.05)
 VARIANTS = ("five_rules_first", "five_rules_nearest", "reobservation", "deviation", "oracle")
@@ -100,12 +100,6 @@ def _settings(rules) -> lc.DetectorParams:
     return lc.default_detector(jnp.float64)._replace(rules=jnp.asarray(rules))
 
 
-@partial(jax.jit, static_argnames=("n_max", "mode"))
-def _filter_batch(params, belief0, inputs, n_max, mode):
-    run = partial(run_filter, params, association="icnn")
-    return batching.over_missions(run, mode)(belief0, inputs)[1]
-
-
 def run(
     missions: int,
     chunk: int,
@@ -122,7 +116,7 @@ def run(
         cfg = sim.SimConfig(realistic=realistic)
         for scenario in scenarios:
             # room for the true landmarks plus tentative clutter ones, per scenario
-            n_max = n_max_arg or 16 * ((sim.n_landmarks(scenario, cfg) + 40) // 16 + 1)
+            n_max = n_max_arg or auto_n_max(scenario, cfg)
             t0 = time.perf_counter()
             counts = {v: np.zeros(3, int) for v in VARIANTS}  # tp, fp, fn
             detections = {v: [] for v in VARIANTS}
@@ -134,8 +128,8 @@ def run(
                 b0 = jax.vmap(lambda p, n=n_max: init_belief(p, jnp.asarray(INITIAL_STD), n))(
                     batch.initial_pose
                 )
-                out = _filter_batch(
-                    params, b0, batch.inputs, n_max, batching.resolve("auto", n_max)
+                _, out = runner.run_batch(
+                    params, b0, batch.inputs, "icnn", batching.resolve("auto", n_max)
                 )
                 inputs = lc.inputs_from_outputs(out)
                 det = {}
@@ -217,9 +211,11 @@ def figure(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+    sensors = [r for r in (False, True) if any(x["realistic"] == r for x in results["rows"])]
+    fig, axes = plt.subplots(1, len(sensors), figsize=(6 * len(sensors), 4.5), sharey=True)
+    axes = np.atleast_1d(axes)
     width = 0.16
-    for ax, realistic in zip(axes, (False, True), strict=True):
+    for ax, realistic in zip(axes, sensors, strict=True):
         rows = [r for r in results["rows"] if r["realistic"] == realistic]
         scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
         for i, v in enumerate(VARIANTS):
@@ -232,7 +228,7 @@ def figure(results: dict, path: Path) -> None:
         ax.set_title(f"{'realistic' if realistic else 'nominal'} sensors")
         ax.grid(alpha=0.3, axis="y")
     axes[0].set_ylabel("event F1")
-    axes[1].legend(fontsize=8)
+    axes[-1].legend(fontsize=8, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -271,30 +271,34 @@ def _sig(margin, scale, temperature):
     return jax.nn.sigmoid(margin / (scale * temperature))
 
 
+def _soft(flag, value):
+    """A rule's soft indicator; a switched-off rule is always satisfied."""
+    return jnp.where(flag, value, 1.0)
+
+
+def _soft_anchor(params, on, age, dev, threshold, temperature):
+    """Soft rules 2 and 4 for anchors of the given ages and deviations."""
+    return _soft(on[1], _sig(age - params.dt2, TIME_SCALE, temperature)) * _soft(
+        on[3], _sig(threshold - dev, DIST_SCALE, temperature)
+    )
+
+
 def smooth_step(params, temperature, state: _SmoothState, inp: DetectorInputs, *, anchor):
     on = jnp.asarray(params.rules, bool)
     hard = state.hard
     threshold = params.dist + params.dist_fraction * hard.travelled
     since = state.since_loop + (inp.t - state.prev_t)
-
-    def soft(flag, value):  # a switched-off rule is always satisfied
-        return jnp.where(flag, value, 1.0)
-
     if anchor == "first":
         age = inp.t - inp.first_t
         dev = _norm(inp.xy[None, :] - inp.first_xy)
-        per_return = soft(on[1], _sig(age - params.dt2, TIME_SCALE, temperature)) * soft(
-            on[3], _sig(threshold - dev, DIST_SCALE, temperature)
-        )
+        per_return = _soft_anchor(params, on, age, dev, threshold, temperature)
     else:
         s = jnp.clip(inp.slot, 0, hard.anchor_t.shape[0] - 1)
         a_t, a_xy = hard.anchor_t[s], hard.anchor_xy[s]
         filled = jnp.isfinite(a_t)
         age = jnp.where(filled, inp.t - a_t, -1e6)
         dev = _norm(inp.xy[None, None, :] - a_xy)
-        per_entry = soft(on[1], _sig(age - params.dt2, TIME_SCALE, temperature)) * soft(
-            on[3], _sig(threshold - dev, DIST_SCALE, temperature)
-        )
+        per_entry = _soft_anchor(params, on, age, dev, threshold, temperature)
         per_return = jnp.max(jnp.where(filled, per_entry, 0.0), axis=1)
     fused = (inp.kind == Assoc.FUSED) & (inp.slot >= 0)
     usable = jnp.where(on[2], fused, inp.slot >= 0)
@@ -302,8 +306,8 @@ def smooth_step(params, temperature, state: _SmoothState, inp: DetectorInputs, *
     p_any = 1.0 - jnp.prod(1.0 - q)
     p = (
         p_any
-        * soft(on[0], _sig(inp.t - params.dt1, TIME_SCALE, temperature))
-        * soft(on[4], _sig(since - params.dt3, TIME_SCALE, temperature))
+        * _soft(on[0], _sig(inp.t - params.dt1, TIME_SCALE, temperature))
+        * _soft(on[4], _sig(since - params.dt3, TIME_SCALE, temperature))
     )
     state = _SmoothState(
         since_loop=(1.0 - p) * since, prev_t=inp.t, hard=_advance(hard, inp, params, anchor)
@@ -577,26 +581,20 @@ def smooth_table(
     temperature = jnp.asarray(temperature, dtype)
     on = jnp.asarray(params.rules, bool)
     threshold = params.dist + params.dist_fraction * table.travelled
-
-    def soft(flag, value):
-        return jnp.where(flag, value, 1.0)
-
     age = jnp.where(table.filled, table.age, 0.0)  # finite margins keep gradients finite
     dev = jnp.where(table.filled, table.deviation, 0.0)
-    per_entry = soft(on[1], _sig(age - params.dt2, TIME_SCALE, temperature)) * soft(
-        on[3], _sig(threshold[:, None, None] - dev, DIST_SCALE, temperature)
-    )
+    per_entry = _soft_anchor(params, on, age, dev, threshold[:, None, None], temperature)
     per_return = jnp.max(jnp.where(table.filled, per_entry, 0.0), axis=2)
     usable = jnp.where(on[2], table.fused, table.placed)
     q = jnp.where(usable & table.valid[:, None], per_return, 0.0)
     p_any = 1.0 - jnp.prod(1.0 - q, axis=1)
-    p_rule1 = p_any * soft(on[0], _sig(table.t - params.dt1, TIME_SCALE, temperature))
+    p_rule1 = p_any * _soft(on[0], _sig(table.t - params.dt1, TIME_SCALE, temperature))
 
     def rule5(carry, x):
         since_loop, prev_t = carry
         p_k, t_k = x
         since = since_loop + (t_k - prev_t)
-        p = p_k * soft(on[4], _sig(since - params.dt3, TIME_SCALE, temperature))
+        p = p_k * _soft(on[4], _sig(since - params.dt3, TIME_SCALE, temperature))
         return ((1.0 - p) * since, t_k), p
 
     init = (jnp.asarray(1e6, dtype), table.t0.astype(dtype))

@@ -158,10 +158,8 @@ def test_jaxslam_never_imports_tuning_and_gets_its_commands_by_entry_point():
     import sys
 
     code = (
-        "import sys, jaxslam, jaxslam.cli; p = jaxslam.cli.build_parser(); "
-        "names = p._subparsers._group_actions[0].choices; "
-        "print(sorted(names)); "
-        "print(any(m == 'tuning' or m.startswith('tuning.') for m in sys.modules))"
+        "import jaxslam.cli; p = jaxslam.cli.build_parser(); "
+        "print(sorted(p._subparsers._group_actions[0].choices))"
     )
     # the parser is built with the plugins loaded; importing jaxslam alone must not pull tuning
     plain = subprocess.run(

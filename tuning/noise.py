@@ -91,13 +91,19 @@ def _dtype(cfg):
     return jnp.float64 if cfg["filter"]["dtype"] == "float64" else jnp.float32
 
 
-@partial(jax.jit, static_argnames=("association", "n_max"))
-def _associate_pass(params, inputs, pose0, std0, association, n_max):
+def _filter_logs(params, inputs, pose0, std0, n_max, association):
+    """Per-step outputs of every log (leading log axis), each from its own initial state."""
+
     def one(inp, p0, s0):
         b0 = init_belief(p0, s0, n_max, dtype=p0.dtype)
         return run_filter(params, b0, inp, association=association)[1]
 
-    out = jax.vmap(one)(inputs, pose0, std0)
+    return jax.vmap(one)(inputs, pose0, std0)
+
+
+@partial(jax.jit, static_argnames=("association", "n_max"))
+def _associate_pass(params, inputs, pose0, std0, association, n_max):
+    out = _filter_logs(params, inputs, pose0, std0, n_max, association)
     return out.assoc_kind, out.assoc_uid
 
 
@@ -109,7 +115,7 @@ def associate(prep: Prepared, cfg: dict, noise: NoiseParams) -> np.ndarray:
     params = config_mod.filter_params(cfg, dtype)._replace(noise=noise)
     kind, uid = _associate_pass(
         params,
-        _cast(prep.inputs, dtype),
+        prep.inputs,
         jnp.asarray(prep.pose0, dtype),
         jnp.asarray(prep.std0, dtype),
         cfg["association"]["method"],
@@ -136,17 +142,6 @@ def canonical(labels: np.ndarray) -> np.ndarray:
     return out
 
 
-def _cast(tree, dtype):
-    return jax.tree.map(
-        lambda a: (
-            jnp.asarray(a, dtype)
-            if np.issubdtype(np.asarray(a).dtype, np.floating)
-            else jnp.asarray(a)
-        ),
-        tree,
-    )
-
-
 def labelled_inputs(prep: Prepared, labels: np.ndarray) -> StepInputs:
     valid = np.asarray(prep.inputs.sonar_valid) & (labels >= 0)
     return prep.inputs._replace(sonar_valid=valid, sonar_id=np.where(valid, labels, -1))
@@ -157,12 +152,7 @@ def _nll(theta, params, inputs, pose0, std0, n_max):
     p = params._replace(
         noise=noise_of(theta, params.noise), tentative_window=jnp.zeros((), theta.dtype)
     )
-
-    def one(inp, p0, s0):
-        b0 = init_belief(p0, s0, n_max, dtype=theta.dtype)
-        return -jnp.sum(run_filter(p, b0, inp, association="known")[1].loglik)
-
-    return jnp.sum(jax.vmap(one)(inputs, pose0, std0))
+    return -jnp.sum(_filter_logs(p, inputs, pose0, std0, n_max, "known").loglik)
 
 
 @partial(jax.jit, static_argnames=("n_max",))
@@ -207,7 +197,7 @@ def _fit_round(
 
 
 def value_and_forward_grad(f: Callable, x: jnp.ndarray):
-    """``f(x)`` and its gradient by forward mode (one tangent per coordinate, in one pass)."""
+    """``f(x)`` and its gradient by forward mode (one tangent per coordinate)."""
     basis = jnp.eye(x.shape[0], dtype=x.dtype)
     # One direction after another: vmapping the tangents through the filter's scan measured
     # 50x slower than this on the CPU (and memory stays that of a single run).
@@ -257,12 +247,8 @@ def chi2_interval(dof: float, prob: float = 0.95) -> tuple[float, float]:
 
 @partial(jax.jit, static_argnames=("n_max",))
 def _nis_pass(params, inputs, pose0, std0, n_max):
-    def one(inp, p0, s0):
-        b0 = init_belief(p0, s0, n_max, dtype=p0.dtype)
-        out = run_filter(params, b0, inp, association="known")[1]
-        return out.nis_nav, out.dof_nav, out.nis_sonar, out.dof_sonar
-
-    return jax.vmap(one)(inputs, pose0, std0)
+    out = _filter_logs(params, inputs, pose0, std0, n_max, "known")
+    return out.nis_nav, out.dof_nav, out.nis_sonar, out.dof_sonar
 
 
 def nis_check(prep: Prepared, labels, cfg, noise: NoiseParams) -> dict:
@@ -275,7 +261,7 @@ def nis_check(prep: Prepared, labels, cfg, noise: NoiseParams) -> dict:
         np.asarray(a)
         for a in _nis_pass(
             params,
-            _cast(labelled_inputs(prep, labels), dtype),
+            labelled_inputs(prep, labels),
             jnp.asarray(prep.pose0, dtype),
             jnp.asarray(prep.std0, dtype),
             cfg["filter"]["n_max"],
@@ -327,7 +313,7 @@ def fit_noise(
     free = np.ones(len(NAMES), bool)
     args = None
     for rounds in range(1, max_rounds + 1):
-        args = (params, _cast(labelled_inputs(prep, labels), dtype), pose0, std0)
+        args = (params, labelled_inputs(prep, labels), pose0, std0)
         value, grad = _value_and_grad(theta, *args, n_max)
         if start_nll is None:
             start_nll = float(value)
@@ -351,7 +337,7 @@ def fit_noise(
         labels = new_labels
         args = None
     if args is None:  # the labels changed in the last round: score them
-        args = (params, _cast(labelled_inputs(prep, labels), dtype), pose0, std0)
+        args = (params, labelled_inputs(prep, labels), pose0, std0)
     final = float(_value_and_grad(theta, *args, n_max)[0])
     hess = _fd_hessian(theta, args, n_max, free)
     se_theta = np.full(len(NAMES), np.nan)

@@ -19,10 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from jaxslam import batching, sim
+from jaxslam import batching, runner, sim
 from jaxslam import config as config_mod
 from jaxslam import loop_closure as lc
-from jaxslam.filter import init_belief, run_filter
+from jaxslam.filter import init_belief
 
 
 class LoopProblem(NamedTuple):
@@ -115,12 +115,6 @@ def auto_n_max(scenario: str, config: sim.SimConfig) -> int:
     return 16 * ((sim.n_landmarks(scenario, config) + 40) // 16 + 1)
 
 
-@partial(jax.jit, static_argnames=("association", "mode"))
-def _filter(params, belief0, inputs, association, mode):
-    run = partial(run_filter, params, association=association)
-    return batching.over_missions(run, mode)(belief0, inputs)[1]
-
-
 def simulate(
     scenario: str,
     cfg: dict,
@@ -147,11 +141,7 @@ def simulate(
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
         batch = sim.simulate_batch(keys, scenario, sim_cfg)
         b0 = jax.vmap(lambda p: init_belief(p, std, n_max, dtype=dtype))(batch.initial_pose)
-        inputs = jax.tree.map(
-            lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a,
-            batch.inputs,
-        )
-        out = _filter(params, b0, inputs, cfg["association"]["method"], mode)
+        _, out = runner.run_batch(params, b0, batch.inputs, cfg["association"]["method"], mode)
         for b in range(idx.size):
             mission = jax.tree.map(lambda a, b=b: a[b], batch)
             events.append(sim.mission_loop_truth(mission, sim_cfg).events)
