@@ -1,5 +1,5 @@
-"""Command line: ``jaxslam simulate``, ``run``, ``montecarlo`` and ``bench``, plus the commands
-of installed plugins (``tune`` and ``fit-noise`` from ``tuning``).
+"""Command line: ``jaxslam simulate``, ``convert``, ``run``, ``montecarlo`` and ``bench``, plus
+the commands of installed plugins (``tune`` and ``fit-noise`` from ``tuning``).
 
 Bad input ends with one line on stderr (``jaxslam: error: ...``) and exit status 2; output
 directories are written to a temporary sibling and renamed into place, so a failed run never
@@ -37,6 +37,33 @@ class CliError(Exception):
 
 
 _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
+
+
+def _add_convert(sub) -> None:
+    cv = sub.add_parser("convert", help="convert a real dataset to a mission log")
+    kinds = cv.add_subparsers(dest="dataset", required=True)
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+    m = kinds.add_parser("mrclam", help="a UTIAS MRCLAM robot", formatter_class=fmt)
+    m.add_argument("dataset_dir", metavar="DATASET_DIR", help="folder of RobotN_*.dat files")
+    m.add_argument("--robot", type=int, required=True, help="robot number N")
+    m.add_argument("--out", required=True, help="mission log directory to write")
+    m.add_argument(
+        "--accel",
+        default="difference",
+        choices=("difference", "zero"),
+        help="IMU surge acceleration: forward difference of the odometry speed, or zero",
+    )
+    m.add_argument("--r-gt", type=float, default=None, help="loop truth radius [m] (auto)")
+    m.add_argument("--l-min", type=float, default=None, help="loop truth path length [m] (auto)")
+    m.set_defaults(func=cmd_convert)
+    s = kinds.add_parser("stpere", help="the Sant Pere Pescador marina logs", formatter_class=fmt)
+    s.add_argument("log_dir", metavar="LOG_DIR_IN", help="folder of *_DVL/_MTI/_DGPS.log")
+    s.add_argument("--out", required=True, help="mission log directory to write")
+    s.add_argument("--prefix", default=None, help="file prefix when the folder holds several")
+    s.add_argument("--mti-yaw-offset", type=float, default=-86.0, help="heading = yaw + this [deg]")
+    s.add_argument("--dvl-yaw", type=float, default=60.0, help="DVL mounting yaw [deg]")
+    s.add_argument("--dvl-roll", type=float, default=180.0, help="DVL mounting roll [deg]")
+    s.set_defaults(func=cmd_convert)
 
 
 def safe_name(name: str, fallback: str) -> str:
@@ -112,6 +139,44 @@ def cmd_simulate(args) -> None:
         f"{n_ret} sonar returns, {len(log.landmarks['id'])} landmarks, "
         f"{len(log.loops_gt['start'])} true loop event(s)"
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# convert
+
+
+def cmd_convert(args) -> None:
+    from jaxslam import convert, io
+
+    out = Path(args.out)
+    check_target(out, "mission.json", "mission log")
+    if args.dataset == "mrclam":
+        if args.robot < 1:
+            raise CliError(f"--robot must be a robot number >= 1, got {args.robot}")
+        log = convert.convert_mrclam(
+            args.dataset_dir, args.robot, accel=args.accel, r_gt=args.r_gt, l_min=args.l_min
+        )
+    else:
+        log = convert.convert_stpere(
+            args.log_dir,
+            prefix=args.prefix,
+            mti_yaw_offset_deg=args.mti_yaw_offset,
+            dvl_yaw_deg=args.dvl_yaw,
+            dvl_roll_deg=args.dvl_roll,
+        )
+    io.write_log(out, log, overwrite=True)
+    parts = [f"{len(log.imu['t'])} IMU samples"]
+    for field in ("compass", "dvl", "sonar", "groundtruth", "loops_gt"):
+        table = getattr(log, field)
+        if table is not None:
+            parts.append(f"{len(next(iter(table.values())))} {field} rows")
+    print(f"wrote {out}: {log.name}, " + ", ".join(parts))
+    dropped = log.meta.get("dropped_returns")
+    if dropped:
+        print(
+            f"  dropped {dropped['other_robots']} detections of other robots and "
+            f"{dropped['unknown_barcodes']} of unknown barcodes {dropped['unknown_barcode_values']}"
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -528,6 +593,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--realistic", action="store_true", help="compass bias and DVL scale error")
     s.add_argument("--config", default=None, help="JSON config (its 'sim' section is used)")
     s.set_defaults(func=cmd_simulate)
+    _add_convert(sub)
     r = sub.add_parser(
         "run",
         help="run EKF-SLAM on mission logs",
