@@ -60,10 +60,11 @@ def mission_figure(
     true_landmarks: np.ndarray | None = None,
     dead_reckoning_xy: np.ndarray | None = None,
     loop_landmarks: np.ndarray | None = None,
-    zoom: float = 30.0,
+    zoom: float | None = None,
 ) -> None:
     """The whole mission (left) and a zoom of ``zoom`` metres around the final estimate (right),
-    where the 95% ellipses are visible."""
+    where the 95% ellipses are visible. ``None``: 30 m, or a quarter of the mission's extent
+    when that is smaller (an indoor arena of a few metres)."""
     fig, (ax, az) = plt.subplots(
         1, 2, figsize=(14, 6.5), dpi=100, gridspec_kw={"width_ratios": [1.4, 1]}
     )
@@ -82,10 +83,13 @@ def mission_figure(
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, fontsize=8)
     _draw(az, *args)
     cx, cy = estimate_xy[-1]
+    if zoom is None:
+        extent = np.ptp(estimate_xy, axis=0).max() if len(estimate_xy) else 0.0
+        zoom = float(min(30.0, max(extent / 4.0, 1e-3)))
     az.set_xlim(cx - zoom, cx + zoom)
     az.set_ylim(cy - zoom, cy + zoom)
     az.set_aspect("equal", adjustable="box")
-    az.set_title(f"zoom: {2 * zoom:.0f} m around the final position")
+    az.set_title(f"zoom: {2 * zoom:.3g} m around the final position")
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -133,6 +133,25 @@ def test_fit_noise_on_a_navigation_only_log_holds_sonar_noise(tmp_path):
     assert fit.nis["sonar"]["dof"] == 0
 
 
+def test_fit_noise_stops_a_sigma_the_likelihood_drives_to_zero_at_its_floor():
+    # a noiseless compass (the true heading): the likelihood rises without bound as its sigma
+    # goes to zero; the fit must stop at the floor, say so, and still fit the DVL
+    log = _log(3, 60.0, sonar=False)
+    gt = log.groundtruth
+    exact = np.interp(log.compass["t"], gt["t"], np.unwrap(gt["heading"]))
+    log = dataclasses.replace(log, compass={"t": log.compass["t"], "heading": exact})
+    cfg = config_mod.merge(START)
+    fit = noise_mod.fit_noise([log], cfg, max_rounds=1)
+    start = math.radians(0.5)
+    floor = start / noise_mod.FLOOR_RATIO
+    assert fit.at_floor["compass_std"] and not fit.identifiable["compass_std"]
+    assert floor <= fit.estimate["compass_std"] <= 2 * floor
+    assert fit.std_error["compass_std"] is None
+    assert not fit.at_floor["dvl_std"]
+    truth, se = TRUE_MEASUREMENT["dvl_std"], fit.std_error["dvl_std"]
+    assert se is not None and abs(fit.estimate["dvl_std"] - truth) <= 4 * se
+
+
 def test_config_accepts_fit_noise_names_once():
     cfg = config_mod.merge(
         {"noise": {"dvl_std": 0.03, "compass_std": 0.01, "standard_errors": {"dvl_std": 0.001}}}

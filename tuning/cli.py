@@ -375,6 +375,7 @@ def cmd_fit_noise(args) -> None:
         "estimate": fit.estimate,
         "std_error": fit.std_error,
         "identifiable": fit.identifiable,
+        "at_floor": fit.at_floor,
         "units": {n: u for n, (_, u) in noise_mod.PARAMETERS.items()},
         "start": {
             n: float(math.exp(v))
@@ -394,7 +395,8 @@ def cmd_fit_noise(args) -> None:
     report_path = out.with_name(out.stem + ".report.json")
     _atomic_write(report_path, json.dumps(report, indent=2))
     _atomic_write(out, config_mod.dumps(written))
-    fixed = [n for n, ok in fit.identifiable.items() if not ok]
+    floored = [n for n, f in fit.at_floor.items() if f]
+    fixed = [n for n, ok in fit.identifiable.items() if not ok and n not in floored]
     parts = []
     for n in noise_mod.NAMES:
         se = fit.std_error[n]
@@ -403,6 +405,12 @@ def cmd_fit_noise(args) -> None:
     if fixed:
         print(
             f"  held at the starting value (no reading depends on them): {', '.join(fixed)}",
+            file=sys.stderr,
+        )
+    if floored:
+        print(
+            f"  at the floor, 1/{noise_mod.FLOOR_RATIO:g} of the start (the logs cannot tell "
+            f"it from zero): {', '.join(floored)}",
             file=sys.stderr,
         )
     nav = fit.nis.get("navigation", {})

@@ -14,7 +14,9 @@ log-likelihood in the log parameters (central differences of the exact gradient;
 for the standard deviations). A parameter
 no reading depends on (the sonar noise of a navigation-only log, or the position random walk
 without sonar) has an exactly zero gradient: it is held at its starting value and reported as
-not identifiable.
+not identifiable. No standard deviation is fitted below 1/``FLOOR_RATIO`` of its start: one
+the likelihood drives there (a reading smoother than white noise, such as an AHRS heading that
+is already a filter output) is reported ``at_floor``, without a standard error.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ PARAMETERS = {
     "dvl_std": ("r_vel", "m/s"),
 }
 NAMES = tuple(PARAMETERS)
+FLOOR_RATIO = 1e3  # no standard deviation is fitted below its start value / FLOOR_RATIO
 
 
 def noise_of(theta: jnp.ndarray, template: NoiseParams) -> NoiseParams:
@@ -177,23 +180,31 @@ def _fd_hessian(theta, args, n_max, free, step: float = 1e-4) -> np.ndarray:
 
 @partial(jax.jit, static_argnames=("n_max", "max_steps", "rtol", "verbose"))
 def _fit_round(
-    theta0, free, scale, params, inputs, pose0, std0, n_max, max_steps, rtol, verbose=False
+    theta0, free, floor, scale, params, inputs, pose0, std0, n_max, max_steps, rtol, verbose=False
 ):
-    """BFGS on the free log standard deviations (the others held at ``theta0``)."""
+    """BFGS on the free log standard deviations (the others held at ``theta0``), each kept
+    above its ``floor`` by ``theta = floor + softplus(u - floor)``: where the likelihood keeps
+    rising as a sigma goes to zero (a reading smoother than the model says, e.g. an AHRS
+    heading that is itself a filter output), the search stops there instead of running off
+    to minus infinity. Far above the floor the map is the identity."""
 
-    def nll(y):
-        return _nll(jnp.where(free, y, theta0), params, inputs, pose0, std0, n_max)
+    def theta_of_u(u):
+        return floor + jax.nn.softplus(u - floor)
 
-    objective = _with_forward_grad(nll)
+    def nll_theta(theta):
+        return _nll(jnp.where(free, theta, theta0), params, inputs, pose0, std0, n_max)
+
+    objective = _with_forward_grad(lambda u: nll_theta(theta_of_u(u)))
+    u0 = floor + jnp.log(jnp.expm1(jnp.maximum(theta0 - floor, 1e-6)))
     sol = optx.minimise(
-        lambda y, args: scale * objective(y),
+        lambda u, args: scale * objective(u),
         optx.BFGS(rtol=rtol, atol=1e-9, verbose=verbose),
-        theta0,
+        u0,
         max_steps=max_steps,
         throw=False,
     )
-    theta = jnp.where(free, sol.value, theta0)
-    return theta, nll(theta), sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+    theta = jnp.where(free, theta_of_u(sol.value), theta0)
+    return theta, nll_theta(theta), sol.stats["num_steps"], sol.result == optx.RESULTS.successful
 
 
 def value_and_forward_grad(f: Callable, x: jnp.ndarray):
@@ -226,7 +237,8 @@ class NoiseFit(NamedTuple):
     noise: NoiseParams
     estimate: dict[str, float]  # standard deviation per name of NAMES
     std_error: dict[str, float | None]  # None: not identifiable from these logs
-    identifiable: dict[str, bool]
+    identifiable: dict[str, bool]  # False: no reading depends on it, or it is at its floor
+    at_floor: dict[str, bool]  # pushed to FLOOR_RATIO below its start: indistinguishable from 0
     negloglik: float
     start_negloglik: float
     rounds: int  # association rounds
@@ -304,6 +316,7 @@ def fit_noise(
     pose0 = jnp.asarray(prep.pose0, dtype)
     std0 = jnp.asarray(prep.std0, dtype)
     theta = jnp.asarray(theta_of(params.noise), dtype)
+    floor = theta - math.log(FLOOR_RATIO)
     n_max = cfg["filter"]["n_max"]
     labels = canonical(associate(prep, cfg, params.noise))
     start_nll = None
@@ -321,7 +334,7 @@ def fit_noise(
             free = np.abs(np.asarray(grad)) > 1e-12 * (1.0 + abs(float(value)))
         scale = jnp.asarray(1.0 / max(abs(float(value)), 1.0), dtype)  # well-scaled for BFGS
         theta, final, n_steps, ok = _fit_round(
-            theta, jnp.asarray(free), scale, *args, n_max, max_steps, rtol, verbose
+            theta, jnp.asarray(free), floor, scale, *args, n_max, max_steps, rtol, verbose
         )
         steps = int(n_steps)
         say(
@@ -339,6 +352,13 @@ def fit_noise(
     if args is None:  # the labels changed in the last round: score them
         args = (params, labelled_inputs(prep, labels), pose0, std0)
     final = float(_value_and_grad(theta, *args, n_max)[0])
+    at_floor = free & (np.asarray(theta) < np.asarray(floor) + math.log(2.0))
+    if at_floor.any():
+        say(
+            "at the floor (the logs cannot tell it from zero): "
+            + ", ".join(n for n, f in zip(NAMES, at_floor, strict=True) if f)
+        )
+    free = free & ~at_floor  # the Hessian there says nothing about a standard error
     hess = _fd_hessian(theta, args, n_max, free)
     se_theta = np.full(len(NAMES), np.nan)
     sub = hess[np.ix_(free, free)]
@@ -357,6 +377,7 @@ def fit_noise(
             for n, s, e, f in zip(NAMES, sig, se_theta, free, strict=True)
         },
         identifiable={n: bool(f) for n, f in zip(NAMES, free, strict=True)},
+        at_floor={n: bool(f) for n, f in zip(NAMES, at_floor, strict=True)},
         negloglik=final,
         start_negloglik=start_nll,
         rounds=rounds,
