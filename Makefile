@@ -4,17 +4,21 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 DEMO ?= demo
 
-.PHONY: demo test lint format clean
+.PHONY: demo paper test lint format clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $@
 
+# The main job: the paper's figures and claims at a laptop size, in $(DEMO)/report.md.
 demo: $(BIN)/.installed
-	$(BIN)/jaxslam simulate --scenario one_loop --seed 0 --out $(DEMO)/log
-	$(BIN)/jaxslam run $(DEMO)/log --out $(DEMO)/out
-	@echo "figure: $(DEMO)/out/one_loop_seed0/figure.png  report: $(DEMO)/out/one_loop_seed0/report.json"
+	$(BIN)/python experiments/paper.py --size demo --out $(DEMO)
+	@echo "report: $(DEMO)/report.md"
+
+# The same at full size (100 missions per scenario, all five scenarios): hours on 2 cores.
+paper: $(BIN)/.installed
+	$(BIN)/python experiments/paper.py --size full
 
 # The noise-fit tests compile large programs: a process of their own keeps XLA's compiler
 # within memory (it aborted once sharing a process with the whole suite).

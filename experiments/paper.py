@@ -1,0 +1,510 @@
+"""Reproduce the paper's figures and claims, and write a report with them embedded (the main job
+of ``make demo``).
+
+    python experiments/paper.py --size demo --out demo          # a few minutes on a laptop CPU
+    python experiments/paper.py --size full                     # experiments/results/paper/
+
+- Fig. 2 analogue: a simulated no_loop mission (``jaxslam simulate`` + ``jaxslam run``): true
+  path green, estimate black, true landmarks blue *, estimated landmarks red + with 95 %
+  ellipses; no detection expected.
+- Fig. 3 analogue: the same with one loop, the green pentagram at the landmark of each
+  detection, and the paper's claim made quantitative: the pose covariance trace and the mean
+  covariance trace of the landmarks mapped before the loop, over time, detection marked.
+- Fig. 5 analogue: the three-loop mission with realistic sensors; and the same pipeline on
+  the MRCLAM robot (real data, when ../shared/data is there) with its detections.
+- "Each loop improves the estimate": ATE, final error and pose covariance of EKF-SLAM against
+  dead reckoning (the same filter without sonar) and against a run where re-observations of
+  landmarks first seen more than dt2 ago are ignored (gate mode with a detector that never
+  fires), over ``--missions`` missions per scenario.
+- The detector's value: precision / recall / F1 of the five rules (anchors ``first`` and
+  ``nearest``) against the two baselines and the oracle on the same missions, at the paper's
+  settings; the tuned ones from experiments/results/tuning.json when present.
+
+Every number in the report is computed here (or read from the named results file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+from loops import deviation_baseline, oracle_inputs  # noqa: E402
+
+from jaxslam import batching, cli, runner, sim  # noqa: E402
+from jaxslam import config as config_mod  # noqa: E402
+from jaxslam import filter as filt  # noqa: E402
+from jaxslam import loop_closure as lc  # noqa: E402
+from tuning.problem import auto_n_max  # noqa: E402
+
+SIZES = {
+    "demo": {"missions": 6, "scenarios": ("one_loop", "three_loops")},
+    "full": {"missions": 100, "scenarios": sim.SCENARIOS},
+}
+INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
+SHARED = ROOT.parent / "shared" / "data"
+
+
+def jaxslam(*args) -> None:
+    rc = cli.main([str(a) for a in args])
+    if rc != 0:
+        raise SystemExit(f"jaxslam {' '.join(map(str, args))}: exit status {rc}")
+
+
+def params_of(cfg: dict):
+    return config_mod.filter_params(cfg, jnp.float64)
+
+
+# ---------------------------------------------------------------------------------------------
+# single missions through the command line (Figs. 2, 3, 5)
+
+
+def single(scenario: str, seed: int, realistic: bool, out: Path, name: str) -> dict:
+    log = out / "work" / f"{name}_log"
+    run = out / "work" / f"{name}_run"
+    jaxslam(
+        "simulate", "--scenario", scenario, "--seed", seed, "--out", log,
+        *(["--realistic"] if realistic else []),
+    )  # fmt: skip
+    if run.exists():
+        shutil.rmtree(run)
+    jaxslam("run", log, "--out", run)
+    (folder,) = [p for p in run.iterdir() if p.is_dir()]
+    shutil.copy(folder / "figure.png", out / f"{name}.png")
+    report = json.loads((folder / "report.json").read_text())
+    return {
+        "scenario": scenario,
+        "seed": seed,
+        "realistic": realistic,
+        "figure": f"{name}.png",
+        "detections": report["loops"]["detections"],
+        "true_events": report["loops"].get("true_events"),
+        "loop_score": report["loops"].get("score"),
+        "ate": report["slam"]["ate_rmse"],
+        "dr_ate": report["dead_reckoning"]["ate_rmse"],
+        "landmarks": report["landmarks"],
+    }
+
+
+def mrclam(out: Path) -> dict | None:
+    data = SHARED / "mrclam7"
+    if not data.is_dir():
+        return None
+    log = out / "work" / "mrclam_log"
+    run = out / "work" / "mrclam_run"
+    jaxslam("convert", "mrclam", data, "--robot", 3, "--out", log)
+    fitted = ROOT / "experiments" / "results" / "real_data_mrclam_noise.json"
+    cfg = fitted if fitted.is_file() else ROOT / "experiments" / "configs" / "mrclam.json"
+    if run.exists():
+        shutil.rmtree(run)
+    jaxslam("run", log, "--out", run, "--config", cfg)
+    (folder,) = [p for p in run.iterdir() if p.is_dir()]
+    shutil.copy(folder / "figure.png", out / "fig5_mrclam.png")
+    report = json.loads((folder / "report.json").read_text())
+    return {
+        "figure": "fig5_mrclam.png",
+        "config": str(cfg.relative_to(ROOT)),
+        "detections": report["loops"]["detections"],
+        "true_events": report["loops"].get("true_events"),
+        "loop_score": report["loops"].get("score"),
+        "ate": report["slam"]["ate_rmse"],
+        "dr_ate": report["dead_reckoning"]["ate_rmse"],
+        "landmarks": report["landmarks"],
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# uncertainty before and after the loop (Fig. 3's claim)
+
+
+def uncertainty(scenario: str, seed: int, out: Path) -> dict:
+    cfg = config_mod.load(None)
+    params = params_of(cfg)
+    sc = sim.SimConfig()
+    mission = sim.simulate_jit(jax.random.key(seed), scenario, sc)
+    n_max = auto_n_max(scenario, sc)
+    b0 = filt.init_belief(mission.initial_pose, jnp.asarray(INITIAL_STD), n_max)
+
+    @jax.jit
+    def run(b0, inputs):
+        def body(b, inp):
+            b, o = filt.step(params, b, inp, association=cfg["association"]["method"])
+            d = jnp.diagonal(b.cov)[filt.models.POSE_DIM :].reshape(-1, 2).sum(-1)
+            return b, (o, jnp.where(b.active, d, jnp.nan))
+
+        return jax.lax.scan(body, b0, inputs)
+
+    _, (o, lm_trace) = run(b0, mission.inputs)
+    det = cfg["detector"]
+    settings = lc.default_detector(jnp.float64)._replace(
+        **{k: jnp.asarray(det[k]) for k in ("dt1", "dt2", "dt3", "dist", "dist_fraction")}
+    )
+    detected = np.asarray(
+        lc.detect(settings, lc.inputs_from_outputs(o), n_max=n_max, anchor=det["anchor"]).detected
+    )
+    t = np.asarray(mission.t)
+    pose_trace = np.asarray(o.pose_cov[:, 0, 0] + o.pose_cov[:, 1, 1])
+    lm = np.asarray(lm_trace)
+    dt = float(np.median(np.diff(t)))
+    rows = []
+    for k in np.flatnonzero(detected):
+        # the EKF starts correcting at the first re-observations, before the rules fire:
+        # compare 60 s before the detection with 60 s after it
+        before = max(k - int(round(60.0 / dt)), 0)
+        after = min(k + int(round(60.0 / dt)), len(t) - 1)
+        mapped = np.isfinite(lm[before])  # the landmarks mapped by then
+        rows.append(
+            {
+                "t": float(t[k]),
+                "pose_trace_60s_before": float(pose_trace[before]),
+                "pose_trace_after_60s": float(pose_trace[after]),
+                "landmark_trace_60s_before": float(np.nanmean(lm[before][mapped])),
+                "landmark_trace_after_60s": float(np.nanmean(lm[after][mapped])),
+                "landmarks_mapped_before": int(mapped.sum()),
+            }
+        )
+    _uncertainty_figure(t, pose_trace, lm, detected, out / "fig3_uncertainty.png")
+    return {"scenario": scenario, "seed": seed, "figure": "fig3_uncertainty.png", "loops": rows}
+
+
+def _uncertainty_figure(t, pose_trace, lm, detected, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    a1.semilogy(t, pose_trace, "k-", lw=1)
+    a1.set_ylabel("pose cov trace (xx + yy) [m²]")
+    first = np.flatnonzero(detected)
+    if first.size:
+        # the landmarks mapped just before the first loop, each one's trace over time
+        dt = float(np.median(np.diff(t)))
+        mapped = np.isfinite(lm[max(first[0] - int(round(60.0 / dt)), 0)])
+        with warnings.catch_warnings():  # steps before the first landmark: all-NaN rows
+            warnings.simplefilter("ignore", RuntimeWarning)
+            mean = np.nanmean(np.where(mapped[None, :], lm, np.nan), axis=1)
+        a2.semilogy(t, mean, "r-", lw=1, label="landmarks mapped 60 s before the first detection")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        a2.semilogy(t, np.nanmean(lm, axis=1), "0.6", lw=1, label="all mapped landmarks")
+    a2.set_ylabel("mean landmark cov trace [m²]")
+    a2.set_xlabel("time [s]")
+    for ax in (a1, a2):
+        for k in first:
+            ax.axvline(t[k], color="limegreen", lw=2, alpha=0.7)
+        ax.grid(alpha=0.3)
+    a2.legend(fontsize=8, loc="upper left")
+    a1.set_title("one_loop: uncertainty before and after the loop (green: detection)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# Monte-Carlo: loops improve the estimate; the detector against baselines
+
+
+def never_detect() -> lc.DetectorParams:
+    return lc.default_detector(jnp.float64)._replace(dt1=jnp.asarray(jnp.inf))
+
+
+def monte_carlo(scenario: str, missions: int, realistic: bool, seed: int) -> dict:
+    cfg = config_mod.load(None)
+    params = params_of(cfg)
+    sc = sim.SimConfig(realistic=realistic)
+    n_max = auto_n_max(scenario, sc)
+    mode = batching.resolve("auto", n_max)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(np.arange(missions))
+    batch = sim.simulate_batch(keys, scenario, sc)
+    std = jnp.asarray(INITIAL_STD)
+    b0 = jax.vmap(lambda p: filt.init_belief(p, std, n_max))(batch.initial_pose)
+    t0 = time.perf_counter()
+    _, out = runner.run_batch(params, b0, batch.inputs, "icnn", mode)
+    dr0 = jax.vmap(lambda p: filt.init_belief(p, std, 1))(batch.initial_pose)
+    _, dr = runner.run_batch(params, dr0, filt.no_sonar(batch.inputs), "icnn", "vmap")
+    gate = never_detect()
+
+    def ignore_old(b, inp):
+        return filt.run_filter(params, b, inp, association="icnn", loop_gate=gate)
+
+    _, ign = batching.over_missions(ignore_old, mode)(b0, batch.inputs)
+    seconds = time.perf_counter() - t0
+    truth = np.asarray(batch.true_pose)[..., :2]
+
+    def errors(o):
+        e = np.hypot(*(np.asarray(o.pose)[..., :2] - truth).transpose(2, 0, 1))
+        trace = np.asarray(o.pose_cov[..., 0, 0] + o.pose_cov[..., 1, 1])
+        return {
+            "ate": float(np.mean(np.sqrt(np.mean(e**2, axis=1)))),
+            "final_error": float(np.mean(e[:, -1])),
+            "pose_trace_final": float(np.mean(trace[:, -1])),
+            "pose_trace_mean": float(np.mean(trace)),
+        }
+
+    result = {
+        "scenario": scenario,
+        "realistic": realistic,
+        "missions": missions,
+        "seconds_filtering": seconds,
+        "slam": errors(out),
+        "dead_reckoning": errors(dr),
+        "ignore_old_reobservations": errors(ign),
+    }
+    # the detector on the SLAM run's outputs (no re-run), against the same truth
+    det = cfg["detector"]
+    settings = lc.default_detector(jnp.float64)._replace(
+        **{k: jnp.asarray(det[k]) for k in ("dt1", "dt2", "dt3", "dist", "dist_fraction")}
+    )
+    inputs = lc.inputs_from_outputs(out)
+    hard = {}
+    for name, anchor, rules in (
+        ("five_rules_first", "first", [True] * 5),
+        ("five_rules_nearest", "nearest", [True] * 5),
+        ("reobservation", "first", [False, True, True, False, True]),
+    ):
+        s = settings._replace(rules=jnp.asarray(rules))
+        fn = jax.vmap(lambda i, s=s, a=anchor: lc.detect(s, i, n_max=n_max, anchor=a).detected)
+        hard[name] = np.asarray(fn(inputs))
+    params_dict = {k: float(det[k]) for k in ("dt1", "dt2", "dt3", "dist", "dist_fraction")}
+    counts = {v: np.zeros(3, int) for v in (*hard, "deviation", "oracle")}
+    n_det = {v: 0 for v in counts}
+    for b in range(missions):
+        mission = jax.tree.map(lambda a, b=b: a[b], batch)
+        events = sim.mission_loop_truth(mission, sc).events
+        t = np.asarray(mission.t)
+        per = {k: v[b] for k, v in hard.items()}
+        per["deviation"] = deviation_baseline(t, np.asarray(out.detect_xy[b]), params_dict)
+        per["oracle"] = np.asarray(
+            lc.detect(settings, oracle_inputs(mission), n_max=512, anchor="nearest").detected
+        )
+        for name, d in per.items():
+            s = lc.score_events(jnp.asarray(d), jnp.asarray(t), jnp.asarray(events), tol=det["tol"])
+            counts[name] += [int(s.tp), int(s.fp), int(s.fn)]
+            n_det[name] += int(np.sum(d))
+    result["detectors"] = {
+        name: {
+            "detections_per_mission": n_det[name] / missions,
+            "precision": tp / (tp + fp) if tp + fp else 1.0,
+            "recall": tp / (tp + fn) if tp + fn else 1.0,
+            "f1": 2 * tp / (2 * tp + fp + fn) if 2 * tp + fp + fn else 1.0,
+        }
+        for name, (tp, fp, fn) in counts.items()
+    }
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# report
+
+
+def _f(v, digits=3) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def report(res: dict, out: Path) -> str:
+    f2, f3, f5 = res["fig2"], res["fig3"], res["fig5"]
+    lines = [
+        "# jaxslam: the paper reproduced",
+        "",
+        '"SLAM and a Novel Loop Closure Detection for Autonomous Underwater Vehicles" '
+        "(../shared/paper.txt): EKF-SLAM with the AUV model of eqs. 2-4, ICNN association, "
+        "and the five-rule loop-closure detector, on simulated missions and on real data. "
+        f"Size `{res['size']}` ({res['missions']} missions per scenario); made by "
+        f"`python experiments/paper.py --size {res['size']}` in {res['seconds']:.0f} s.",
+        "",
+        "## Headline numbers",
+        "",
+        "| claim | measured |",
+        "|---|---|",
+        f"| no loop, no detection (Fig. 2) | {f2['detections']} detections |",
+        f"| one loop detected (Fig. 3) | {f3['detections']} detection(s), "
+        f"{f3['true_events']} true event(s) |",
+        f"| three loops, realistic sensors (Fig. 5) | {f5['detections']} detections, "
+        f"{f5['true_events']} true events |",
+    ]
+    for row in res["uncertainty"]["loops"][:1]:
+        lines.append(
+            f"| landmark uncertainty shrinks after the loop | mean cov trace of the "
+            f"{row['landmarks_mapped_before']} landmarks mapped 60 s before the detection: "
+            f"{row['landmark_trace_60s_before']:.3f} → {row['landmark_trace_after_60s']:.3f} m² "
+            f"60 s after; pose {row['pose_trace_60s_before']:.3f} → "
+            f"{row['pose_trace_after_60s']:.3f} m² |"
+        )
+    for mc in res["monte_carlo"]:
+        s, d, i = mc["slam"], mc["dead_reckoning"], mc["ignore_old_reobservations"]
+        lines.append(
+            f"| loops improve the estimate, {mc['scenario']} ({mc['missions']} missions) | ATE "
+            f"{s['ate']:.3f} m with loops, {i['ate']:.3f} m ignoring old landmarks, "
+            f"{d['ate']:.3f} m dead reckoning |"
+        )
+    if res.get("mrclam"):
+        m = res["mrclam"]
+        lines.append(
+            f"| real data, MRCLAM 7 robot 3 | ATE {m['ate']:.3f} m (dead reckoning "
+            f"{m['dr_ate']:.3f} m), {m['landmarks']} landmarks (15 true), "
+            f"{m['detections']} loop detections |"
+        )
+    lines += [
+        "",
+        "## Fig. 2 analogue: no loop",
+        "",
+        f"![no_loop]({f2['figure']})",
+        "",
+        f"no_loop, seed {f2['seed']}: ATE {f2['ate']:.3f} m (dead reckoning "
+        f"{f2['dr_ate']:.3f} m), {f2['landmarks']} landmarks, {f2['detections']} detections.",
+        "",
+        "## Fig. 3 analogue: one loop",
+        "",
+        f"![one_loop]({f3['figure']})",
+        "",
+        f"![uncertainty]({res['uncertainty']['figure']})",
+        "",
+        "| detection at [s] | pose trace 60 s before → 60 s after [m²] | mean trace of the "
+        "landmarks mapped 60 s before, then → 60 s after [m²] |",
+        "|---|---|---|",
+    ]
+    for row in res["uncertainty"]["loops"]:
+        lines.append(
+            f"| {row['t']:.1f} | {row['pose_trace_60s_before']:.4f} → "
+            f"{row['pose_trace_after_60s']:.4f} | {row['landmark_trace_60s_before']:.4f} → "
+            f"{row['landmark_trace_after_60s']:.4f} |"
+        )
+    lines += [
+        "",
+        "## Fig. 5 analogue: three loops, realistic sensors",
+        "",
+        f"![three_loops]({f5['figure']})",
+        "",
+        f"three_loops (realistic: compass bias, DVL scale error), seed {f5['seed']}: "
+        f"{f5['detections']} detections against {f5['true_events']} true events "
+        f"(score {json.dumps(f5['loop_score'])}); ATE {f5['ate']:.3f} m, dead reckoning "
+        f"{f5['dr_ate']:.3f} m.",
+    ]
+    if res.get("mrclam"):
+        m = res["mrclam"]
+        lines += [
+            "",
+            f"![mrclam]({m['figure']})",
+            "",
+            f"MRCLAM dataset 7, robot 3 (Leung et al., IJRR 2011; noise from `{m['config']}`): "
+            f"{m['detections']} detections against {m['true_events']} revisit events "
+            f"(score {json.dumps(m['loop_score'])}).",
+        ]
+    lines += [
+        "",
+        "## Each loop improves the estimate",
+        "",
+        'Mean over missions; "ignoring old landmarks" rejects re-observations of landmarks '
+        "first seen more than dt2 ago (gate mode with a detector that never fires).",
+        "",
+        "| scenario | missions | variant | ATE [m] | final error [m] | final pose trace [m²] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for mc in res["monte_carlo"]:
+        for key, label in (
+            ("slam", "EKF-SLAM with loop closures"),
+            ("ignore_old_reobservations", "ignoring old landmarks"),
+            ("dead_reckoning", "dead reckoning"),
+        ):
+            e = mc[key]
+            lines.append(
+                f"| {mc['scenario']} | {mc['missions']} | {label} | {e['ate']:.3f} | "
+                f"{e['final_error']:.3f} | {e['pose_trace_final']:.4f} |"
+            )
+    lines += [
+        "",
+        "## The detector's value (paper's settings: dt1 60 s, dt2 120 s, dt3 300 s, Dist 0.5 % "
+        "of the distance travelled)",
+        "",
+        "| scenario | variant | detections / mission | precision | recall | F1 |",
+        "|---|---|---|---|---|---|",
+    ]
+    for mc in res["monte_carlo"]:
+        for name, d in mc["detectors"].items():
+            lines.append(
+                f"| {mc['scenario']} | {name} | {d['detections_per_mission']:.2f} | "
+                f"{d['precision']:.3f} | {d['recall']:.3f} | {d['f1']:.3f} |"
+            )
+    if res.get("tuned"):
+        lines += [
+            "",
+            "Tuned thresholds (from `experiments/results/tuning.json`, `jaxslam tune`; F1 on "
+            "held-out missions):",
+            "",
+            "| scenario | default F1 | tuned F1 (lhs) |",
+            "|---|---|---|",
+        ]
+        for row in res["tuned"]:
+            lines.append(f"| {row['scenario']} | {_f(row['default'])} | {_f(row['tuned'])} |")
+    text = "\n".join(lines) + "\n"
+    (out / "report.md").write_text(text)
+    return text
+
+
+def _tuned_rows() -> list[dict]:
+    path = ROOT / "experiments" / "results" / "tuning.json"
+    if not path.is_file():
+        return []
+    rows = json.loads(path.read_text()).get("rows", [])
+    return [
+        {"scenario": r["scenario"], "default": r["test_default"], "tuned": r["test_tuned"]}
+        for r in rows
+        if r.get("searcher") == "lhs"
+    ]
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--size", choices=tuple(SIZES), default="demo")
+    ap.add_argument("--missions", type=int, default=None, help="override the size's count")
+    ap.add_argument("--out", default=None, help="default: experiments/results/paper")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    size = SIZES[args.size]
+    missions = args.missions or size["missions"]
+    out = Path(args.out or ROOT / "experiments" / "results" / "paper")
+    (out / "work").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    res: dict = {"size": args.size, "missions": missions}
+    steps = (
+        ("fig2", lambda: single("no_loop", args.seed, False, out, "fig2_no_loop")),
+        ("fig3", lambda: single("one_loop", args.seed, False, out, "fig3_one_loop")),
+        ("uncertainty", lambda: uncertainty("one_loop", args.seed, out)),
+        ("fig5", lambda: single("three_loops", args.seed, True, out, "fig5_three_loops")),
+        ("mrclam", lambda: mrclam(out)),
+        (
+            "monte_carlo",
+            lambda: [
+                monte_carlo(sc, missions, False, args.seed + 1000) for sc in size["scenarios"]
+            ],
+        ),
+    )
+    for key, fn in steps:
+        t = time.perf_counter()
+        res[key] = fn()
+        print(f"[paper] {key}: {time.perf_counter() - t:.0f} s", flush=True)
+    res["tuned"] = _tuned_rows()
+    res["seconds"] = time.perf_counter() - t0
+    (out / "paper.json").write_text(json.dumps(res, indent=1))
+    report(res, out)
+    shutil.rmtree(out / "work", ignore_errors=True)
+    print(f"[paper] wrote {out / 'report.md'} in {res['seconds']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
