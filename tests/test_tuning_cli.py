@@ -152,6 +152,29 @@ def test_fit_noise_stops_a_sigma_the_likelihood_drives_to_zero_at_its_floor():
     assert se is not None and abs(fit.estimate["dvl_std"] - truth) <= 4 * se
 
 
+def test_noise_fit_likelihood_does_not_depend_on_the_slots_it_runs_with():
+    # the fit runs its known-association passes with one slot per label (labelled_slots), far
+    # fewer than the configured capacity; the likelihood must be the same
+    cfg = config_mod.merge({**START, "filter": {"n_max": 96}})
+    prep = noise_mod.prepare([_log(2, 40.0)], cfg)
+    params = config_mod.filter_params(cfg)
+    labels = noise_mod.canonical(noise_mod.associate(prep, cfg, params.noise))
+    n_labels = int(labels.max()) + 1
+    slots = noise_mod.labelled_slots(labels)
+    assert n_labels <= slots < n_labels + 8 and slots % 8 == 0 and slots < 96
+    theta = jax.numpy.asarray(noise_mod.theta_of(params.noise))
+    args = (
+        params,
+        noise_mod.labelled_inputs(prep, labels),
+        jax.numpy.asarray(prep.pose0),
+        jax.numpy.asarray(prep.std0),
+    )
+    small = float(noise_mod._nll(theta, *args, slots))
+    full = float(noise_mod._nll(theta, *args, 96))
+    assert small == pytest.approx(full, rel=1e-12)
+    assert noise_mod.labelled_slots(np.full((1, 3, 2), -1)) == 8
+
+
 def test_config_accepts_fit_noise_names_once():
     cfg = config_mod.merge(
         {"noise": {"dvl_std": 0.03, "compass_std": 0.01, "standard_errors": {"dvl_std": 0.001}}}

@@ -145,6 +145,15 @@ def canonical(labels: np.ndarray) -> np.ndarray:
     return out
 
 
+def labelled_slots(labels: np.ndarray) -> int:
+    """Landmark slots the known-association passes need: one per label (canonical labels are
+    0..L-1), rounded up to a multiple of 8 so that a few changed labels do not recompile. Far
+    fewer than the configured capacity, which must also hold tentative and clutter landmarks:
+    the cost of a step is quadratic in it (results do not depend on unused slots)."""
+    top = int(labels.max()) + 1 if labels.size else 0
+    return max(8, -(-top // 8) * 8)
+
+
 def labelled_inputs(prep: Prepared, labels: np.ndarray) -> StepInputs:
     valid = np.asarray(prep.inputs.sonar_valid) & (labels >= 0)
     return prep.inputs._replace(sonar_valid=valid, sonar_id=np.where(valid, labels, -1))
@@ -276,7 +285,7 @@ def nis_check(prep: Prepared, labels, cfg, noise: NoiseParams) -> dict:
             labelled_inputs(prep, labels),
             jnp.asarray(prep.pose0, dtype),
             jnp.asarray(prep.std0, dtype),
-            cfg["filter"]["n_max"],
+            labelled_slots(labels),
         )
     )
     out = {}
@@ -317,7 +326,6 @@ def fit_noise(
     std0 = jnp.asarray(prep.std0, dtype)
     theta = jnp.asarray(theta_of(params.noise), dtype)
     floor = theta - math.log(FLOOR_RATIO)
-    n_max = cfg["filter"]["n_max"]
     labels = canonical(associate(prep, cfg, params.noise))
     start_nll = None
     converged = False
@@ -327,6 +335,7 @@ def fit_noise(
     args = None
     for rounds in range(1, max_rounds + 1):
         args = (params, labelled_inputs(prep, labels), pose0, std0)
+        n_max = labelled_slots(labels)
         value, grad = _value_and_grad(theta, *args, n_max)
         if start_nll is None:
             start_nll = float(value)
@@ -351,6 +360,7 @@ def fit_noise(
         args = None
     if args is None:  # the labels changed in the last round: score them
         args = (params, labelled_inputs(prep, labels), pose0, std0)
+        n_max = labelled_slots(labels)
     final = float(_value_and_grad(theta, *args, n_max)[0])
     at_floor = free & (np.asarray(theta) < np.asarray(floor) + math.log(2.0))
     if at_floor.any():
