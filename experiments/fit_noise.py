@@ -9,7 +9,7 @@ innovation likelihood, associations refreshed) and compares with the simulator's
 measurement sigmas are the simulator's; the process ones follow from its IMU white noise per
 sample (velocity: sigma_acc * sqrt(dt); heading: sigma_gyro * sqrt(dt)); the simulator has no
 position random walk, so the position one has no true value. Writes
-experiments/results/fit_noise.json and prints a markdown table.
+experiments/results/NAME.json (``--name``, default fit_noise) and prints a markdown table.
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ def main(argv=None) -> None:
     ap.add_argument("--n-max", type=int, default=None, help="default: the scenario's")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument("--name", default="fit_noise", help="results file stem")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     sc = sim.SimConfig(max_duration=args.duration)
@@ -70,7 +71,7 @@ def main(argv=None) -> None:
     n_max = args.n_max or auto_n_max(args.scenario, sc)
     cfg = config_mod.merge({"noise": start, "filter": {"n_max": n_max}})
     t0 = time.perf_counter()
-    fit = noise_mod.fit_noise(logs, cfg, progress=print)
+    fit = noise_mod.fit_noise(logs, cfg, progress=lambda s: print(s, flush=True))
     seconds = time.perf_counter() - t0
     rows = []
     for name in noise_mod.NAMES:
@@ -82,6 +83,7 @@ def main(argv=None) -> None:
                 "start": start[name],
                 "estimate": est,
                 "std_error": se,
+                "at_floor": fit.at_floor[name],
                 "relative_error": None if tv is None else (est - tv) / tv,
             }
         )
@@ -98,7 +100,7 @@ def main(argv=None) -> None:
     }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "fit_noise.json").write_text(json.dumps(result, indent=2))
+    (out / f"{args.name}.json").write_text(json.dumps(result, indent=2))
     print(f"{args.logs} logs x {args.duration:.0f} s of {args.scenario}, {seconds:.0f} s\n")
     print("| parameter | truth | start | estimate | std. error | relative error |")
     print("|---|---|---|---|---|---|")
