@@ -234,6 +234,11 @@ def stpere(work: Path, refit: bool) -> dict:
             tracks[name] = np.loadtxt(Path(rep["_dir"]) / "trajectory.tum", ndmin=2)[:, 1:3]
         print(name, json.dumps(evidence[name]), flush=True)
     out["mounting"] = evidence
+    # both fixes together: the fitted noise on the log converted with the DGPS-fitted offset
+    rep = run(d, fit, work / "run_stpere_fitted_both", work)
+    name = f"fitted noise, MTi offset fitted to DGPS ({best:.1f} deg)"
+    runs[name] = track_errors(d, Path(rep["_dir"]))
+    print(name, json.dumps(runs[name]), flush=True)
     out["raw_evidence"] = raw_evidence(src)
     out["heading_offset_fitted_deg"] = best
     _stpere_figure(io.read_log(log_dir), tracks, RESULTS / "stpere.png")
@@ -428,16 +433,22 @@ def main(argv=None) -> None:
     ap.add_argument("--only", choices=("mrclam", "stpere"), default=None)
     args = ap.parse_args(argv)
     work = Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
+    for part in ("mrclam", "stpere"):
+        (work / part).mkdir(parents=True, exist_ok=True)
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / "real_data.json"
-    res = json.loads(path.read_text()) if path.is_file() else {}
+
+    def save(key: str, value: dict) -> dict:
+        res = json.loads(path.read_text()) if path.is_file() else {}  # another part may have run
+        res[key] = value
+        path.write_text(json.dumps(res, indent=1))
+        return res
+
+    res: dict = {}
     if args.only in (None, "mrclam"):
-        res["mrclam"] = mrclam(work, args.fit_seconds, args.refit)
-        path.write_text(json.dumps(res, indent=1))
+        res = save("mrclam", mrclam(work / "mrclam", args.fit_seconds, args.refit))
     if args.only in (None, "stpere"):
-        res["stpere"] = stpere(work, args.refit)
-        path.write_text(json.dumps(res, indent=1))
+        res = save("stpere", stpere(work / "stpere", args.refit))
     if "mrclam" in res and "stpere" in res:
         md = table(res)
         (RESULTS / "real_data.md").write_text(md + "\n")
