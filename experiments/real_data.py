@@ -169,6 +169,9 @@ def mrclam(work: Path, fit_seconds: float, refit: bool) -> dict:
         ("start noise, ICNN", json.loads(start.read_text())),
         ("fitted noise, ICNN", fit),
         ("fitted noise, JCBB", {**fit, "association": {**fit["association"], "method": "jcbb"}}),
+        # wider range/bearing sigmas than the fit (the first setting tried): the camera's
+        # errors are heavy-tailed, and a Gaussian fit to the inliers makes the gate too tight
+        ("wide camera noise (configs/mrclam_wide.json), ICNN", _wide()),
     ):
         t0 = time.perf_counter()
         rep = run(log_dir, cfg, work / f"run_mrclam_{len(rows)}", work)
@@ -192,6 +195,10 @@ def mrclam(work: Path, fit_seconds: float, refit: bool) -> dict:
     out["loop_truth"] = io.read_log(log_dir).meta["loops_gt"]
     out["true_landmarks"] = 15
     return out
+
+
+def _wide() -> dict:
+    return json.loads((CONFIGS / "mrclam_wide.json").read_text())
 
 
 def stpere(work: Path, refit: bool) -> dict:
