@@ -87,6 +87,8 @@ def test_mrclam_units_and_dropped_subjects(tmp_path):
     assert abs(math.remainder(h - math.pi, 2 * math.pi)) < 1e-12
     assert log.meta["initial_velocity"] == [0.0, 0.0]
     assert log.meta["sensors"]["sonar"]["max_range"] == 4.0
+    # stamp gaps 0.5, 0.5, (0), 1.0 s: the median of the positive ones is 0.5 s
+    assert log.meta["sensors"]["imu"]["rate_hz"] == pytest.approx(2.0)
     # the written log reads back unchanged
     out = io.write_log(tmp_path / "out", log)
     back = io.read_log(out)

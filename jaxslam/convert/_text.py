@@ -89,3 +89,10 @@ def check_time(path: Path, t: np.ndarray, lines: np.ndarray) -> None:
             f"time goes backwards: {t[k]!r} after {t[k - 1]!r} (line {int(lines[k - 1])})",
             int(lines[k]),
         )
+
+
+def rate_hz(t: np.ndarray) -> float:
+    """Median sample rate of a time column (0 for fewer than two distinct stamps)."""
+    dt = np.diff(t)
+    dt = dt[dt > 0]
+    return float(1.0 / np.median(dt)) if dt.size else 0.0

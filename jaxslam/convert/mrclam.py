@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxslam.convert._text import check_time, read_table
+from jaxslam.convert._text import check_time, rate_hz, read_table
 from jaxslam.convert.truth import revisit_truth
 from jaxslam.io import LogFormatError, MissionLog
 
@@ -130,8 +130,8 @@ def convert_mrclam(
             "converter": "jaxslam convert mrclam",
         },
         "sensors": {
-            "imu": {"from": "odometry angular velocity; ax = " + accel, "rate_hz": _rate(t)},
-            "dvl": {"from": "odometry forward velocity (vy = 0)", "rate_hz": _rate(t)},
+            "imu": {"from": "odometry angular velocity; ax = " + accel, "rate_hz": rate_hz(t)},
+            "dvl": {"from": "odometry forward velocity (vy = 0)", "rate_hz": rate_hz(t)},
             "sonar": {
                 "from": "monocular camera barcode detections (landmark subjects only)",
                 "max_range": float(np.max(m[:, 2])) if len(m) else 0.0,
@@ -158,12 +158,6 @@ def convert_mrclam(
         landmarks=lm_table,
         loops_gt={"start": truth.events[:, 0], "end": truth.events[:, 1]},
     )
-
-
-def _rate(t: np.ndarray) -> float:
-    dt = np.diff(t)
-    dt = dt[dt > 0]
-    return float(1.0 / np.median(dt)) if dt.size else 0.0
 
 
 def safe_folder(root: Path) -> str:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxslam.convert._text import check_time, read_table
+from jaxslam.convert._text import check_time, rate_hz, read_table
 from jaxslam.io import LogFormatError, MissionLog
 
 CITATION = (
@@ -181,11 +181,11 @@ def convert_stpere(
         },
         "groundtruth": {"position": "DGPS", "heading": "the MTi compass (not independent)"},
         "sensors": {
-            "imu": {"from": "MTi gyro z and gravity-free accelerations", "rate_hz": _rate(t_mti)},
-            "compass": {"from": "MTi yaw", "rate_hz": _rate(t_mti)},
+            "imu": {"from": "MTi gyro z and gravity-free accelerations", "rate_hz": rate_hz(t_mti)},
+            "compass": {"from": "MTi yaw", "rate_hz": rate_hz(t_mti)},
             "dvl": {
                 "from": "bottom-track velocity, valid pings",
-                "rate_hz": _rate(dvl_table["t"]),
+                "rate_hz": rate_hz(dvl_table["t"]),
                 "valid_pings": int(valid.sum()),
                 "invalid_pings": int((~valid).sum()),
             },
@@ -203,9 +203,3 @@ def convert_stpere(
         landmarks=None,
         loops_gt=None,
     )
-
-
-def _rate(t: np.ndarray) -> float:
-    dt = np.diff(t)
-    dt = dt[dt > 0]
-    return float(1.0 / np.median(dt)) if dt.size else 0.0
