@@ -106,8 +106,10 @@ def mrclam(out: Path) -> dict | None:
     log = out / "work" / "mrclam_log"
     run = out / "work" / "mrclam_run"
     jaxslam("convert", "mrclam", data, "--robot", 3, "--out", log)
-    fitted = ROOT / "experiments" / "results" / "real_data_mrclam_noise.json"
-    cfg = fitted if fitted.is_file() else ROOT / "experiments" / "configs" / "mrclam.json"
+    # the hand-set camera noise (the first setting tried, before any fit): the best of the
+    # settings experiments/real_data.py compares (the fitted Gaussian gates too tightly for
+    # the camera's heavy-tailed errors)
+    cfg = ROOT / "experiments" / "configs" / "mrclam_wide.json"
     if run.exists():
         shutil.rmtree(run)
     jaxslam("run", log, "--out", run, "--config", cfg)
