@@ -51,7 +51,7 @@ from jaxslam import loop_closure as lc  # noqa: E402
 from tuning.problem import auto_n_max  # noqa: E402
 
 SIZES = {
-    "demo": {"missions": 8, "scenarios": ("one_loop",)},
+    "demo": {"missions": 6, "scenarios": ("one_loop", "three_loops")},
     "full": {"missions": 100, "scenarios": sim.SCENARIOS},
 }
 INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
