@@ -96,8 +96,62 @@ def deviation_baseline(t, xy, params: dict) -> np.ndarray:
     return out
 
 
-def _settings(rules) -> lc.DetectorParams:
-    return lc.default_detector(jnp.float64)._replace(rules=jnp.asarray(rules))
+RULE_VARIANTS = (  # name, anchor, rules 1-5 (the detector variants run on the filter's outputs)
+    ("five_rules_first", "first", (True,) * 5),
+    ("five_rules_nearest", "nearest", (True,) * 5),
+    ("reobservation", "first", (False, True, True, False, True)),
+)
+THRESHOLDS = ("dt1", "dt2", "dt3", "dist", "dist_fraction")
+
+
+def score_variants(
+    batch: sim.SimMission,
+    out,
+    sim_config: sim.SimConfig,
+    n_max: int,
+    settings: lc.DetectorParams | None = None,
+    tol: float = 15.0,
+):
+    """Every variant of :data:`VARIANTS` on a batch of filtered missions, against the
+    simulator's true loop events: per variant the summed ``[tp, fp, fn]`` and the detections
+    of each mission, and the true events of each mission."""
+    settings = settings if settings is not None else lc.default_detector(jnp.float64)
+    thresholds = {k: float(getattr(settings, k)) for k in THRESHOLDS}
+    inputs = lc.inputs_from_outputs(out)
+    det = {}
+    for name, anchor, rules in RULE_VARIANTS:
+        s = settings._replace(rules=jnp.asarray(rules))
+        fn = jax.vmap(lambda i, s=s, a=anchor: lc.detect(s, i, n_max=n_max, anchor=a).detected)
+        det[name] = np.asarray(fn(inputs))
+    all_rules = settings._replace(rules=jnp.asarray((True,) * 5))
+    counts = {v: np.zeros(3, int) for v in VARIANTS}
+    detections: dict[str, list[int]] = {v: [] for v in VARIANTS}
+    n_events = []
+    for b in range(np.asarray(batch.t).shape[0]):
+        mission = jax.tree.map(lambda a, b=b: a[b], batch)
+        truth = sim.mission_loop_truth(mission, sim_config)
+        t = np.asarray(mission.t)
+        oracle = lc.detect(all_rules, oracle_inputs(mission), n_max=512, anchor="nearest")
+        per = {
+            **{k: v[b] for k, v in det.items()},
+            "deviation": deviation_baseline(t, np.asarray(out.detect_xy[b]), thresholds),
+            "oracle": np.asarray(oracle.detected),
+        }
+        n_events.append(len(truth.events))
+        for name, d in per.items():
+            sc = lc.score_events(jnp.asarray(d), jnp.asarray(t), jnp.asarray(truth.events), tol=tol)
+            counts[name] += [int(sc.tp), int(sc.fp), int(sc.fn)]
+            detections[name].append(int(np.sum(d)))
+    return counts, detections, n_events
+
+
+def rates(tp: int, fp: int, fn: int) -> dict[str, float]:
+    """Precision, recall and F1 of event counts (1 where nothing was there to get wrong)."""
+    return {
+        "precision": tp / (tp + fp) if tp + fp else 1.0,
+        "recall": tp / (tp + fn) if tp + fn else 1.0,
+        "f1": 2 * tp / (2 * tp + fp + fn) if 2 * tp + fp + fn else 1.0,
+    }
 
 
 def run(
@@ -131,38 +185,11 @@ def run(
                 _, out = runner.run_batch(
                     params, b0, batch.inputs, "icnn", batching.resolve("auto", n_max)
                 )
-                inputs = lc.inputs_from_outputs(out)
-                det = {}
-                for name, anchor, rules in (
-                    ("five_rules_first", "first", [True] * 5),
-                    ("five_rules_nearest", "nearest", [True] * 5),
-                    ("reobservation", "first", [False, True, True, False, True]),
-                ):
-                    fn = jax.vmap(
-                        lambda i, a=anchor, r=rules, n=n_max: lc.detect(
-                            _settings(r), i, n_max=n, anchor=a
-                        )
-                    )
-                    det[name] = np.asarray(fn(inputs).detected)
-                for b in range(idx.size):
-                    mission = jax.tree.map(lambda a, b=b: a[b], batch)
-                    truth = sim.mission_loop_truth(mission, cfg)
-                    t = np.asarray(mission.t)
-                    oracle = lc.detect(
-                        _settings([True] * 5), oracle_inputs(mission), n_max=512, anchor="nearest"
-                    )
-                    per = {
-                        **{k: v[b] for k, v in det.items()},
-                        "deviation": deviation_baseline(t, np.asarray(out.detect_xy[b]), settings),
-                        "oracle": np.asarray(oracle.detected),
-                    }
-                    n_events.append(len(truth.events))
-                    for name, d in per.items():
-                        s = lc.score_events(
-                            jnp.asarray(d), jnp.asarray(t), jnp.asarray(truth.events), tol=15.0
-                        )
-                        counts[name] += [int(s.tp), int(s.fp), int(s.fn)]
-                        detections[name].append(int(np.sum(d)))
+                c, d, e = score_variants(batch, out, cfg, n_max)
+                for name in VARIANTS:
+                    counts[name] += c[name]
+                    detections[name] += d[name]
+                n_events += e
             for name in VARIANTS:
                 tp, fp, fn = counts[name]
                 row = {
@@ -176,9 +203,7 @@ def run(
                     "tp": int(tp),
                     "fp": int(fp),
                     "fn": int(fn),
-                    "precision": tp / max(tp + fp, 1) if tp + fp else 1.0,
-                    "recall": tp / max(tp + fn, 1) if tp + fn else 1.0,
-                    "f1": 2 * tp / max(2 * tp + fp + fn, 1) if 2 * tp + fp + fn else 1.0,
+                    **rates(tp, fp, fn),
                     "seconds": time.perf_counter() - t0,
                 }
                 rows.append(row)

@@ -42,9 +42,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
-from loops import deviation_baseline, oracle_inputs  # noqa: E402
+from loops import THRESHOLDS, rates, score_variants  # noqa: E402
+from real_data import jaxslam  # noqa: E402
 
-from jaxslam import batching, cli, runner, sim  # noqa: E402
+from jaxslam import batching, runner, sim  # noqa: E402
 from jaxslam import config as config_mod  # noqa: E402
 from jaxslam import filter as filt  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
@@ -58,14 +59,14 @@ INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
 SHARED = ROOT.parent / "shared" / "data"
 
 
-def jaxslam(*args) -> None:
-    rc = cli.main([str(a) for a in args])
-    if rc != 0:
-        raise SystemExit(f"jaxslam {' '.join(map(str, args))}: exit status {rc}")
-
-
 def params_of(cfg: dict):
     return config_mod.filter_params(cfg, jnp.float64)
+
+
+def detector_settings(cfg: dict) -> lc.DetectorParams:
+    """The config's detector thresholds (the defaults: the paper's settings)."""
+    det = cfg["detector"]
+    return lc.default_detector(jnp.float64)._replace(**{k: jnp.asarray(det[k]) for k in THRESHOLDS})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -79,17 +80,21 @@ def single(scenario: str, seed: int, realistic: bool, out: Path, name: str) -> d
         "simulate", "--scenario", scenario, "--seed", seed, "--out", log,
         *(["--realistic"] if realistic else []),
     )  # fmt: skip
+    summary = run_log(log, run, out, f"{name}.png")
+    return {"scenario": scenario, "seed": seed, "realistic": realistic, **summary}
+
+
+def run_log(log: Path, run: Path, out: Path, figure: str, *options) -> dict:
+    """``jaxslam run`` on one log; its figure copied to ``out / figure``; the headline numbers
+    of its report."""
     if run.exists():
         shutil.rmtree(run)
-    jaxslam("run", log, "--out", run)
+    jaxslam("run", log, "--out", run, *options)
     (folder,) = [p for p in run.iterdir() if p.is_dir()]
-    shutil.copy(folder / "figure.png", out / f"{name}.png")
+    shutil.copy(folder / "figure.png", out / figure)
     report = json.loads((folder / "report.json").read_text())
     return {
-        "scenario": scenario,
-        "seed": seed,
-        "realistic": realistic,
-        "figure": f"{name}.png",
+        "figure": figure,
         "detections": report["loops"]["detections"],
         "true_events": report["loops"].get("true_events"),
         "loop_score": report["loops"].get("score"),
@@ -110,22 +115,8 @@ def mrclam(out: Path) -> dict | None:
     # settings experiments/real_data.py compares (the fitted Gaussian gates too tightly for
     # the camera's heavy-tailed errors)
     cfg = ROOT / "experiments" / "configs" / "mrclam_wide.json"
-    if run.exists():
-        shutil.rmtree(run)
-    jaxslam("run", log, "--out", run, "--config", cfg)
-    (folder,) = [p for p in run.iterdir() if p.is_dir()]
-    shutil.copy(folder / "figure.png", out / "fig5_mrclam.png")
-    report = json.loads((folder / "report.json").read_text())
-    return {
-        "figure": "fig5_mrclam.png",
-        "config": str(cfg.relative_to(ROOT)),
-        "detections": report["loops"]["detections"],
-        "true_events": report["loops"].get("true_events"),
-        "loop_score": report["loops"].get("score"),
-        "ate": report["slam"]["ate_rmse"],
-        "dr_ate": report["dead_reckoning"]["ate_rmse"],
-        "landmarks": report["landmarks"],
-    }
+    summary = run_log(log, run, out, "fig5_mrclam.png", "--config", cfg)
+    return {"config": str(cfg.relative_to(ROOT)), **summary}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -151,9 +142,7 @@ def uncertainty(scenario: str, seed: int, out: Path) -> dict:
 
     _, (o, lm_trace) = run(b0, mission.inputs)
     det = cfg["detector"]
-    settings = lc.default_detector(jnp.float64)._replace(
-        **{k: jnp.asarray(det[k]) for k in ("dt1", "dt2", "dt3", "dist", "dist_fraction")}
-    )
+    settings = detector_settings(cfg)
     detected = np.asarray(
         lc.detect(settings, lc.inputs_from_outputs(o), n_max=n_max, anchor=det["anchor"]).detected
     )
@@ -268,43 +257,11 @@ def monte_carlo(scenario: str, missions: int, realistic: bool, seed: int) -> dic
     }
     # the detector on the SLAM run's outputs (no re-run), against the same truth
     det = cfg["detector"]
-    settings = lc.default_detector(jnp.float64)._replace(
-        **{k: jnp.asarray(det[k]) for k in ("dt1", "dt2", "dt3", "dist", "dist_fraction")}
-    )
-    inputs = lc.inputs_from_outputs(out)
-    hard = {}
-    for name, anchor, rules in (
-        ("five_rules_first", "first", [True] * 5),
-        ("five_rules_nearest", "nearest", [True] * 5),
-        ("reobservation", "first", [False, True, True, False, True]),
-    ):
-        s = settings._replace(rules=jnp.asarray(rules))
-        fn = jax.vmap(lambda i, s=s, a=anchor: lc.detect(s, i, n_max=n_max, anchor=a).detected)
-        hard[name] = np.asarray(fn(inputs))
-    params_dict = {k: float(det[k]) for k in ("dt1", "dt2", "dt3", "dist", "dist_fraction")}
-    counts = {v: np.zeros(3, int) for v in (*hard, "deviation", "oracle")}
-    n_det = {v: 0 for v in counts}
-    for b in range(missions):
-        mission = jax.tree.map(lambda a, b=b: a[b], batch)
-        events = sim.mission_loop_truth(mission, sc).events
-        t = np.asarray(mission.t)
-        per = {k: v[b] for k, v in hard.items()}
-        per["deviation"] = deviation_baseline(t, np.asarray(out.detect_xy[b]), params_dict)
-        per["oracle"] = np.asarray(
-            lc.detect(settings, oracle_inputs(mission), n_max=512, anchor="nearest").detected
-        )
-        for name, d in per.items():
-            s = lc.score_events(jnp.asarray(d), jnp.asarray(t), jnp.asarray(events), tol=det["tol"])
-            counts[name] += [int(s.tp), int(s.fp), int(s.fn)]
-            n_det[name] += int(np.sum(d))
+    settings = detector_settings(cfg)
+    counts, detections, _ = score_variants(batch, out, sc, n_max, settings, tol=det["tol"])
     result["detectors"] = {
-        name: {
-            "detections_per_mission": n_det[name] / missions,
-            "precision": tp / (tp + fp) if tp + fp else 1.0,
-            "recall": tp / (tp + fn) if tp + fn else 1.0,
-            "f1": 2 * tp / (2 * tp + fp + fn) if 2 * tp + fp + fn else 1.0,
-        }
-        for name, (tp, fp, fn) in counts.items()
+        name: {"detections_per_mission": sum(detections[name]) / missions, **rates(*c)}
+        for name, c in counts.items()
     }
     return result
 
