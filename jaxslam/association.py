@@ -122,13 +122,19 @@ def gate(
     z: Float[Array, "M 2"],
     r_range: Float[Array, ""],
     r_bearing: Float[Array, ""],
+    linearize_at: tuple[Float[Array, " 3"], Float[Array, "N 2"]] | None = None,
 ) -> Gating:
-    """Innovations, covariances S and D^2 = v' S^-1 v (eq. 5) of all return-landmark pairs."""
+    """Innovations, covariances S and D^2 = v' S^-1 v (eq. 5) of all return-landmark pairs.
+
+    The Jacobians are evaluated at the current estimate, or at ``linearize_at = (pose,
+    landmarks)`` (first-estimates Jacobians); the predicted returns always at the estimate.
+    """
     n_max = active.shape[0]
     pose3 = mean[0:3]
     landmarks = mean[models.POSE_DIM :].reshape(n_max, 2)
     predicted = jax.vmap(models.sonar, (None, 0))(pose3, landmarks)
-    h_pose, h_lm = jax.vmap(models.sonar_jacobians, (None, 0))(pose3, landmarks)
+    jac_pose, jac_lm = (pose3, landmarks) if linearize_at is None else linearize_at
+    h_pose, h_lm = jax.vmap(models.sonar_jacobians, (None, 0))(jac_pose, jac_lm)
     p_pl, p_ll = landmark_blocks(cov, n_max)
     p_pp = cov[0:3, 0:3]
     cross = jnp.einsum("nip,npl,njl->nij", h_pose, p_pl, h_lm)

@@ -17,6 +17,7 @@ import shutil
 import sys
 import tempfile
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -497,12 +498,22 @@ def cmd_montecarlo(args) -> None:
     writer = jax.process_index() == 0  # in a multi-process run, process 0 writes the results
     if writer:
         check_target(out, "summary.json", "jaxslam montecarlo output")
+    if args.chunk is not None and args.chunk < 1:
+        raise CliError("--chunk must be at least 1")
     devices = args.devices if args.devices is not None else (None if distributed else 1)
+    # Progress is saved after every chunk; an interrupted run continues with --resume.
+    checkpoint = out.with_name(f".{out.name}.checkpoint.npz")
+    if checkpoint.exists() and not args.resume:
+        raise CliError(
+            f"{checkpoint}: an interrupted run left this checkpoint; pass --resume to continue "
+            "it, or delete it to start afresh"
+        )
 
     def progress(done, total, seconds):
         print(f"  {done}/{total} missions, {seconds:.1f} s", file=sys.stderr, flush=True)
 
-    result = montecarlo.run_montecarlo(
+    run = partial(
+        montecarlo.run_montecarlo,
         params,
         args.scenario,
         args.missions,
@@ -512,9 +523,16 @@ def cmd_montecarlo(args) -> None:
         association=cfg["association"]["method"],
         initial_std=tuple(cfg["filter"]["initial_std"]),
         memory_gb=args.memory_gb,
+        chunk=args.chunk,
         devices=devices,
         progress=progress if writer else None,
+        jacobians=cfg["filter"]["jacobians"],
+        compass=not args.no_compass,
     )
+    try:
+        result = run(checkpoint=checkpoint if writer else None)
+    except montecarlo.CheckpointError as e:
+        raise CliError(str(e)) from None
     if not writer:
         return
     summary = montecarlo.summarize(result)
@@ -525,6 +543,7 @@ def cmd_montecarlo(args) -> None:
         devices=len(jax.devices()) if devices is None else devices,
         processes=jax.process_count(),
         device_kind=jax.devices()[0].device_kind,
+        compass=not args.no_compass,
         config=cfg,
     )
     with atomic_dir(out) as tmp:
@@ -540,6 +559,7 @@ def cmd_montecarlo(args) -> None:
         plotting.montecarlo_figures(
             tmp, args.scenario, m["ate"], m["dr_ate"], result.t, anees, lo, hi
         )
+    checkpoint.unlink(missing_ok=True)  # the results are in place: nothing left to resume
     ate = summary["metrics"]["ate"]["median"]
     dr = summary["metrics"]["dr_ate"]["median"]
     nees = summary["nees"]
@@ -618,6 +638,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--devices", type=int, default=None, help="shard missions over this many devices"
     )
     mc.add_argument("--memory-gb", type=float, default=2.0, help="memory budget of one chunk")
+    mc.add_argument(
+        "--chunk", type=int, default=None, help="missions per chunk (default: from --memory-gb)"
+    )
+    mc.add_argument("--no-compass", action="store_true", help="drop every compass reading")
+    mc.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run from its checkpoint (.OUT.checkpoint.npz beside OUT)",
+    )
     mc.add_argument(
         "--distributed",
         action="store_true",

@@ -9,21 +9,24 @@ Every setting, its default and its unit (SI, radians; process sigmas per sqrt(se
                 "r_range": 0.5, "r_bearing": 0.01745, "r_heading": 0.01745,
                 "r_vel": [0.02, 0.02]},
       "association": {"method": "icnn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
-                      "max_nodes": 1000, "tentative_window": 15.0},
+                      "max_nodes": 1000, "tentative_window": 15.0,
+                      "nav_gate_prob": 0.999999},
       "detector": {"dt1": 60.0, "dt2": 120.0, "dt3": 300.0, "dist": 0.0,
                    "dist_fraction": 0.005, "anchor": "nearest", "anchor_spacing": 5.0,
                    "buffer": 8, "tol": 15.0},
       "filter": {"n_max": 256, "m_max": null, "dt": null, "dtype": "float64",
-                 "initial_std": [0.1, 0.1, 0.01745, 0.05, 0.05]},
+                 "initial_std": [0.1, 0.1, 0.01745, 0.05, 0.05], "jacobians": "standard"},
       "sim": {... any field of jaxslam.sim.SimConfig ...}
     }
 
 ``m_max: null`` takes the largest number of returns in any grid step; ``dt: null`` the median
-IMU period of each log. The noise section also takes the descriptive names that
-``jaxslam fit-noise`` writes (:data:`NOISE_ALIASES`: ``compass_std``, ``dvl_std``,
-``range_std``, ``bearing_std``, ``position_process_std``, ``heading_process_std``,
-``velocity_process_std``; a scalar sets both components) and an informational
-``standard_errors`` object.
+IMU period of each log. ``nav_gate_prob`` is the compass/DVL outlier gate (a reading whose
+own NIS exceeds the chi-square quantile of this probability is skipped; 1 switches it off);
+``jacobians`` is ``"standard"`` (EKF) or ``"fej"`` (first-estimates Jacobians). The noise
+section also takes the descriptive names that ``jaxslam fit-noise`` writes
+(:data:`NOISE_ALIASES`: ``compass_std``, ``dvl_std``, ``range_std``, ``bearing_std``,
+``position_process_std``, ``heading_process_std``, ``velocity_process_std``; a scalar sets
+both components) and an informational ``standard_errors`` object.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from typing import Any
 import jax.numpy as jnp
 
 from jaxslam.association import METHODS
-from jaxslam.filter import FilterParams, NoiseParams
+from jaxslam.filter import JACOBIANS, FilterParams, NoiseParams
 from jaxslam.loop_closure import ANCHORS, DetectorParams
 from jaxslam.sim import SimConfig
 
@@ -61,6 +64,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "new_landmark_prob": 0.9999,
         "max_nodes": 1000,
         "tentative_window": 15.0,
+        "nav_gate_prob": 1.0 - 1e-6,
     },
     "detector": {
         "dt1": 60.0,
@@ -79,6 +83,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "dt": None,
         "dtype": "float64",
         "initial_std": [0.1, 0.1, _DEG, 0.05, 0.05],
+        "jacobians": "standard",
     },
     "sim": {f.name: f.default for f in dataclasses.fields(SimConfig)},
 }
@@ -87,7 +92,8 @@ HELP = {
     "noise": "noise standard deviations (process per sqrt(s))",
     "association": (
         f"method one of {METHODS}; chi-square gate probabilities (2 dof); max_nodes: JCBB "
-        "work bound per step; tentative_window [s]: drop landmarks not re-observed (0: off)"
+        "work bound per step; tentative_window [s]: drop landmarks not re-observed (0: off); "
+        "nav_gate_prob: compass/DVL outlier gate (1: off)"
     ),
     "detector": (
         "loop-closure rules (jaxslam.loop_closure): dt1, dt2, dt3 [s]; deviation threshold "
@@ -95,7 +101,10 @@ HELP = {
         "'nearest'; anchor_spacing [s] and buffer (entries per landmark) of 'nearest'; tol [s] "
         "of the event scoring"
     ),
-    "filter": "capacities (n_max landmarks, m_max returns per step), grid dt [s], dtype",
+    "filter": (
+        "capacities (n_max landmarks, m_max returns per step), grid dt [s], dtype, "
+        "jacobians 'standard' or 'fej' (first estimates)"
+    ),
     "sim": "simulator settings (jaxslam.sim.SimConfig)",
 }
 
@@ -222,6 +231,8 @@ def _validate(cfg: dict, where: str) -> None:
         raise ConfigError(f"{where}: 'association.max_nodes' must be at least 1")
     if a["tentative_window"] < 0:
         raise ConfigError(f"{where}: 'association.tentative_window' must be >= 0 (0: off)")
+    if not 0 < a["nav_gate_prob"] <= 1:
+        raise ConfigError(f"{where}: 'association.nav_gate_prob' must lie in (0, 1] (1: off)")
     d = cfg["detector"]
     for key in ("dt1", "dt2", "dt3", "dist", "dist_fraction", "tol"):
         if d[key] < 0:
@@ -241,6 +252,8 @@ def _validate(cfg: dict, where: str) -> None:
         raise ConfigError(f"{where}: 'filter.dt' must be positive or null")
     if f["dtype"] not in ("float32", "float64"):
         raise ConfigError(f"{where}: 'filter.dtype' must be 'float32' or 'float64'")
+    if f["jacobians"] not in JACOBIANS:
+        raise ConfigError(f"{where}: 'filter.jacobians' must be one of {JACOBIANS}")
     if any(x < 0 for x in f["initial_std"]):
         raise ConfigError(f"{where}: 'filter.initial_std' must be non-negative")
     try:
@@ -295,6 +308,7 @@ def filter_params(cfg: dict, dtype=None) -> FilterParams:
         new_landmark_prob=f(a["new_landmark_prob"]),
         max_nodes=jnp.asarray(a["max_nodes"], jnp.int32),
         tentative_window=f(a["tentative_window"]),
+        nav_gate_prob=f(a["nav_gate_prob"]),
     )
 
 

@@ -34,6 +34,9 @@ from jaxslam.association import Assoc, associate, gate
 # Pytrees
 
 
+JACOBIANS = ("standard", "fej")
+
+
 class RESULTS(IntFlag):
     """Status bits of a belief (sticky over a run): 0 means nothing went wrong."""
 
@@ -65,6 +68,10 @@ class FilterParams(NamedTuple):
     # A new landmark not re-observed within this many seconds is removed (clutter
     # rejection); 0 keeps every landmark.
     tentative_window: Float[Array, ""] = 0.0
+    # Compass and DVL outlier gate: a sensor's reading is skipped (and counted) when its
+    # marginal NIS exceeds chi2_dof(nav_gate_prob); 1.0 switches the gate off. The default
+    # rejects 1 good reading in 10^6 and any spike beyond ~4.9 sigma of the predicted spread.
+    nav_gate_prob: Float[Array, ""] = 1.0 - 1e-6
 
 
 class Counters(NamedTuple):
@@ -79,6 +86,7 @@ class Counters(NamedTuple):
     failed_updates: Int[Array, ""]
     removed: Int[Array, ""]  # tentative landmarks removed (not re-observed in time)
     search_truncated: Int[Array, ""]  # steps where JCBB hit its work bound
+    nav_rejected: Int[Array, ""]  # compass / DVL readings rejected by the nav gate
 
 
 class Belief(NamedTuple):
@@ -93,6 +101,10 @@ class Belief(NamedTuple):
     t: Float[Array, ""]  # time since the start of the run [s]
     status: Int[Array, ""]  # RESULTS bits
     counts: Counters
+    # First estimates (FEJ-EKF, Huang et al. 2008), used only with jacobians="fej": the
+    # pose predicted at the last step, x(k|k-1), and each landmark's initial position.
+    prior_pose: Float[Array, " 5"]
+    first_landmarks: Float[Array, "N 2"]
 
     @property
     def n_max(self) -> int:
@@ -144,6 +156,10 @@ class StepOutputs(NamedTuple):
     dof_nav: Int[Array, ""]
     nis_sonar: Float[Array, ""]
     dof_sonar: Int[Array, ""]
+    nis_compass: Float[Array, ""]  # marginal NIS of the compass reading fused (0 if none)
+    nis_dvl: Float[Array, ""]  # ... of the DVL reading (dof_dvl components)
+    dof_compass: Int[Array, ""]
+    dof_dvl: Int[Array, ""]
     loglik: Float[Array, ""]  # innovation log-likelihood of this step's updates
     n_landmarks: Int[Array, ""]
     status: Int[Array, ""]
@@ -175,6 +191,7 @@ def default_params(dtype=None) -> FilterParams:
         new_landmark_prob=f(0.9999),
         max_nodes=jnp.asarray(1000, jnp.int32),
         tentative_window=f(0.0),
+        nav_gate_prob=f(1.0 - 1e-6),
     )
 
 
@@ -212,6 +229,8 @@ def init_belief(
         t=jnp.zeros((), dtype),
         status=zero,
         counts=Counters(*([zero] * len(Counters._fields))),
+        prior_pose=pose,
+        first_landmarks=jnp.zeros((n_max, 2), dtype),
     )
 
 
@@ -223,10 +242,17 @@ def _wrap_heading(mean: Array) -> Array:
     return mean.at[2].set(models.wrap_angle(mean[2]))
 
 
-def predict(noise: NoiseParams, belief: Belief, control: Array, dt: Array) -> Belief:
-    """Eq. (2): propagate the pose; touches the pose block and pose-map cross-covariances only."""
+def predict(
+    noise: NoiseParams, belief: Belief, control: Array, dt: Array, *, jacobians: str = "standard"
+) -> Belief:
+    """Eq. (2): propagate the pose; touches the pose block and pose-map cross-covariances only.
+
+    ``jacobians="fej"`` evaluates the motion Jacobian at the pose's first estimate, the
+    prediction of the previous step ``x(k|k-1)``, instead of the updated ``x(k|k)``.
+    """
     pose = belief.mean[:5]
-    f = models.motion_jacobian(pose, control, dt)
+    at = belief.prior_pose if jacobians == "fej" else pose
+    f = models.motion_jacobian(at, control, dt)
     q = models.process_noise_cov(noise.q_xy, noise.q_phi, noise.q_v, dt)
     cov = belief.cov
     p_pp = f @ cov[:5, :5] @ f.T + q
@@ -237,7 +263,9 @@ def predict(noise: NoiseParams, belief: Belief, control: Array, dt: Array) -> Be
     rows = jnp.concatenate([0.5 * (p_pp + p_pp.T), p_pm], axis=1)
     cov = cov.at[:5, :].set(rows).at[5:, :5].set(p_pm.T)
     mean = _wrap_heading(belief.mean.at[:5].set(models.motion(pose, control, dt)))
-    return belief._replace(mean=mean, cov=cov, t=belief.t + dt)
+    # padding steps (dt = 0) keep the last real prediction as the first estimate
+    prior = jnp.where(dt > 0, mean[:5], belief.prior_pose)
+    return belief._replace(mean=mean, cov=cov, t=belief.t + dt, prior_pose=prior)
 
 
 class _Update(NamedTuple):
@@ -346,6 +374,35 @@ def _skipped(mean, cov) -> _Update:
     return _Update(mean, cov, zero, zero, jnp.asarray(True))
 
 
+def chi2_quantile_1_2(prob: Array, dof: Array) -> Array:
+    """The chi-square quantile for 1 or 2 degrees of freedom (``prob = 1`` gives inf)."""
+    one = jax.scipy.special.ndtri(0.5 * (1.0 + prob)) ** 2
+    two = -2.0 * jnp.log1p(-prob)
+    return jnp.where(dof >= 2, two, one)
+
+
+def _nav_gate(cov_nav, r_diag, innovation, mask, prob):
+    """Marginal NIS of the compass row and of the DVL rows, and which rows pass the gate.
+
+    H of eq. (4) selects ``[phi, vx, vy]``, so S is the 3 x 3 block of P plus R: each sensor's
+    NIS is a scalar or 2 x 2 solve. Absent rows are neutralised (unit S, zero innovation).
+    """
+    s = cov_nav + jnp.diag(r_diag)
+    nu = jnp.where(mask, innovation, 0.0)
+    nis_c = jnp.where(mask[0], nu[0] ** 2 / jnp.where(mask[0], s[0, 0], 1.0), 0.0)
+    both = mask[1:, None] & mask[None, 1:]
+    sv = jnp.where(both, s[1:, 1:], jnp.eye(2, dtype=s.dtype))
+    det = sv[0, 0] * sv[1, 1] - sv[0, 1] * sv[1, 0]
+    v0, v1 = nu[1], nu[2]
+    nis_v = (sv[1, 1] * v0 * v0 - 2.0 * sv[0, 1] * v0 * v1 + sv[0, 0] * v1 * v1) / det
+    dof_v = jnp.sum(mask[1:])
+    # NaN (e.g. zero noise and zero variance) is let through: the update then flags it
+    ok_c = ~(nis_c > chi2_quantile_1_2(prob, 1))
+    ok_v = ~(nis_v > chi2_quantile_1_2(prob, dof_v))
+    keep = mask & jnp.stack([ok_c, ok_v, ok_v])
+    return keep, nis_c, jnp.where(dof_v > 0, nis_v, 0.0), dof_v
+
+
 def update_nav(
     noise: NoiseParams,
     belief: Belief,
@@ -353,8 +410,11 @@ def update_nav(
     compass_count: Array,
     dvl: Array,
     dvl_count: Array,
-) -> tuple[Belief, Array, Array, Array]:
-    """Eq. (4) with whatever parts are present; returns (belief, nis, dof, loglik)."""
+    gate_prob: Array | float = 1.0,
+) -> tuple[Belief, Array, Array, Array, Array]:
+    """Eq. (4) with whatever parts are present and pass the outlier gate (``gate_prob``, see
+    :attr:`FilterParams.nav_gate_prob`); returns (belief, nis, dof, loglik, per-sensor
+    (nis_compass, nis_dvl, dof_compass, dof_dvl) of the readings fused)."""
     z = jnp.concatenate([compass[None], dvl])
     present = jnp.stack([compass_count > 0, dvl_count > 0, dvl_count > 0])
     finite = jnp.isfinite(z)
@@ -365,16 +425,27 @@ def update_nav(
     r_diag = r * r / counts
     z = jnp.where(mask, z, 0.0)
     innovation = models.nav_residual(z, models.nav(belief.mean[:5]))
+    keep, nis_c, nis_v, _ = _nav_gate(belief.cov[2:5, 2:5], r_diag, innovation, mask, gate_prob)
+    rejected = (mask[0] & ~keep[0]).astype(jnp.int32) + jnp.any(mask[1:] & ~keep[1:])
+    mask = keep
     h_idx = jnp.arange(2, 5)[:, None]
     h_val = jnp.ones((3, 1), z.dtype)
     any_rows = jnp.any(mask)
     upd = _maybe_update(any_rows, belief, h_val, h_idx, innovation, r_diag, mask)
     belief, nis, logdet, applied = _apply(belief, upd, any_rows)
+    c = belief.counts
     belief = belief._replace(
-        counts=belief.counts._replace(invalid=belief.counts.invalid + invalid.astype(jnp.int32))
+        counts=c._replace(
+            invalid=c.invalid + invalid.astype(jnp.int32),
+            nav_rejected=c.nav_rejected + rejected.astype(jnp.int32),
+        )
     )
     dof = jnp.where(applied, jnp.sum(mask), 0).astype(jnp.int32)
-    return belief, nis, dof, jnp.where(applied, _gaussian_loglik(nis, logdet, dof), 0.0)
+    dof_c = jnp.where(applied, mask[0], 0).astype(jnp.int32)
+    dof_v = jnp.where(applied, jnp.sum(mask[1:]), 0).astype(jnp.int32)
+    per_sensor = (jnp.where(dof_c > 0, nis_c, 0.0), jnp.where(dof_v > 0, nis_v, 0.0), dof_c, dof_v)
+    loglik = jnp.where(applied, _gaussian_loglik(nis, logdet, dof), 0.0)
+    return belief, nis, dof, loglik, per_sensor
 
 
 def update_sonar(
@@ -466,6 +537,7 @@ def add_landmarks(
         first_seen_t=belief.first_seen_t.at[slot].set(belief.t, mode="drop"),
         first_seen_pose=belief.first_seen_pose.at[slot].set(first_pose, mode="drop"),
         obs_count=belief.obs_count.at[slot].set(1, mode="drop"),
+        first_landmarks=belief.first_landmarks.at[slot].set(lm, mode="drop"),
     )
     return belief, jnp.where(placed, slot, -1), overflow, failed
 
@@ -499,10 +571,20 @@ def remove_tentative(belief: Belief, window: Float[Array, ""]) -> tuple[Belief, 
 
 
 def step(
-    params: FilterParams, belief: Belief, inputs: StepInputs, *, association: str = "icnn"
+    params: FilterParams,
+    belief: Belief,
+    inputs: StepInputs,
+    *,
+    association: str = "icnn",
+    jacobians: str = "standard",
 ) -> tuple[Belief, StepOutputs]:
-    """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks."""
-    belief, out, _ = _step(params, belief, inputs, association, None)
+    """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks.
+
+    ``jacobians``: ``"standard"`` (EKF, at the current estimate) or ``"fej"`` (first-estimates
+    Jacobians, Huang, Mourikis and Roumeliotis 2008: motion at ``x(k|k-1)``, sonar at the
+    predicted pose and each landmark's initial estimate).
+    """
+    belief, out, _ = _step(params, belief, inputs, association, None, jacobians)
     return belief, out
 
 
@@ -514,24 +596,35 @@ def gated_step(
     *,
     association: str = "icnn",
     anchor: str = "first",
+    jacobians: str = "standard",
 ) -> tuple[tuple[Belief, loop_closure.DetectorState], StepOutputs]:
     """:func:`step` with the loop detector in ``gate`` mode: a return associated with a
     landmark first seen more than ``dt2`` ago is fused only at a detected loop and for ``dt3``
     seconds after it (the loop's re-observation phase); otherwise it is rejected."""
     belief, state = carry
-    belief, out, state = _step(params, belief, inputs, association, (detector, state, anchor))
+    loop = (detector, state, anchor)
+    belief, out, state = _step(params, belief, inputs, association, loop, jacobians)
     return (belief, state), out
 
 
-def _step(params, belief, inputs, association, loop):
+def _step(params, belief, inputs, association, loop, jacobians="standard"):
+    if jacobians not in JACOBIANS:
+        raise ValueError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
     noise = params.noise
-    belief = predict(noise, belief, inputs.control, inputs.dt)
-    belief, nis_nav, dof_nav, ll_nav = update_nav(
-        noise, belief, inputs.compass, inputs.compass_count, inputs.dvl, inputs.dvl_count
+    belief = predict(noise, belief, inputs.control, inputs.dt, jacobians=jacobians)
+    belief, nis_nav, dof_nav, ll_nav, per_sensor = update_nav(
+        noise,
+        belief,
+        inputs.compass,
+        inputs.compass_count,
+        inputs.dvl,
+        inputs.dvl_count,
+        params.nav_gate_prob,
     )
     detect_xy = belief.mean[0:2]
     z = inputs.sonar
-    gating = gate(belief.mean, belief.cov, belief.active, z, noise.r_range, noise.r_bearing)
+    fej = (belief.prior_pose[0:3], belief.first_landmarks) if jacobians == "fej" else None
+    gating = gate(belief.mean, belief.cov, belief.active, z, noise.r_range, noise.r_bearing, fej)
     assoc = associate(
         association,
         gating,
@@ -610,6 +703,10 @@ def _step(params, belief, inputs, association, loop):
         dof_nav=dof_nav,
         nis_sonar=nis_sonar,
         dof_sonar=dof_sonar,
+        nis_compass=per_sensor[0],
+        nis_dvl=per_sensor[1],
+        dof_compass=per_sensor[2],
+        dof_dvl=per_sensor[3],
         loglik=ll_nav + ll_sonar,
         n_landmarks=jnp.sum(belief.active).astype(jnp.int32),
         status=belief.status,
@@ -664,18 +761,28 @@ def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
             raise ValueError(f"StepInputs.{name} has shape {got}, expected {shape} (T={t})")
 
 
-@partial(jax.jit, static_argnames=("association", "throw", "anchor", "buffer"))
-def _run_filter_jit(params, belief0, inputs, association, throw, loop_gate, anchor, buffer):
+@partial(jax.jit, static_argnames=("association", "throw", "anchor", "buffer", "jacobians"))
+def _run_filter_jit(
+    params, belief0, inputs, association, throw, loop_gate, anchor, buffer, jacobians
+):
     if inputs.dt.ndim != 1:
         raise ValueError(f"inputs need one leading time axis; dt has shape {inputs.dt.shape}")
     _check_shapes(belief0, inputs)
     if loop_gate is None:
-        final, out = jax.lax.scan(partial(step, params, association=association), belief0, inputs)
+        kernel = partial(step, params, association=association, jacobians=jacobians)
+        final, out = jax.lax.scan(kernel, belief0, inputs)
     else:
         state0 = loop_closure.init_detector(
             belief0.n_max, buffer if anchor == "nearest" else 0, belief0.mean.dtype
         )
-        kernel = partial(gated_step, params, loop_gate, association=association, anchor=anchor)
+        kernel = partial(
+            gated_step,
+            params,
+            loop_gate,
+            association=association,
+            anchor=anchor,
+            jacobians=jacobians,
+        )
         (final, _), out = jax.lax.scan(kernel, (belief0, state0), inputs)
     if throw:
         final = eqx.error_if(final, final.status != 0, "jaxslam: filter status is not SUCCESSFUL")
@@ -707,6 +814,7 @@ def run_filter(
     loop_gate: loop_closure.DetectorParams | None = None,
     anchor: str = "first",
     buffer: int = 8,
+    jacobians: str = "standard",
 ) -> tuple[Belief, StepOutputs]:
     """Run the EKF-SLAM over a whole mission: ``lax.scan(partial(step, params), belief0, inputs)``.
 
@@ -719,14 +827,19 @@ def run_filter(
     ``loop_gate`` (loop-detector thresholds) switches on the detector's ``gate`` mode (see
     :func:`gated_step`; ``anchor`` and ``buffer`` as in :func:`jaxslam.loop_closure.detect`);
     by default the filter fuses every association and loops are detected afterwards from the
-    outputs (``monitor`` mode).
+    outputs (``monitor`` mode). ``jacobians="fej"`` selects the first-estimates EKF (see
+    :func:`step`).
     """
+    if jacobians not in JACOBIANS:
+        raise ValueError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
     dtype = jnp.asarray(belief0.mean).dtype
     params = _as_dtype(params, dtype)
     inputs = _as_dtype(inputs, dtype)
     if loop_gate is not None:
         loop_gate = loop_closure.cast_params(loop_gate, dtype)
-    return _run_filter_jit(params, belief0, inputs, association, throw, loop_gate, anchor, buffer)
+    return _run_filter_jit(
+        params, belief0, inputs, association, throw, loop_gate, anchor, buffer, jacobians
+    )
 
 
 def no_sonar(inputs: StepInputs) -> StepInputs:

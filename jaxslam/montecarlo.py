@@ -9,10 +9,14 @@ within a chunk the mission axis can be sharded over a ``jax.sharding.Mesh`` of d
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
 import time
+import zipfile
 from collections.abc import Callable
 from functools import partial
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -33,6 +37,9 @@ SCALARS = (
     "nees_mean",
     "nis_sonar_per_dof",
     "nis_nav_per_dof",
+    "nis_compass_per_dof",
+    "nis_dvl_per_dof",
+    "nav_rejected",
     "fused",
     "new",
     "rejected",
@@ -66,6 +73,10 @@ class Series(NamedTuple):
     nis_nav: jax.Array
     dof_nav: jax.Array
     sq_error: jax.Array
+    nis_compass: jax.Array
+    dof_compass: jax.Array
+    nis_dvl: jax.Array
+    dof_dvl: jax.Array
     count: jax.Array  # missions summed
 
 
@@ -77,18 +88,34 @@ class MonteCarloResult(NamedTuple):
     compile_seconds: float
 
 
-def _scored_scan(params, belief0, inputs, true_pose, association, loop_gate=None, anchor="first"):
+def _scored_scan(
+    params,
+    belief0,
+    inputs,
+    true_pose,
+    association,
+    loop_gate=None,
+    anchor="first",
+    jacobians="standard",
+):
     if loop_gate is None:
         carry0 = belief0
 
         def kernel(belief, inp):
-            return filt.step(params, belief, inp, association=association)
+            return filt.step(params, belief, inp, association=association, jacobians=jacobians)
     else:
         state0 = loop_closure.init_detector(
             belief0.n_max, 8 if anchor == "nearest" else 0, belief0.mean.dtype
         )
         carry0 = (belief0, state0)
-        kernel = partial(filt.gated_step, params, loop_gate, association=association, anchor=anchor)
+        kernel = partial(
+            filt.gated_step,
+            params,
+            loop_gate,
+            association=association,
+            anchor=anchor,
+            jacobians=jacobians,
+        )
 
     def scored(carry, xs):
         inp, truth = xs
@@ -123,6 +150,8 @@ def _scored_scan(params, belief0, inputs, true_pose, association, loop_gate=None
             pairing,
             out.assoc_nodes,
             out.loop_detected,
+            jnp.stack([out.nis_compass, out.nis_dvl]),
+            jnp.stack([out.dof_compass, out.dof_dvl]),
         )
         return carry, ys
 
@@ -130,18 +159,35 @@ def _scored_scan(params, belief0, inputs, true_pose, association, loop_gate=None
     return (final if loop_gate is None else final[0]), ys
 
 
-def _one_mission(packed, key, scenario, sim_config, n_max, association, initial_std, anchor):
+def _one_mission(
+    packed,
+    key,
+    scenario,
+    sim_config,
+    n_max,
+    association,
+    initial_std,
+    anchor,
+    jacobians="standard",
+    compass=True,
+):
     params, loop_gate = packed  # loop_gate: detector thresholds of gate mode, or None
     mission = sim.simulate(key, scenario, sim_config)
+    inputs = mission.inputs
+    if not compass:
+        inputs = inputs._replace(compass_count=jnp.zeros_like(inputs.compass_count))
     dtype = mission.true_pose.dtype
     std = jnp.asarray(initial_std, dtype)
     belief0 = filt.init_belief(mission.initial_pose, std, n_max, dtype)
-    final, (nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops) = _scored_scan(
-        params, belief0, mission.inputs, mission.true_pose, association, loop_gate, anchor
+    final, ys = _scored_scan(
+        params, belief0, inputs, mission.true_pose, association, loop_gate, anchor, jacobians
     )
+    nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
     dr0 = filt.init_belief(mission.initial_pose, std, 1, dtype)
-    _, dr = _scored_scan(params, dr0, filt.no_sonar(mission.inputs), mission.true_pose, association)
+    _, dr = _scored_scan(
+        params, dr0, filt.no_sonar(inputs), mission.true_pose, association, jacobians=jacobians
+    )
     dr_sq = dr[5]
     c = final.counts
     scalars = {
@@ -153,6 +199,9 @@ def _one_mission(packed, key, scenario, sim_config, n_max, association, initial_
         "nees_mean": jnp.mean(nees),
         "nis_sonar_per_dof": jnp.sum(nis_s) / jnp.maximum(jnp.sum(dof_s), 1),
         "nis_nav_per_dof": jnp.sum(nis_n) / jnp.maximum(jnp.sum(dof_n), 1),
+        "nis_compass_per_dof": jnp.sum(nis_cv[:, 0]) / jnp.maximum(jnp.sum(dof_cv[:, 0]), 1),
+        "nis_dvl_per_dof": jnp.sum(nis_cv[:, 1]) / jnp.maximum(jnp.sum(dof_cv[:, 1]), 1),
+        "nav_rejected": c.nav_rejected,
         "fused": c.fused,
         "new": c.new,
         "rejected": c.rejected,
@@ -175,13 +224,35 @@ def _one_mission(packed, key, scenario, sim_config, n_max, association, initial_
         assoc_precision=right / jnp.maximum(right + wrong, 1),
         assoc_recall=right / jnp.maximum(possible, 1),
     )
-    series = (nees, nis_s, dof_s.astype(dtype), nis_n, dof_n.astype(dtype), sq)
+    dof_cv = dof_cv.astype(dtype)
+    series = (
+        nees,
+        nis_s,
+        dof_s.astype(dtype),
+        nis_n,
+        dof_n.astype(dtype),
+        sq,
+        nis_cv[:, 0],
+        dof_cv[:, 0],
+        nis_cv[:, 1],
+        dof_cv[:, 1],
+    )
     return scalars, series
 
 
 @partial(
     jax.jit,
-    static_argnames=("scenario", "sim_config", "n_max", "association", "mode", "mesh", "anchor"),
+    static_argnames=(
+        "scenario",
+        "sim_config",
+        "n_max",
+        "association",
+        "mode",
+        "mesh",
+        "anchor",
+        "jacobians",
+        "compass",
+    ),
 )
 def run_chunk(
     params,
@@ -197,6 +268,8 @@ def run_chunk(
     mode,
     mesh,
     anchor="first",
+    jacobians="standard",
+    compass=True,
 ):
     """Score the missions ``indices`` (mission i uses ``fold_in(key(seed), i)``); returns
     (per-mission scalars, Series summed over the missions with index below ``n_real``; the
@@ -219,6 +292,8 @@ def run_chunk(
             association=association,
             initial_std=initial_std,
             anchor=anchor,
+            jacobians=jacobians,
+            compass=compass,
         )
         scalars, series = batching.over_missions(one, mode)(keys)
         w = weights.astype(series[0].dtype)
@@ -291,11 +366,21 @@ def run_montecarlo(
     progress: Callable[[int, int, float], None] | None = None,
     loop_gate: loop_closure.DetectorParams | None = None,
     anchor: str = "first",
+    jacobians: str = "standard",
+    compass: bool = True,
+    checkpoint: str | Path | None = None,
 ) -> MonteCarloResult:
     """Simulate, filter and score ``missions`` missions of ``scenario``.
 
     ``loop_gate`` runs the filter with the loop detector in gate mode
-    (:func:`jaxslam.filter.gated_step`, with ``anchor``).
+    (:func:`jaxslam.filter.gated_step`, with ``anchor``). ``jacobians`` as in
+    :func:`jaxslam.filter.step`; ``compass=False`` drops every compass reading.
+
+    ``checkpoint``: a file (``.npz``) where the results so far are saved after every chunk
+    (atomically: written beside it, then renamed). If it exists when the run starts, the run
+    continues after its last chunk, provided it was written by a run of the same settings
+    (else :class:`CheckpointError`); the final result equals that of an uninterrupted run.
+    It is left in place at the end (delete it to start afresh).
 
     Mission ``i`` always uses key ``fold_in(key(seed), i)``, so results do not depend on the
     chunk size or the device count. ``devices`` shards each chunk's mission axis over a mesh
@@ -319,6 +404,7 @@ def run_montecarlo(
         mesh=mesh,
         anchor=anchor,
     )
+    kwargs.update(jacobians=jacobians, compass=compass)
     std = jnp.asarray(initial_std, dtype)
     gate = None if loop_gate is None else loop_closure.cast_params(loop_gate, dtype)
     scalars_all: list[dict] = []
@@ -326,6 +412,13 @@ def run_montecarlo(
     start = time.perf_counter()
     compile_s = 0.0
     done = 0
+    fingerprint = _fingerprint(
+        (params, gate), std, missions, seed, chunk, {k: v for k, v in kwargs.items() if k != "mesh"}
+    )
+    if checkpoint is not None and Path(checkpoint).exists():
+        done, scalars, total = _load_checkpoint(Path(checkpoint), fingerprint)
+        scalars_all.append(scalars)
+    first = True
     while done < missions:
         n = min(chunk, missions - done)
         padded = -(-n // d) * d  # pad the last chunk to a multiple of the device count
@@ -333,10 +426,11 @@ def run_montecarlo(
         # Each process fills only its own devices' shards (works across hosts too).
         idx = jax.make_array_from_callback((padded,), sharding, host_idx.__getitem__)
         args = ((params, gate), idx, np.int32(done + n), np.int32(seed), std)
-        if done == 0:
+        if first:
             t0 = time.perf_counter()
             run_chunk.lower(*args, **kwargs).compile()
             compile_s = time.perf_counter() - t0
+            first = False
         scalars, series = run_chunk(*args, **kwargs)
         scalars = {k: v[:n] for k, v in _gather(scalars).items()}
         series = Series(*(np.asarray(s.addressable_data(0), np.float64) for s in series))
@@ -347,11 +441,54 @@ def run_montecarlo(
         )
         scalars_all.append(scalars)
         done += n
+        if checkpoint is not None and jax.process_index() == 0:
+            _save_checkpoint(Path(checkpoint), fingerprint, done, scalars_all, total)
         if progress is not None:
             progress(done, missions, time.perf_counter() - start)
     missions_out = {k: np.concatenate([s[k] for s in scalars_all]) for k in SCALARS}
     path = sim.path_of(scenario, sim_config)
     return MonteCarloResult(missions_out, total, path.t[1:], time.perf_counter() - start, compile_s)
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be resumed (other settings, or not readable)."""
+
+
+def _fingerprint(traced, std, missions, seed, chunk, static) -> str:
+    """A digest of everything that determines the results, to refuse resuming a different run."""
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves((traced, std)):
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    h.update(repr((missions, seed, chunk, sorted(static.items()))).encode())
+    return h.hexdigest()
+
+
+def _save_checkpoint(path: Path, fingerprint: str, done: int, scalars_all, total) -> None:
+    scalars = {k: np.concatenate([s[k] for s in scalars_all]) for k in SCALARS}
+    arrays = {f"scalar_{k}": v for k, v in scalars.items()}
+    arrays.update({f"series_{k}": v for k, v in total._asdict().items()})
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, fingerprint=np.asarray(fingerprint), done=np.asarray(done), **arrays)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path, fingerprint: str) -> tuple[int, dict, Series]:
+    try:
+        with np.load(path) as z:
+            if str(z["fingerprint"]) != fingerprint:
+                raise CheckpointError(
+                    f"{path}: checkpoint of a run with other settings; delete it to start afresh"
+                )
+            scalars = {k: z[f"scalar_{k}"] for k in SCALARS}
+            total = Series(*(z[f"series_{k}"] for k in Series._fields))
+            return int(z["done"]), scalars, total
+    except (OSError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        raise CheckpointError(f"{path}: not a readable checkpoint ({exc}); delete it") from None
 
 
 def _gather(tree):
@@ -430,6 +567,8 @@ def summarize(result: MonteCarloResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95))
     for name, nis, dof in (
         ("nis_sonar", s.nis_sonar, s.dof_sonar),
         ("nis_nav", s.nis_nav, s.dof_nav),
+        ("nis_compass", s.nis_compass, s.dof_compass),
+        ("nis_dvl", s.nis_dvl, s.dof_dvl),
     ):
         has = dof > 0
         total_dof = float(np.sum(dof))

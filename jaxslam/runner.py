@@ -39,12 +39,12 @@ def initial_state(log: MissionLog, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
     return pose, std
 
 
-@partial(jax.jit, static_argnames=("association", "mode"))
-def run_batch(params, belief0, inputs, association, mode):
+@partial(jax.jit, static_argnames=("association", "mode", "jacobians"))
+def run_batch(params, belief0, inputs, association, mode, jacobians="standard"):
     """``run_filter`` over a leading mission axis (``mode``: see :mod:`jaxslam.batching`)."""
 
     def one(belief, inp):
-        return run_filter(params, belief, inp, association=association)
+        return run_filter(params, belief, inp, association=association, jacobians=jacobians)
 
     return batching.over_missions(one, mode)(belief0, inputs)
 
@@ -76,12 +76,14 @@ def run_logs(logs: list[MissionLog], cfg: dict, batch: str = "auto") -> list[Log
     start = time.perf_counter()
     mode = batching.resolve(batch, f["n_max"])
     method = cfg["association"]["method"]
-    final, out = run_batch(params, beliefs(f["n_max"]), inputs, method, mode)
+    final, out = run_batch(params, beliefs(f["n_max"]), inputs, method, mode, f["jacobians"])
     jax.block_until_ready(out)
     elapsed = time.perf_counter() - start
     # Dead reckoning: the same filter without sonar. Landmark slots never open then, so one
     # slot gives exactly the same pose track at a fraction of the cost.
-    _, dr = run_batch(params, beliefs(1), no_sonar(inputs), "nn", batching.resolve(batch, 1))
+    _, dr = run_batch(
+        params, beliefs(1), no_sonar(inputs), "nn", batching.resolve(batch, 1), f["jacobians"]
+    )
     final = jax.tree.map(np.asarray, final)
     out = jax.tree.map(np.asarray, out)
     dr = jax.tree.map(np.asarray, dr)

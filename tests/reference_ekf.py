@@ -4,6 +4,8 @@ Plain Python loops, dense matrices and hand-derived analytic Jacobians; the stat
 grows as landmarks are added. Nothing here depends on jax or on the library under test.
 """
 
+import statistics
+
 import numpy as np
 
 TWO_PI = 2.0 * np.pi
@@ -91,9 +93,16 @@ def run_reference(
     sonar_id,
     sonar_valid,
     noise,
+    fej=False,
+    nav_gate_prob=None,
 ):
     """Returns a list (length T) of dicts {"x": mean (5+2L,), "P": cov, "loglik": float,
-    "landmark_ids": list of true ids in state order}, one per step after that step's updates."""
+    "landmark_ids": list of true ids in state order}, one per step after that step's updates.
+
+    fej: first-estimates Jacobians (motion Jacobian at the previous step's prediction; sonar
+    Jacobians at this step's prediction and each landmark's initial estimate).
+    nav_gate_prob: skip a compass or DVL reading whose own NIS exceeds the chi-square
+    quantile (1 or 2 dof) of this probability."""
     x = np.array(x0, dtype=np.float64).copy()
     P = np.array(P0, dtype=np.float64).copy()
     dt = np.asarray(dt, dtype=np.float64)
@@ -118,6 +127,8 @@ def run_reference(
     R_rb = np.diag([r_range**2, r_bearing**2])
 
     landmark_ids = []
+    first_lm = []  # initial landmark estimates (fej)
+    prior = x[:5].copy()  # the last prediction (fej)
     out = []
     T = dt.shape[0]
     M = sonar_range.shape[1] if sonar_range.ndim == 2 else 0
@@ -127,7 +138,12 @@ def run_reference(
 
         # 1. Predict (landmarks are static).
         dtk = float(dt[k])
-        pose_new, F = predict_pose(x[:5], dtk, float(u[k, 0]), float(u[k, 1]), float(u[k, 2]))
+        uk = (float(u[k, 0]), float(u[k, 1]), float(u[k, 2]))
+        pose_new, F = predict_pose(x[:5], dtk, *uk)
+        if fej:
+            _, F = predict_pose(prior, dtk, *uk)
+            if dtk > 0:
+                prior = wrapped(pose_new)
         F_full = np.eye(n)
         F_full[:5, :5] = F
         Q_full = np.zeros((n, n))
@@ -139,6 +155,8 @@ def run_reference(
         # 2. Navigation update (compass heading, DVL body velocities), eq. (4).
         cc = int(compass_count[k])
         vc = int(dvl_count[k])
+        if nav_gate_prob is not None:
+            cc, vc = _nav_gate(x, P, cc, vc, compass[k], dvl[k], r_heading, r_vel, nav_gate_prob)
         if cc > 0 or vc > 0:
             z_parts, h_parts, rows, r_diag = [], [], [], []
             wrap_mask = []
@@ -191,6 +209,8 @@ def run_reference(
                 j = landmark_ids.index(int(sonar_id[k, m]))
                 c0 = 5 + 2 * j
                 h, Hp, Hm = range_bearing(x[:3], x[c0 : c0 + 2])
+                if fej:
+                    _, Hp, Hm = range_bearing(prior[:3], first_lm[j])
                 H[2 * i : 2 * i + 2, 0:3] = Hp
                 H[2 * i : 2 * i + 2, c0 : c0 + 2] = Hm
                 nu[2 * i] = float(sonar_range[k, m]) - h[0]
@@ -212,6 +232,7 @@ def run_reference(
             P_new[nn:, nn:] = P_ll
             P = P_new
             x = np.concatenate([x, lm])
+            first_lm.append(np.array(lm, dtype=np.float64))
             landmark_ids.append(int(sonar_id[k, m]))
             n = len(x)
 
@@ -224,6 +245,35 @@ def run_reference(
             }
         )
     return out
+
+
+def wrapped(pose):
+    pose = np.array(pose, dtype=np.float64)
+    pose[2] = wrap_angle(pose[2])
+    return pose
+
+
+def chi2_quantile(prob, dof):
+    """1 dof: the square of a normal quantile; 2 dof: an exponential with mean 2."""
+    if prob >= 1.0:
+        return np.inf
+    if dof == 1:
+        return statistics.NormalDist().inv_cdf(0.5 * (1.0 + prob)) ** 2
+    return -2.0 * np.log(1.0 - prob)
+
+
+def _nav_gate(x, P, cc, vc, compass, dvl, r_heading, r_vel, prob):
+    """(compass count, DVL count) after dropping a reading whose NIS is beyond the gate."""
+    if cc > 0:
+        nu = wrap_angle(float(compass) - x[2])
+        if nu * nu / (P[2, 2] + r_heading**2 / cc) > chi2_quantile(prob, 1):
+            cc = 0
+    if vc > 0:
+        nu = np.asarray(dvl, dtype=np.float64) - x[3:5]
+        S = P[3:5, 3:5] + np.diag(np.asarray(r_vel, dtype=np.float64) ** 2 / vc)
+        if nu @ np.linalg.solve(S, nu) > chi2_quantile(prob, 2):
+            vc = 0
+    return cc, vc
 
 
 def kalman_filter(x0, P0, F, Q, H, R, zs):

@@ -41,7 +41,7 @@ def belief0_for(ms, n_max=N_MAX, dtype=None):
     return F.init_belief(ms["x0"], np.sqrt(np.diag(ms["P0"])), n_max, dtype=dtype)
 
 
-def run_ref(ms, params, P0=None):
+def run_ref(ms, params, P0=None, **options):
     noise = {k: np.asarray(v, np.float64) for k, v in params.noise._asdict().items()}
     return ref.run_reference(
         ms["x0"],
@@ -57,15 +57,16 @@ def run_ref(ms, params, P0=None):
         ms["sonar_id"],
         ms["sonar_valid"],
         noise,
+        **options,
     )
 
 
-@partial(jax.jit, static_argnames="association")
-def scan_beliefs(params, belief0, inputs, association="known"):
+@partial(jax.jit, static_argnames=("association", "jacobians"))
+def scan_beliefs(params, belief0, inputs, association="known", jacobians="standard"):
     """Like run_filter, but also returns the full belief after every step."""
 
     def body(b, inp):
-        nb, out = F.step(params, b, inp, association=association)
+        nb, out = F.step(params, b, inp, association=association, jacobians=jacobians)
         return nb, (nb, out)
 
     return jax.lax.scan(body, belief0, inputs)
@@ -110,7 +111,8 @@ def dense_active(belief):
     return np.asarray(belief.mean)[:n], np.asarray(belief.cov)[:n, :n]
 
 
-PARAMS = F.default_params()
+# The references have no compass/DVL outlier gate (it has tests of its own below).
+PARAMS = F.default_params()._replace(nav_gate_prob=jnp.asarray(1.0))
 
 
 # ------------------------------------------------------------------------------------------
@@ -893,3 +895,99 @@ def test_gate_mode_fuses_old_landmarks_only_in_a_loop(anchor):
         np.asarray(o_yes.assoc_kind)[after] == Assoc.FUSED,
         np.asarray(o_mon.assoc_kind)[after] == Assoc.FUSED,
     )
+
+
+# ------------------------------------------------------------------------------------------
+# First-estimates Jacobians and the compass / DVL outlier gate
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_fej_matches_the_reference(seed):
+    ms = make_mission(seed)
+    inputs = missions.to_inputs(ms)
+    _, (beliefs, outs) = scan_beliefs(PARAMS, belief0_for(ms), inputs, jacobians="fej")
+    refs = run_ref(ms, PARAMS, fej=True)
+    assert len(refs[-1]["landmark_ids"]) >= 3
+    assert_matches_reference(beliefs, outs, refs)
+    # ... and FEJ is not the standard EKF in disguise
+    standard = run_ref(ms, PARAMS)
+    assert np.abs(refs[-1]["P"] - standard[-1]["P"]).max() > 1e-6
+    for k in range(0, T, 10):
+        n = 5 + 2 * len(refs[k]["landmark_ids"])
+        assert_psd(np.asarray(beliefs.cov[k])[:n, :n])
+
+
+def test_fej_through_run_filter_equals_the_step_scan():
+    ms = make_mission(5)
+    inputs = missions.to_inputs(ms)
+    final, _ = F.run_filter(PARAMS, belief0_for(ms), inputs, association="known", jacobians="fej")
+    _, (beliefs, _) = scan_beliefs(PARAMS, belief0_for(ms), inputs, jacobians="fej")
+    np.testing.assert_array_equal(np.asarray(final.cov), np.asarray(beliefs.cov[-1]))
+    with pytest.raises(ValueError, match="jacobians"):
+        F.run_filter(PARAMS, belief0_for(ms), inputs, jacobians="first")
+
+
+def spiked_mission(seed):
+    """A mission whose DVL and compass carry 10-sigma spikes at known steps."""
+    ms = make_mission(seed)
+    k = np.arange(T)
+    ms["compass_count"] = np.where(k % 2 == 0, 1, 0)
+    ms["dvl_count"] = np.where(k % 2 == 1, 1, 0)
+    r_vel = np.asarray(PARAMS.noise.r_vel)
+    r_heading = float(PARAMS.noise.r_heading)
+    dvl_spikes = [21, 35, 47]
+    compass_spikes = [30, 50]
+    for j in dvl_spikes:
+        ms["dvl"][j] += 10 * r_vel * np.array([1.0, -1.0]) * 3
+    for j in compass_spikes:
+        ms["compass"][j] += 10 * r_heading * 3
+    return ms, dvl_spikes, compass_spikes
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_nav_gate_rejects_spikes_and_matches_the_reference(seed):
+    ms, dvl_spikes, compass_spikes = spiked_mission(seed)
+    params = PARAMS._replace(nav_gate_prob=jnp.asarray(1.0 - 1e-6))
+    inputs = missions.to_inputs(ms)
+    _, (beliefs, outs) = scan_beliefs(params, belief0_for(ms), inputs)
+    refs = run_ref(ms, params, nav_gate_prob=1.0 - 1e-6)
+    assert_matches_reference(beliefs, outs, refs)
+    rejected = np.asarray(beliefs.counts.nav_rejected)
+    dof_c, dof_v = np.asarray(outs.dof_compass), np.asarray(outs.dof_dvl)
+    for j in dvl_spikes:
+        assert dof_v[j] == 0 and rejected[j] > rejected[j - 1], j
+    for j in compass_spikes:
+        assert dof_c[j] == 0 and rejected[j] > rejected[j - 1], j
+    # the spikes are the only readings dropped
+    assert int(rejected[-1]) == len(dvl_spikes) + len(compass_spikes)
+    # without the gate the spikes are fused and the reference agrees on that too
+    _, (open_b, open_o) = scan_beliefs(PARAMS, belief0_for(ms), inputs)
+    assert int(open_b.counts.nav_rejected[-1]) == 0
+    assert_matches_reference(open_b, open_o, run_ref(ms, PARAMS))
+
+
+def test_per_sensor_nis_is_each_sensors_own_innovation_statistic():
+    """nis_compass = nu^2 / (P_phiphi + r^2) and nis_dvl = nu' (P_vv + R)^-1 nu on the predicted
+    belief, summing to the joint NIS only when the cross-covariance vanishes."""
+    ms = make_mission(6)
+    ms["compass_count"][:] = 1
+    ms["dvl_count"][:] = 2
+    inputs = missions.to_inputs(ms)
+    _, (beliefs, outs) = scan_beliefs(PARAMS, belief0_for(ms), inputs)
+    refs = run_ref(ms, PARAMS)
+    r_h = float(PARAMS.noise.r_heading)
+    r_v = np.asarray(PARAMS.noise.r_vel)
+    for k in (1, 17, 40):
+        x_prev, p_prev = refs[k - 1]["x"], refs[k - 1]["P"]
+        pose, f_mat = ref.predict_pose(x_prev[:5], ms["dt"][k], *ms["u"][k])
+        p_pred = f_mat @ p_prev[:5, :5] @ f_mat.T + np.diag(
+            np.array([0.01, 0.01, 0.001, 0.005, 0.005]) ** 2 * ms["dt"][k]
+        )
+        nu_c = ref.wrap_angle(ms["compass"][k] - pose[2])
+        np.testing.assert_allclose(outs.nis_compass[k], nu_c**2 / (p_pred[2, 2] + r_h**2), 1e-9)
+        nu_v = ms["dvl"][k] - pose[3:5]
+        s_v = p_pred[3:5, 3:5] + np.diag(r_v**2 / 2)
+        np.testing.assert_allclose(outs.nis_dvl[k], nu_v @ np.linalg.solve(s_v, nu_v), 1e-9)
+        assert outs.dof_compass[k] == 1 and outs.dof_dvl[k] == 2
+    assert np.all(np.asarray(outs.nis_compass)[np.asarray(outs.dof_compass) == 0] == 0)

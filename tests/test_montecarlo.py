@@ -52,12 +52,16 @@ def recompute(i, seed=5):
         fused=int(final.counts.fused),
         landmarks=int(final.active.sum()),
         nis=float(out.nis_sonar.sum() / max(int(out.dof_sonar.sum()), 1)),
+        nis_compass=np.asarray(out.nis_compass),
+        dof_compass=np.asarray(out.dof_compass),
+        nis_dvl=np.asarray(out.nis_dvl),
+        dof_dvl=np.asarray(out.dof_dvl),
     )
 
 
 def test_per_mission_scores_match_an_independent_recomputation(result):
     assert result.missions["ate"].shape == (3,)
-    nees_sum = 0
+    nees_sum, sums = 0, {}
     for i in range(3):
         ref = recompute(i)
         m = {k: v[i] for k, v in result.missions.items()}
@@ -67,7 +71,13 @@ def test_per_mission_scores_match_an_independent_recomputation(result):
         assert m["nees_mean"] == pytest.approx(ref["nees"].mean(), rel=1e-9)
         assert m["nis_sonar_per_dof"] == pytest.approx(ref["nis"], rel=1e-9)
         assert m["fused"] == ref["fused"] and m["landmarks"] == ref["landmarks"]
+        c, v = ref["nis_compass"], ref["nis_dvl"]
+        assert m["nis_compass_per_dof"] == pytest.approx(c.sum() / ref["dof_compass"].sum())
+        assert m["nis_dvl_per_dof"] == pytest.approx(v.sum() / ref["dof_dvl"].sum())
         nees_sum = nees_sum + ref["nees"]
+        sums = {k: sums.get(k, 0) + ref[k] for k in ("nis_compass", "dof_dvl")}
+    np.testing.assert_allclose(result.series.nis_compass, sums["nis_compass"], rtol=1e-9)
+    np.testing.assert_allclose(result.series.dof_dvl, sums["dof_dvl"])
     np.testing.assert_allclose(result.series.nees, nees_sum, rtol=1e-9)
     np.testing.assert_array_equal(result.series.count, 3)
 
@@ -78,6 +88,19 @@ def test_results_do_not_depend_on_chunking_or_batch_mode(result, batch):
     for k in montecarlo.SCALARS:
         np.testing.assert_allclose(one.missions[k], result.missions[k], rtol=1e-12)
     np.testing.assert_allclose(one.series.nees, result.series.nees, rtol=1e-12)
+
+
+def test_without_compass_and_with_fej(result):
+    """compass=False drops every compass reading (none fused, heading drifts more); FEJ runs
+    the same missions through the first-estimates filter (a different, finite estimate)."""
+    blind = sweep(chunk=3, compass=False)
+    assert np.all(blind.series.dof_compass == 0) and np.all(result.series.dof_compass[1:] >= 0)
+    assert result.series.dof_compass.sum() > 0
+    assert np.all(blind.series.dof_dvl == result.series.dof_dvl)
+    assert not np.allclose(blind.missions["ate"], result.missions["ate"])
+    fej = sweep(chunk=3, jacobians="fej")
+    assert np.all(np.isfinite(fej.missions["ate"])) and np.all(fej.missions["status"] == 0)
+    assert not np.allclose(fej.series.nees, result.series.nees)
 
 
 @pytest.mark.parametrize(

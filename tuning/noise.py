@@ -160,9 +160,12 @@ def labelled_inputs(prep: Prepared, labels: np.ndarray) -> StepInputs:
 
 
 def _nll(theta, params, inputs, pose0, std0, n_max):
-    """Total negative log-likelihood over the logs (known association, no tentative drops)."""
+    """Total negative log-likelihood over the logs (known association, no tentative drops, no
+    compass/DVL outlier gate: a gate would truncate the likelihood it maximizes)."""
     p = params._replace(
-        noise=noise_of(theta, params.noise), tentative_window=jnp.zeros((), theta.dtype)
+        noise=noise_of(theta, params.noise),
+        tentative_window=jnp.zeros((), theta.dtype),
+        nav_gate_prob=jnp.ones((), theta.dtype),
     )
     return -jnp.sum(_filter_logs(p, inputs, pose0, std0, n_max, "known").loglik)
 
@@ -276,7 +279,7 @@ def nis_check(prep: Prepared, labels, cfg, noise: NoiseParams) -> dict:
     """Summed NIS per sensor group against the 95 % chi-square interval of its total dof."""
     dtype = _dtype(cfg)
     params = config_mod.filter_params(cfg, dtype)._replace(
-        noise=noise, tentative_window=jnp.asarray(0.0, dtype)
+        noise=noise, tentative_window=jnp.asarray(0.0, dtype), nav_gate_prob=jnp.asarray(1.0, dtype)
     )
     nn, dn, ns, ds = (
         np.asarray(a)
