@@ -1,0 +1,215 @@
+"""Filter consistency (Bar-Shalom): average pose NEES per time step over Monte-Carlo missions
+against its 95 % chi-square bounds, and the average NIS of each sensor, per scenario; with and
+without the compass, nominal and realistic sensors, standard EKF and first-estimates (FEJ).
+
+    python experiments/consistency.py                     # 50 missions per setting
+    python experiments/consistency.py --missions 8 --scenarios one_loop
+
+Known association and no clutter, so that what is measured is the estimator, not the data
+association (Bailey et al. 2006 set it up the same way). Each setting writes its row as soon
+as it is done (experiments/results/consistency.json, merged with earlier rows); at the end a
+figure per scenario (consistency_<scenario>.png) and a markdown table.
+
+"Optimistic from" is the first time after which the 30-s mean of the average NEES stays above
+the upper bound for the rest of the mission (none if it never settles there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from jaxslam import montecarlo, sim  # noqa: E402
+from jaxslam.filter import default_params  # noqa: E402
+
+RESULTS = ROOT / "experiments" / "results"
+# (sensors, compass, jacobians): FEJ where the heading is unobservable, which is where the
+# standard EKF's inconsistency comes from (with the compass the two agree to 2 decimals:
+# measured on no_loop).
+SETTINGS = (
+    ("nominal", True, "standard"),
+    ("nominal", False, "standard"),
+    ("nominal", False, "fej"),
+    ("realistic", True, "standard"),
+    ("realistic", False, "standard"),
+)
+INITIAL_STD = (0.1, 0.1, np.deg2rad(1.0), 0.05, 0.05)
+
+
+def key_of(row: dict) -> tuple:
+    return (row["scenario"], row["sensors"], row["compass"], row["jacobians"])
+
+
+def optimistic_from(t: np.ndarray, anees: np.ndarray, hi: float, window_s: float = 30.0):
+    """The first time after which the windowed mean ANEES stays above ``hi`` (or None)."""
+    dt = float(np.median(np.diff(t)))
+    w = max(1, int(round(window_s / dt)))
+    smooth = np.convolve(anees, np.ones(w) / w, mode="same")
+    above = smooth > hi
+    if not above[-1]:
+        return None
+    k = len(above) - 1
+    while k > 0 and above[k - 1]:
+        k -= 1
+    return float(t[k])
+
+
+def run_setting(scenario, sensors, compass, jacobians, missions, seed, params) -> dict:
+    cfg = sim.SimConfig(clutter_rate=0.0, realistic=sensors == "realistic")
+    n_max = 8 * (-(-sim.n_landmarks(scenario, cfg) // 8))
+    t0 = time.perf_counter()
+    res = montecarlo.run_montecarlo(
+        params,
+        scenario,
+        missions,
+        seed=seed,
+        sim_config=cfg,
+        n_max=n_max,
+        association="known",
+        initial_std=INITIAL_STD,
+        jacobians=jacobians,
+        compass=compass,
+    )
+    seconds = time.perf_counter() - t0
+    summary = montecarlo.summarize(res)
+    anees, lo, hi = montecarlo.nees_bounds_series(res)
+    s = res.series
+
+    def anis(nis, dof):
+        """Per-step average NIS per dof of the steps that had the sensor, and its bounds."""
+        has = dof > 0
+        total = float(np.sum(dof))
+        if total == 0:
+            return None
+        per_step = np.where(has, nis / np.maximum(dof, 1), np.nan)
+        # the bounds of one step's average: chi2 of that step's total dof (the typical one)
+        d = float(np.median(dof[has]))
+        lo_s, hi_s = montecarlo.chi2_ppf(0.025, d) / d, montecarlo.chi2_ppf(0.975, d) / d
+        inside = (per_step[has] >= lo_s) & (per_step[has] <= hi_s)
+        return {
+            "per_dof": float(np.sum(nis) / total),
+            "bounds_95_overall": [
+                montecarlo.chi2_ppf(0.025, total) / total,
+                montecarlo.chi2_ppf(0.975, total) / total,
+            ],
+            "fraction_of_steps_inside": float(np.mean(inside)),
+        }
+
+    return {
+        "scenario": scenario,
+        "sensors": sensors,
+        "compass": compass,
+        "jacobians": jacobians,
+        "missions": missions,
+        "seed": seed,
+        "seconds": seconds,
+        "ate_median": summary["metrics"]["ate"]["median"],
+        "anees_mean": float(np.mean(anees)),
+        "anees_bounds_95": [lo, hi],
+        "nees_fraction_inside": float(np.mean((anees >= lo) & (anees <= hi))),
+        "nees_fraction_above": float(np.mean(anees > hi)),
+        "optimistic_from_s": optimistic_from(res.t, anees, hi),
+        "duration_s": float(res.t[-1]),
+        "nis": {
+            "sonar": anis(s.nis_sonar, s.dof_sonar),
+            "compass": anis(s.nis_compass, s.dof_compass),
+            "dvl": anis(s.nis_dvl, s.dof_dvl),
+        },
+        "failed_updates": int(np.sum(res.missions["failed_updates"])),
+        "nav_rejected": int(np.sum(res.missions["nav_rejected"])),
+        "t": res.t[::10].tolist(),  # the figure's series, every 10th step
+        "anees": anees[::10].tolist(),
+    }
+
+
+def table(rows: list[dict]) -> str:
+    lines = [
+        "| scenario | sensors | compass | Jacobians | ANEES (95% bounds) | steps inside | "
+        "optimistic from | NIS/dof sonar | compass | DVL | ATE median [m] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+
+    def nis(v):
+        return "–" if v is None else f"{v['per_dof']:.2f}"
+
+    for r in rows:
+        lo, hi = r["anees_bounds_95"]
+        opt = r["optimistic_from_s"]
+        opt = "never" if opt is None else f"{opt:.0f} s of {r['duration_s']:.0f}"
+        lines.append(
+            f"| {r['scenario']} | {r['sensors']} | {'yes' if r['compass'] else 'no'} | "
+            f"{r['jacobians']} | {r['anees_mean']:.2f} ({lo:.2f}–{hi:.2f}) | "
+            f"{100 * r['nees_fraction_inside']:.0f}% | {opt} | {nis(r['nis']['sonar'])} | "
+            f"{nis(r['nis']['compass'])} | {nis(r['nis']['dvl'])} | {r['ate_median']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def figure(rows: list[dict], scenario: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mine = [r for r in rows if r["scenario"] == scenario]
+    if not mine:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
+    for ax, sensors in zip(axes, ("nominal", "realistic"), strict=True):
+        for r in mine:
+            if r["sensors"] != sensors:
+                continue
+            label = f"{'compass' if r['compass'] else 'no compass'}, {r['jacobians']}"
+            ax.semilogy(r["t"], r["anees"], lw=1, label=label)
+        lo, hi = next(r["anees_bounds_95"] for r in mine)
+        ax.axhline(lo, color="k", ls=":", lw=0.8)
+        ax.axhline(hi, color="k", ls=":", lw=0.8, label="95% bounds")
+        ax.axhline(3.0, color="grey", lw=0.6)
+        ax.set_title(f"{scenario}, {sensors} sensors ({mine[0]['missions']} missions)")
+        ax.set_xlabel("time [s]")
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("average pose NEES (3 dof)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--missions", type=int, default=50)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS), choices=sim.SCENARIOS)
+    ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
+    args = ap.parse_args()
+    jax.config.update("jax_enable_x64", True)
+    params = default_params(jnp.float64)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rows = json.loads(out.read_text())["rows"] if out.exists() else []
+    for scenario in args.scenarios:
+        for sensors, compass, jacobians in SETTINGS:
+            row = run_setting(
+                scenario, sensors, compass, jacobians, args.missions, args.seed, params
+            )
+            rows = [r for r in rows if key_of(r) != key_of(row)] + [row]
+            rows.sort(key=lambda r: (sim.SCENARIOS.index(r["scenario"]), key_of(r)[1:]))
+            tmp = out.with_suffix(".tmp")
+            tmp.write_text(json.dumps({"rows": rows}))
+            tmp.replace(out)
+            print(table([row]).splitlines()[-1], f"({row['seconds']:.0f} s)", flush=True)
+        figure(rows, scenario, out.with_name(f"consistency_{scenario}.png"))
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()
