@@ -6,9 +6,12 @@ without the compass, nominal and realistic sensors, standard EKF and first-estim
     python experiments/consistency.py --missions 8 --scenarios one_loop
 
 Known association and no clutter, so that what is measured is the estimator, not the data
-association (Bailey et al. 2006 set it up the same way). Each setting writes its row as soon
-as it is done (experiments/results/consistency.json, merged with earlier rows); at the end a
-figure per scenario (consistency_<scenario>.png) and a markdown table.
+association (Bailey et al. 2006 set it up the same way). The filter's process noise is
+matched to the simulator's IMU noise (``--noise matched``, the default: the NEES test is a
+test of a filter whose model is right); ``--noise default`` keeps the library's defaults,
+whose position random walk is ~60x the simulator's and makes the filter conservative.
+Each setting writes its row as soon as it is done (experiments/results/consistency.json,
+merged with earlier rows); at the end a figure per scenario (consistency_<scenario>.png) and a markdown table.
 
 "Optimistic from" is the first time after which the 30-s mean of the average NEES stays above
 the upper bound for the rest of the mission (none if it never settles there).
@@ -20,6 +23,7 @@ import argparse
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -47,7 +51,7 @@ INITIAL_STD = (0.1, 0.1, np.deg2rad(1.0), 0.05, 0.05)
 
 
 def key_of(row: dict) -> tuple:
-    return (row["scenario"], row["sensors"], row["compass"], row["jacobians"])
+    return (row["scenario"], row["sensors"], row["compass"], row["jacobians"], row["noise"])
 
 
 def optimistic_from(t: np.ndarray, anees: np.ndarray, hi: float, window_s: float = 30.0):
@@ -64,8 +68,24 @@ def optimistic_from(t: np.ndarray, anees: np.ndarray, hi: float, window_s: float
     return float(t[k])
 
 
-def run_setting(scenario, sensors, compass, jacobians, missions, seed, params) -> dict:
+def matched_params(cfg: sim.SimConfig):
+    """Process noise densities equal to what the simulator's IMU noise puts into eq. (2): a
+    per-sample acceleration sigma s over dt moves the velocity by s dt (density s sqrt(dt)),
+    the position by s dt^2 / 2; the gyro's moves the heading by s dt."""
+    root = np.sqrt(cfg.dt)
+    p = default_params(jnp.float64)
+    f = partial(jnp.asarray, dtype=jnp.float64)
+    noise = p.noise._replace(
+        q_xy=f([0.5 * cfg.sigma_acc * cfg.dt * root] * 2),
+        q_phi=f(cfg.sigma_gyro * root),
+        q_v=f([cfg.sigma_acc * root] * 2),
+    )
+    return p._replace(noise=noise)
+
+
+def run_setting(scenario, sensors, compass, jacobians, missions, seed, noise) -> dict:
     cfg = sim.SimConfig(clutter_rate=0.0, realistic=sensors == "realistic")
+    params = matched_params(cfg) if noise == "matched" else default_params(jnp.float64)
     n_max = 8 * (-(-sim.n_landmarks(scenario, cfg) // 8))
     t0 = time.perf_counter()
     res = montecarlo.run_montecarlo(
@@ -110,6 +130,8 @@ def run_setting(scenario, sensors, compass, jacobians, missions, seed, params) -
         "sensors": sensors,
         "compass": compass,
         "jacobians": jacobians,
+        "noise": noise,
+        "process_noise": {k: np.asarray(v).tolist() for k, v in params.noise._asdict().items()},
         "missions": missions,
         "seed": seed,
         "seconds": seconds,
@@ -134,9 +156,9 @@ def run_setting(scenario, sensors, compass, jacobians, missions, seed, params) -
 
 def table(rows: list[dict]) -> str:
     lines = [
-        "| scenario | sensors | compass | Jacobians | ANEES (95% bounds) | steps inside | "
-        "optimistic from | NIS/dof sonar | compass | DVL | ATE median [m] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| scenario | sensors | compass | Jacobians | process noise | ANEES (95% bounds) | "
+        "steps inside | optimistic from | NIS/dof sonar | compass | DVL | ATE median [m] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def nis(v):
@@ -148,7 +170,7 @@ def table(rows: list[dict]) -> str:
         opt = "never" if opt is None else f"{opt:.0f} s of {r['duration_s']:.0f}"
         lines.append(
             f"| {r['scenario']} | {r['sensors']} | {'yes' if r['compass'] else 'no'} | "
-            f"{r['jacobians']} | {r['anees_mean']:.2f} ({lo:.2f}–{hi:.2f}) | "
+            f"{r['jacobians']} | {r['noise']} | {r['anees_mean']:.2f} ({lo:.2f}–{hi:.2f}) | "
             f"{100 * r['nees_fraction_inside']:.0f}% | {opt} | {nis(r['nis']['sonar'])} | "
             f"{nis(r['nis']['compass'])} | {nis(r['nis']['dvl'])} | {r['ate_median']:.2f} |"
         )
@@ -161,7 +183,7 @@ def figure(rows: list[dict], scenario: str, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    mine = [r for r in rows if r["scenario"] == scenario]
+    mine = [r for r in rows if r["scenario"] == scenario and r["noise"] == "matched"]
     if not mine:
         return
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
@@ -189,17 +211,17 @@ def main() -> None:
     ap.add_argument("--missions", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS), choices=sim.SCENARIOS)
+    ap.add_argument("--noise", default="matched", choices=("matched", "default"))
     ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
-    params = default_params(jnp.float64)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = json.loads(out.read_text())["rows"] if out.exists() else []
     for scenario in args.scenarios:
         for sensors, compass, jacobians in SETTINGS:
             row = run_setting(
-                scenario, sensors, compass, jacobians, args.missions, args.seed, params
+                scenario, sensors, compass, jacobians, args.missions, args.seed, args.noise
             )
             rows = [r for r in rows if key_of(r) != key_of(row)] + [row]
             rows.sort(key=lambda r: (sim.SCENARIOS.index(r["scenario"]), key_of(r)[1:]))

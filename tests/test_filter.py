@@ -425,7 +425,7 @@ def test_float32_agrees_with_float64():
     ms = make_mission(0, clutter=0.1)
     f64, o64 = F.run_filter(PARAMS, belief0_for(ms), missions.to_inputs(ms), association="known")
     f32, o32 = F.run_filter(
-        F.default_params(jnp.float32),
+        F.default_params(jnp.float32)._replace(nav_gate_prob=jnp.asarray(1.0, jnp.float32)),
         belief0_for(ms, dtype=jnp.float32),
         missions.to_inputs(ms, jnp.float32),
         association="known",
