@@ -11,7 +11,8 @@ matched to the simulator's IMU noise (``--noise matched``, the default: the NEES
 test of a filter whose model is right); ``--noise default`` keeps the library's defaults,
 whose position random walk is ~60x the simulator's and makes the filter conservative.
 Each setting writes its row as soon as it is done (experiments/results/consistency.json,
-merged with earlier rows); at the end a figure per scenario (consistency_<scenario>.png) and a markdown table.
+merged with earlier rows); at the end a figure per scenario (consistency_<scenario>.png)
+and a markdown table.
 
 "Optimistic from" is the first time after which the 30-s mean of the average NEES stays above
 the upper bound for the rest of the mission (none if it never settles there).
