@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import os
 import re
@@ -261,6 +262,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     status[rows] = [kinds[int(k)] for k in kind]
     map_id[rows] = o.assoc_uid[steps_, slots]  # the filter leaves -1 unless fused or new
     status[info.sonar_dropped_rows] = "overflow"
+    status[info.sonar_early_rows] = "before_imu"  # more than one step before the first IMU
     if n_sonar:
         s = log.sonar
         landmark = np.where(
@@ -312,9 +314,15 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
         "run_time_note": "one batched call for all logs of this run, compilation included",
         "n_max": int(fin.active.shape[0]),
         "m_max": int(o.assoc_kind.shape[1]),
-        "grid": {"t0": info.t0, "outside_imu": info.outside_imu},
+        "grid": {"t0": info.t0, "outside_imu": info.outside_imu, **_imu_gap(log.imu["t"])},
     }
     truth_xy = None
+    # Truth rows with a non-finite value cannot be scored: they are left out and counted.
+    gt, lm_truth, nonfinite_truth = _finite_truth(log)
+    if nonfinite_truth:
+        report["truth_nonfinite_rows"] = nonfinite_truth
+    if nonfinite_truth:
+        log = dataclasses.replace(log, groundtruth=gt, landmarks=lm_truth)
     if log.groundtruth is not None:
         # Step 0 is the given initial pose (zero covariance): score the filtered steps only.
         report["slam"] = metrics.evaluate(
@@ -395,6 +403,34 @@ def _detect_loops(result, cfg: dict):
     return table, report, loop_xy
 
 
+_GAP_STEPS = 10  # an IMU gap longer than this many grid steps is warned about
+
+
+def _imu_gap(t: np.ndarray) -> dict:
+    """The longest interval between IMU samples and where it starts (report.json "grid")."""
+    if len(t) < 2:
+        return {"imu_max_gap_s": 0.0, "imu_gap_at": float(t[0])}
+    i = int(np.argmax(np.diff(t)))
+    return {"imu_max_gap_s": float(t[i + 1] - t[i]), "imu_gap_at": float(t[i])}
+
+
+def _finite_truth(log):
+    """groundtruth and landmarks tables without rows holding NaN/inf (they cannot be scored),
+    and the number of rows left out per file."""
+    out, counts = [], {}
+    for fname, table, cols in (
+        ("groundtruth.csv", log.groundtruth, ("t", "x", "y", "heading")),
+        ("landmarks.csv", log.landmarks, ("x", "y")),
+    ):
+        if table is not None:
+            ok = np.all([np.isfinite(table[c]) for c in cols], axis=0)
+            if not ok.all():
+                counts[fname] = int(np.sum(~ok))
+                table = {k: v[ok] for k, v in table.items()}
+        out.append(table)
+    return out[0], out[1], counts
+
+
 def _warnings(report: dict) -> list[str]:
     c = report["counts"]
     out = []
@@ -410,14 +446,30 @@ def _warnings(report: dict) -> list[str]:
         )
     if c["failed_updates"]:
         out.append(f"{c['failed_updates']} updates failed (not positive definite) and were skipped")
+    if c.get("nav_rejected"):
+        out.append(
+            f"{c['nav_rejected']} compass/DVL readings were rejected as outliers "
+            "(association.nav_gate_prob; 1 switches the gate off)"
+        )
     bad = sum(report["rejected_readings"]["nonfinite_in_log"].values()) + c["invalid"]
     if bad:
         out.append(f"{bad} non-finite or invalid readings were skipped")
     for sensor, n in report["grid"]["outside_imu"].items():
+        skipped = n.get("skipped", 0)
+        early = f" ({skipped} of them more than one step earlier: skipped)" if skipped else ""
         out.append(
-            f"{sensor}: {n['before']} readings before the first IMU sample (applied at the first "
-            f"step) and {n['after']} after the last (the last control is held)"
+            f"{sensor}: {n['before']} readings before the first IMU sample{early}, the others "
+            f"applied at the first step, and {n['after']} after the last (the last control is "
+            "held)"
         )
+    gap = report["grid"].get("imu_max_gap_s", 0.0)
+    if report["dt"] is not None and gap > _GAP_STEPS * report["dt"]:
+        out.append(
+            f"imu.csv: {gap:g} s without an IMU sample after t = {report['grid']['imu_gap_at']!r} "
+            "(the last control is held through the gap)"
+        )
+    for fname, k in report.get("truth_nonfinite_rows", {}).items():
+        out.append(f"{fname}: {k} rows with a non-finite value were left out of the scoring")
     if report["dt"] is not None and report["dt"] > 1.0:
         out.append(f"the grid step is {report['dt']:g} s: are the time stamps in seconds?")
     if report.get("truth_note"):
@@ -677,13 +729,20 @@ def _register_plugins(sub) -> None:
         ep.load()(sub)
 
 
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         args.func(args)
     except (LogFormatError, config_mod.ConfigError, CliError, FileExistsError) as e:
-        print(f"jaxslam: error: {e}", file=sys.stderr)
+        print(f"jaxslam: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("jaxslam: error: out of memory (a smaller filter.n_max or m_max?)", file=sys.stderr)
         return 2
     except OSError as e:  # e.g. an output folder that cannot be created
         where = f"{e.filename}: " if e.filename else ""

@@ -175,6 +175,33 @@ def test_noise_fit_likelihood_does_not_depend_on_the_slots_it_runs_with():
     assert noise_mod.labelled_slots(np.full((1, 3, 2), -1)) == 8
 
 
+def test_checkpointed_reverse_gradient_equals_forward_mode_through_run_filter():
+    """The fit's gradient (reverse mode over checkpointed, zero-padded segments) against an
+    independent path: forward mode (one jvp per parameter) through the plain ``run_filter``
+    scan, and the value against run_filter's summed log-likelihood."""
+    cfg = config_mod.merge(START)
+    prep = noise_mod.prepare([_log(4, 50.0), _log(5, 37.0)], cfg)
+    params = config_mod.filter_params(cfg)._replace(nav_gate_prob=jax.numpy.asarray(1.0))
+    labels = noise_mod.canonical(noise_mod.associate(prep, cfg, params.noise))
+    inputs = noise_mod.labelled_inputs(prep, labels)
+    pose0, std0 = jax.numpy.asarray(prep.pose0), jax.numpy.asarray(prep.std0)
+    n_max = noise_mod.labelled_slots(labels)
+    assert inputs.dt.shape[1] % noise_mod.CHUNK != 0  # the padding is exercised
+    theta = jax.numpy.asarray(noise_mod.theta_of(params.noise)) + 0.1
+
+    def plain(th):
+        p = params._replace(noise=noise_mod.noise_of(th, params.noise))
+        out = noise_mod._filter_logs(p, inputs, pose0, std0, n_max, "known")
+        return -jax.numpy.sum(out.loglik)
+
+    value, grad = noise_mod._value_and_grad(theta, params, inputs, pose0, std0, n_max)
+    assert float(value) == pytest.approx(float(plain(theta)), rel=1e-12)
+    basis = np.eye(theta.shape[0])
+    forward = np.array([float(jax.jvp(plain, (theta,), (jax.numpy.asarray(e),))[1]) for e in basis])
+    np.testing.assert_allclose(np.asarray(grad), forward, rtol=1e-8, atol=1e-8)
+    assert np.count_nonzero(forward) >= 5
+
+
 def test_config_accepts_fit_noise_names_once():
     cfg = config_mod.merge(
         {"noise": {"dvl_std": 0.03, "compass_std": 0.01, "standard_errors": {"dvl_std": 0.001}}}
