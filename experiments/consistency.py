@@ -9,7 +9,8 @@ Known association and no clutter, so that what is measured is the estimator, not
 association (Bailey et al. 2006 set it up the same way). The filter's process noise is
 matched to the simulator's IMU noise (``--noise matched``, the default: the NEES test is a
 test of a filter whose model is right); ``--noise default`` keeps the library's defaults,
-whose position random walk is ~60x the simulator's and makes the filter conservative.
+whose position random walk is ~60x the simulator's and makes the filter conservative. Each
+filter starts from a draw of its prior N(true pose, P0), not from the true pose.
 Each setting writes its row as soon as it is done (experiments/results/consistency.json,
 merged with earlier rows); at the end a figure per scenario (consistency_<scenario>.png)
 and a markdown table.
@@ -38,16 +39,17 @@ from jaxslam import montecarlo, sim  # noqa: E402
 from jaxslam.filter import default_params  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results"
-# (sensors, compass, jacobians): FEJ where the heading is unobservable, which is where the
+# (sensors, compass, jacobians): the four sensor settings with the standard EKF first, for
+# every scenario; then FEJ where the heading is unobservable (no compass), which is where the
 # standard EKF's inconsistency comes from (with the compass the two agree to 2 decimals:
 # measured on no_loop).
 SETTINGS = (
     ("nominal", True, "standard"),
     ("nominal", False, "standard"),
-    ("nominal", False, "fej"),
     ("realistic", True, "standard"),
     ("realistic", False, "standard"),
 )
+FEJ_SETTINGS = (("nominal", False, "fej"),)
 INITIAL_STD = (0.1, 0.1, np.deg2rad(1.0), 0.05, 0.05)
 
 
@@ -100,6 +102,7 @@ def run_setting(scenario, sensors, compass, jacobians, missions, seed, noise) ->
         initial_std=INITIAL_STD,
         jacobians=jacobians,
         compass=compass,
+        initial_error=True,
     )
     seconds = time.perf_counter() - t0
     summary = montecarlo.summarize(res)
@@ -219,17 +222,20 @@ def main() -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = json.loads(out.read_text())["rows"] if out.exists() else []
-    for scenario in args.scenarios:
-        for sensors, compass, jacobians in SETTINGS:
-            row = run_setting(
-                scenario, sensors, compass, jacobians, args.missions, args.seed, args.noise
-            )
-            rows = [r for r in rows if key_of(r) != key_of(row)] + [row]
-            rows.sort(key=lambda r: (sim.SCENARIOS.index(r["scenario"]), key_of(r)[1:]))
-            tmp = out.with_suffix(".tmp")
-            tmp.write_text(json.dumps({"rows": rows}))
-            tmp.replace(out)
-            print(table([row]).splitlines()[-1], f"({row['seconds']:.0f} s)", flush=True)
+    # every scenario's sensor settings first, FEJ after: an interrupted run has the most rows
+    plan = [
+        (sc, *st) for group in (SETTINGS, FEJ_SETTINGS) for sc in args.scenarios for st in group
+    ]
+    for scenario, sensors, compass, jacobians in plan:
+        row = run_setting(
+            scenario, sensors, compass, jacobians, args.missions, args.seed, args.noise
+        )
+        rows = [r for r in rows if key_of(r) != key_of(row)] + [row]
+        rows.sort(key=lambda r: (sim.SCENARIOS.index(r["scenario"]), key_of(r)[1:]))
+        tmp = out.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"rows": rows}))
+        tmp.replace(out)
+        print(table([row]).splitlines()[-1], f"({row['seconds']:.0f} s)", flush=True)
         figure(rows, scenario, out.with_name(f"consistency_{scenario}.png"))
     print(table(rows))
 

@@ -170,6 +170,7 @@ def _one_mission(
     anchor,
     jacobians="standard",
     compass=True,
+    initial_error=False,
 ):
     params, loop_gate = packed  # loop_gate: detector thresholds of gate mode, or None
     mission = sim.simulate(key, scenario, sim_config)
@@ -178,13 +179,17 @@ def _one_mission(
         inputs = inputs._replace(compass_count=jnp.zeros_like(inputs.compass_count))
     dtype = mission.true_pose.dtype
     std = jnp.asarray(initial_std, dtype)
-    belief0 = filt.init_belief(mission.initial_pose, std, n_max, dtype)
+    pose0 = mission.initial_pose
+    if initial_error:  # the filter starts from a draw of N(truth, diag(std^2))
+        noise = jax.random.normal(jax.random.fold_in(key, 0x1E), (5,), dtype)
+        pose0 = pose0 + std * noise
+    belief0 = filt.init_belief(pose0, std, n_max, dtype)
     final, ys = _scored_scan(
         params, belief0, inputs, mission.true_pose, association, loop_gate, anchor, jacobians
     )
     nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
-    dr0 = filt.init_belief(mission.initial_pose, std, 1, dtype)
+    dr0 = filt.init_belief(pose0, std, 1, dtype)
     _, dr = _scored_scan(
         params, dr0, filt.no_sonar(inputs), mission.true_pose, association, jacobians=jacobians
     )
@@ -252,6 +257,7 @@ def _one_mission(
         "anchor",
         "jacobians",
         "compass",
+        "initial_error",
     ),
 )
 def run_chunk(
@@ -270,6 +276,7 @@ def run_chunk(
     anchor="first",
     jacobians="standard",
     compass=True,
+    initial_error=False,
 ):
     """Score the missions ``indices`` (mission i uses ``fold_in(key(seed), i)``); returns
     (per-mission scalars, Series summed over the missions with index below ``n_real``; the
@@ -294,6 +301,7 @@ def run_chunk(
             anchor=anchor,
             jacobians=jacobians,
             compass=compass,
+            initial_error=initial_error,
         )
         scalars, series = batching.over_missions(one, mode)(keys)
         w = weights.astype(series[0].dtype)
@@ -368,13 +376,16 @@ def run_montecarlo(
     anchor: str = "first",
     jacobians: str = "standard",
     compass: bool = True,
+    initial_error: bool = False,
     checkpoint: str | Path | None = None,
 ) -> MonteCarloResult:
     """Simulate, filter and score ``missions`` missions of ``scenario``.
 
     ``loop_gate`` runs the filter with the loop detector in gate mode
     (:func:`jaxslam.filter.gated_step`, with ``anchor``). ``jacobians`` as in
-    :func:`jaxslam.filter.step`; ``compass=False`` drops every compass reading.
+    :func:`jaxslam.filter.step`; ``compass=False`` drops every compass reading;
+    ``initial_error=True`` starts each filter from a draw of ``N(true pose, initial_std^2)``
+    instead of the true pose (what a consistency test assumes of the prior).
 
     ``checkpoint``: a file (``.npz``) where the results so far are saved after every chunk
     (atomically: written beside it, then renamed). If it exists when the run starts, the run
@@ -404,7 +415,7 @@ def run_montecarlo(
         mesh=mesh,
         anchor=anchor,
     )
-    kwargs.update(jacobians=jacobians, compass=compass)
+    kwargs.update(jacobians=jacobians, compass=compass, initial_error=initial_error)
     std = jnp.asarray(initial_std, dtype)
     gate = None if loop_gate is None else loop_closure.cast_params(loop_gate, dtype)
     scalars_all: list[dict] = []
