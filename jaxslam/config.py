@@ -10,7 +10,7 @@ Every setting, its default and its unit (SI, radians; process sigmas per sqrt(se
                 "r_vel": [0.02, 0.02]},
       "association": {"method": "icnn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
                       "max_nodes": 1000, "tentative_window": 15.0,
-                      "nav_gate_prob": 0.999999},
+                      "nav_gate_prob": 0.999999, "nav_gate_streak": 5},
       "detector": {"dt1": 60.0, "dt2": 120.0, "dt3": 300.0, "dist": 0.0,
                    "dist_fraction": 0.005, "anchor": "nearest", "anchor_spacing": 5.0,
                    "buffer": 8, "tol": 15.0},
@@ -22,11 +22,17 @@ Every setting, its default and its unit (SI, radians; process sigmas per sqrt(se
 ``m_max: null`` takes the largest number of returns in any grid step; ``dt: null`` the median
 IMU period of each log. ``nav_gate_prob`` is the compass/DVL outlier gate (a reading whose
 own NIS exceeds the chi-square quantile of this probability is skipped; 1 switches it off);
+``nav_gate_streak`` readings of a sensor rejected in a row let its next one through;
 ``jacobians`` is ``"standard"`` (EKF) or ``"fej"`` (first-estimates Jacobians). The noise
 section also takes the descriptive names that ``jaxslam fit-noise`` writes
 (:data:`NOISE_ALIASES`: ``compass_std``, ``dvl_std``, ``range_std``, ``bearing_std``,
 ``position_process_std``, ``heading_process_std``, ``velocity_process_std``; a scalar sets
 both components) and an informational ``standard_errors`` object.
+
+Limits (anything else is a :class:`ConfigError`): noise sigmas lie in [1e-9, 1e3] and
+``initial_std`` entries are 0 or in that range (outside it squares underflow or the
+covariance overflows); ``filter.dt`` is at most 3600 s; ``n_max`` <= 16384, ``m_max`` <= 1024,
+``detector.buffer`` <= 1024, other integers < 2**31.
 """
 
 from __future__ import annotations
@@ -65,6 +71,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "max_nodes": 1000,
         "tentative_window": 15.0,
         "nav_gate_prob": 1.0 - 1e-6,
+        "nav_gate_streak": 5,
     },
     "detector": {
         "dt1": 60.0,
@@ -123,21 +130,40 @@ NOISE_ALIASES = {
 
 
 class ConfigError(ValueError):
-    """A one-line problem with a configuration file."""
+    """A one-line problem with a configuration file (whitespace runs, newlines included, are
+    collapsed to one space, so a key or value with a newline cannot break the line)."""
+
+    def __init__(self, message: str):
+        super().__init__(" ".join(str(message).split()))
 
 
 _NULLABLE_INTEGERS = {"filter.m_max"}
+_MAX_INT = 2**31 - 1  # integer settings become int32 (or shapes) in the filter
+# Upper bounds of the settings that size arrays: larger values cannot be allocated (the
+# covariance has (5 + 2 n_max)**2 entries) or run for hours per step, so they are errors.
+_LIMITS = {"filter.n_max": 16384, "filter.m_max": 1024, "detector.buffer": 1024}
+# Noise standard deviations and initial_std must lie in [_MIN_STD, _MAX_STD] (initial_std
+# may also be 0): outside it, squares underflow to 0 or overflow the covariance.
+_MIN_STD, _MAX_STD = 1e-9, 1e3
+# filter.dt at most this [s] (sigma**2 * dt must stay finite).
+_MAX_DT = 3600.0
+
+
+def _show(value: Any) -> str:
+    """A JSON value for an error message, shortened."""
+    text = json.dumps(value)
+    return text if len(text) <= 60 else text[:56] + " ..."
 
 
 def _check_value(where: str, key: str, value: Any, default: Any) -> Any:
     name = f"{where}: '{key}'"
     if isinstance(default, bool):
         if not isinstance(value, bool):
-            raise ConfigError(f"{name} must be true or false, got {json.dumps(value)}")
+            raise ConfigError(f"{name} must be true or false, got {_show(value)}")
         return value
     if isinstance(default, str):
         if not isinstance(value, str):
-            raise ConfigError(f"{name} must be a string, got {json.dumps(value)}")
+            raise ConfigError(f"{name} must be a string, got {_show(value)}")
         return value
     if isinstance(default, list):
         if not (
@@ -146,7 +172,7 @@ def _check_value(where: str, key: str, value: Any, default: Any) -> Any:
             and all(_is_number(v) for v in value)
         ):
             raise ConfigError(
-                f"{name} must be a list of {len(default)} numbers, got {json.dumps(value)}"
+                f"{name} must be a list of {len(default)} numbers, got {_show(value)}"
             )
         return [float(v) for v in value]
     if value is None:
@@ -154,16 +180,24 @@ def _check_value(where: str, key: str, value: Any, default: Any) -> Any:
             return None
         raise ConfigError(f"{name} must be a number, got null")
     if not _is_number(value):
-        raise ConfigError(f"{name} must be a number, got {json.dumps(value)}")
+        raise ConfigError(f"{name} must be a number, got {_show(value)}")
     if isinstance(default, int) or key in _NULLABLE_INTEGERS:
         if not float(value).is_integer():
-            raise ConfigError(f"{name} must be an integer, got {json.dumps(value)}")
+            raise ConfigError(f"{name} must be an integer, got {_show(value)}")
+        limit = _LIMITS.get(key, _MAX_INT)
+        if abs(value) > limit:
+            raise ConfigError(f"{name} must be at most {limit}, got {_show(value)}")
         return int(value)
     return float(value)
 
 
 def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    try:
+        return math.isfinite(v)
+    except OverflowError:  # an integer too large for a float
+        return False
 
 
 def merge(user: dict, where: str = "config") -> dict:
@@ -219,6 +253,10 @@ def _validate(cfg: dict, where: str) -> None:
     for key, v in cfg["noise"].items():
         if any(x <= 0 for x in (v if isinstance(v, list) else [v])):
             raise ConfigError(f"{where}: 'noise.{key}' must be positive, got {v!r}")
+        if any(not _MIN_STD <= x <= _MAX_STD for x in (v if isinstance(v, list) else [v])):
+            raise ConfigError(
+                f"{where}: 'noise.{key}' must lie in [{_MIN_STD:g}, {_MAX_STD:g}], got {v!r}"
+            )
     a = cfg["association"]
     if a["method"] not in METHODS:
         raise ConfigError(f"{where}: 'association.method' must be one of {METHODS}")
@@ -233,6 +271,8 @@ def _validate(cfg: dict, where: str) -> None:
         raise ConfigError(f"{where}: 'association.tentative_window' must be >= 0 (0: off)")
     if not 0 < a["nav_gate_prob"] <= 1:
         raise ConfigError(f"{where}: 'association.nav_gate_prob' must lie in (0, 1] (1: off)")
+    if a["nav_gate_streak"] < 0:
+        raise ConfigError(f"{where}: 'association.nav_gate_streak' must be >= 0")
     d = cfg["detector"]
     for key in ("dt1", "dt2", "dt3", "dist", "dist_fraction", "tol"):
         if d[key] < 0:
@@ -248,14 +288,19 @@ def _validate(cfg: dict, where: str) -> None:
         raise ConfigError(f"{where}: 'filter.n_max' must be at least 1")
     if f["m_max"] is not None and f["m_max"] < 1:
         raise ConfigError(f"{where}: 'filter.m_max' must be at least 1 or null")
-    if f["dt"] is not None and f["dt"] <= 0:
-        raise ConfigError(f"{where}: 'filter.dt' must be positive or null")
+    if f["dt"] is not None and not 0 < f["dt"] <= _MAX_DT:
+        raise ConfigError(f"{where}: 'filter.dt' must be positive (at most {_MAX_DT:g} s) or null")
     if f["dtype"] not in ("float32", "float64"):
         raise ConfigError(f"{where}: 'filter.dtype' must be 'float32' or 'float64'")
     if f["jacobians"] not in JACOBIANS:
         raise ConfigError(f"{where}: 'filter.jacobians' must be one of {JACOBIANS}")
     if any(x < 0 for x in f["initial_std"]):
         raise ConfigError(f"{where}: 'filter.initial_std' must be non-negative")
+    if any(x != 0 and not _MIN_STD <= x <= _MAX_STD for x in f["initial_std"]):
+        raise ConfigError(
+            f"{where}: 'filter.initial_std' entries must be 0 or lie in "
+            f"[{_MIN_STD:g}, {_MAX_STD:g}], got {f['initial_std']!r}"
+        )
     try:
         SimConfig(**cfg["sim"])
     except (TypeError, ValueError) as e:
@@ -281,6 +326,10 @@ def load(path: str | Path | None) -> dict:
         user = json.loads(text)
     except json.JSONDecodeError as e:
         raise ConfigError(f"{p}: row {e.lineno}: invalid JSON: {e.msg}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: invalid JSON: nested too deeply") from None
+    except ValueError as e:  # e.g. an integer literal with more than 4300 digits
+        raise ConfigError(f"{p}: invalid JSON: {e}") from None
     return merge(user, str(p))
 
 
@@ -309,6 +358,7 @@ def filter_params(cfg: dict, dtype=None) -> FilterParams:
         max_nodes=jnp.asarray(a["max_nodes"], jnp.int32),
         tentative_window=f(a["tentative_window"]),
         nav_gate_prob=f(a["nav_gate_prob"]),
+        nav_gate_streak=jnp.asarray(a["nav_gate_streak"], jnp.int32),
     )
 
 

@@ -72,6 +72,11 @@ class FilterParams(NamedTuple):
     # marginal NIS exceeds chi2_dof(nav_gate_prob); 1.0 switches the gate off. The default
     # rejects 1 good reading in 10^6 and any spike beyond ~4.9 sigma of the predicted spread.
     nav_gate_prob: Float[Array, ""] = 1.0 - 1e-6
+    # ... but after this many consecutive readings of a sensor fail the gate, its readings are
+    # taken whatever their NIS until one passes again: a run of "outliers" means the
+    # estimate, not the sensor, has moved (e.g. a speed step the prediction missed), and
+    # rejecting them would lock the filter out.
+    nav_gate_streak: Int[Array, ""] = 5
 
 
 class Counters(NamedTuple):
@@ -101,6 +106,7 @@ class Belief(NamedTuple):
     t: Float[Array, ""]  # time since the start of the run [s]
     status: Int[Array, ""]  # RESULTS bits
     counts: Counters
+    nav_streak: Int[Array, " 2"]  # consecutive nav-gate rejections (compass, DVL)
     # First estimates (FEJ-EKF, Huang et al. 2008), used only with jacobians="fej": the
     # pose predicted at the last step, x(k|k-1), and each landmark's initial position.
     prior_pose: Float[Array, " 5"]
@@ -192,6 +198,7 @@ def default_params(dtype=None) -> FilterParams:
         max_nodes=jnp.asarray(1000, jnp.int32),
         tentative_window=f(0.0),
         nav_gate_prob=f(1.0 - 1e-6),
+        nav_gate_streak=jnp.asarray(5, jnp.int32),
     )
 
 
@@ -229,6 +236,7 @@ def init_belief(
         t=jnp.zeros((), dtype),
         status=zero,
         counts=Counters(*([zero] * len(Counters._fields))),
+        nav_streak=jnp.zeros(2, jnp.int32),
         prior_pose=pose,
         first_landmarks=jnp.zeros((n_max, 2), dtype),
     )
@@ -399,8 +407,7 @@ def _nav_gate(cov_nav, r_diag, innovation, mask, prob):
     # NaN (e.g. zero noise and zero variance) is let through: the update then flags it
     ok_c = ~(nis_c > chi2_quantile_1_2(prob, 1))
     ok_v = ~(nis_v > chi2_quantile_1_2(prob, dof_v))
-    keep = mask & jnp.stack([ok_c, ok_v, ok_v])
-    return keep, nis_c, jnp.where(dof_v > 0, nis_v, 0.0), dof_v
+    return jnp.stack([ok_c, ok_v]), nis_c, jnp.where(dof_v > 0, nis_v, 0.0), dof_v
 
 
 def update_nav(
@@ -411,10 +418,11 @@ def update_nav(
     dvl: Array,
     dvl_count: Array,
     gate_prob: Array | float = 1.0,
+    gate_streak: Array | int = 5,
 ) -> tuple[Belief, Array, Array, Array, Array]:
-    """Eq. (4) with whatever parts are present and pass the outlier gate (``gate_prob``, see
-    :attr:`FilterParams.nav_gate_prob`); returns (belief, nis, dof, loglik, per-sensor
-    (nis_compass, nis_dvl, dof_compass, dof_dvl) of the readings fused)."""
+    """Eq. (4) with whatever parts are present and pass the outlier gate (``gate_prob`` and
+    ``gate_streak``, see :class:`FilterParams`); returns (belief, nis, dof, loglik,
+    per-sensor (nis_compass, nis_dvl, dof_compass, dof_dvl) of the readings fused)."""
     z = jnp.concatenate([compass[None], dvl])
     present = jnp.stack([compass_count > 0, dvl_count > 0, dvl_count > 0])
     finite = jnp.isfinite(z)
@@ -425,8 +433,14 @@ def update_nav(
     r_diag = r * r / counts
     z = jnp.where(mask, z, 0.0)
     innovation = models.nav_residual(z, models.nav(belief.mean[:5]))
-    keep, nis_c, nis_v, _ = _nav_gate(belief.cov[2:5, 2:5], r_diag, innovation, mask, gate_prob)
+    passes, nis_c, nis_v, _ = _nav_gate(belief.cov[2:5, 2:5], r_diag, innovation, mask, gate_prob)
+    # a sensor whose last gate_streak readings all failed is taken until one passes again
+    taken = passes | (belief.nav_streak >= gate_streak)
+    keep = mask & jnp.stack([taken[0], taken[1], taken[1]])
     rejected = (mask[0] & ~keep[0]).astype(jnp.int32) + jnp.any(mask[1:] & ~keep[1:])
+    seen = jnp.stack([mask[0], jnp.any(mask[1:])])
+    streak = jnp.where(seen, jnp.where(passes, 0, belief.nav_streak + 1), belief.nav_streak)
+    belief = belief._replace(nav_streak=streak.astype(jnp.int32))
     mask = keep
     h_idx = jnp.arange(2, 5)[:, None]
     h_val = jnp.ones((3, 1), z.dtype)
@@ -620,6 +634,7 @@ def _step(params, belief, inputs, association, loop, jacobians="standard"):
         inputs.dvl,
         inputs.dvl_count,
         params.nav_gate_prob,
+        params.nav_gate_streak,
     )
     detect_xy = belief.mean[0:2]
     z = inputs.sonar

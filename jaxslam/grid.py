@@ -11,8 +11,17 @@ the last IMU control is held). Step ``k`` (1-based) covers ``(t_{k-1}, t_k]``:
   filter applies variance ``sigma**2 / count`` (the information of all readings, combined);
 - sonar: every return in ``(t_{k-1}, t_k]``, in file order, up to ``m_max`` slots; the surplus
   is counted per step (``sonar_overflow``) and reported, never silently lost;
-- readings stamped at or before ``t0`` go to the first step;
-- non-finite readings are skipped and counted (``GridInfo.nonfinite``).
+- readings stamped at or before ``t0`` but no more than one step ``dt`` before it go to the
+  first step; earlier ones are skipped and counted (``GridInfo.outside_imu[sensor]
+  ['skipped']``): the initial pose is the state at ``t0``, and piling minutes of earlier
+  readings onto step 1 would both overweight them and widen every step to as many sonar slots;
+- non-finite readings are skipped and counted (``GridInfo.nonfinite``);
+- a grid of more than :data:`MAX_STEPS` steps (time stamps on different clocks, in
+  milliseconds, or a reading far from the rest) is a :class:`LogFormatError` naming the file,
+  raised before anything is allocated.
+
+``m_max=None`` uses the most returns of any step, but at most :data:`AUTO_M_MAX` (a surplus is
+counted as overflow, as with an explicit ``m_max``).
 
 Time stamps stay float64 here (Unix seconds lose precision in float32); the filter sees only
 ``dt`` and times relative to ``t0``.
@@ -28,6 +37,8 @@ from jaxslam.filter import StepInputs
 from jaxslam.io import LogFormatError, MissionLog
 
 _TOL = 1e-6  # fraction of dt within which a stamp counts as lying on a grid line
+MAX_STEPS = 10_000_000  # longest grid (steps); e.g. 11.6 days at dt = 0.1 s
+AUTO_M_MAX = 64  # most return slots per step that m_max=None chooses
 
 
 class GridInfo(NamedTuple):
@@ -37,7 +48,10 @@ class GridInfo(NamedTuple):
     sonar_dropped_rows: np.ndarray  # rows that did not fit into M slots
     sonar_nonfinite_rows: np.ndarray  # rows skipped for NaN/inf
     nonfinite: dict  # sensor -> number of non-finite readings skipped
-    outside_imu: dict  # sensor -> readings stamped before the first / after the last IMU sample
+    # sensor -> {"before", "after", "skipped"}: readings stamped before the first / after the
+    # last IMU sample; "skipped": those more than one step before it (not applied)
+    outside_imu: dict
+    sonar_early_rows: np.ndarray = np.zeros(0, np.int64)  # rows skipped as "skipped" above
 
 
 def median_dt(log: MissionLog) -> float:
@@ -69,11 +83,26 @@ def grid_log(
     dt = float(dt) if dt else median_dt(log)
     imu_t = log.imu["t"]
     t0 = float(imu_t[0])
-    last = [imu_t[-1] + dt]  # the last IMU sample controls one more step
-    for table in (log.compass, log.dvl, log.sonar):
+    last = [("imu.csv", float(imu_t[-1]) + dt)]  # the last IMU sample controls one more step
+    for fname, table in (
+        ("compass.csv", log.compass),
+        ("dvl.csv", log.dvl),
+        ("sonar.csv", log.sonar),
+    ):
         if table is not None and table["t"].size:
-            last.append(table["t"][-1])
-    n = int(_end_step(np.asarray(max(last)), t0, dt))
+            last.append((fname, float(table["t"][-1])))
+    fname, t_last = max(last, key=lambda item: item[1])
+    span = (t_last - t0) / dt
+    if not span <= MAX_STEPS:  # checked in float: also catches inf and int64 overflow
+        where = (log.path / fname) if log.path is not None else f"{log.name}: {fname}"
+        raise LogFormatError(
+            where,
+            f"the readings span {t_last - t0:.6g} s (from the first IMU sample at {t0!r} to "
+            f"{t_last!r}): {span:.3g} grid steps of dt = {dt:g} s, more than {MAX_STEPS}; "
+            "are all files on one clock and in seconds? (or set a larger filter.dt)",
+        )
+    n = int(_end_step(np.asarray(t_last), t0, dt))
+    early_limit = t0 - dt * (1 + _TOL)  # readings before this are skipped
     if steps is not None:
         if steps < n:
             raise ValueError(f"{log.name}: needs {n} steps, more than the requested {steps}")
@@ -100,7 +129,9 @@ def grid_log(
         if table is None or table["t"].size == 0:
             return values[1:], count[1:], 0
         v = np.stack([table[c] for c in cols], axis=1)
-        good = np.all(np.isfinite(v), axis=1)
+        early = table["t"] < early_limit
+        finite = np.all(np.isfinite(v), axis=1)
+        good = finite & ~early
         k = _end_step(table["t"][good], t0, dt)
         count = np.bincount(k, minlength=n + 1)
         for j, c in enumerate(cols):
@@ -111,7 +142,7 @@ def grid_log(
             else:
                 tot = np.bincount(k, v[good, j], minlength=n + 1)
                 values[:, j] = tot / np.maximum(count, 1)
-        return values[1:], count[1:], int(np.sum(~good))
+        return values[1:], count[1:], int(np.sum(~finite & ~early))
 
     compass, compass_count, nonfinite["compass"] = combine(
         log.compass, ("heading",), circular=("heading",)
@@ -122,13 +153,15 @@ def grid_log(
     if log.sonar is not None and log.sonar["t"].size:
         s = log.sonar
         z = np.stack([s["range"], s["bearing"]], axis=1)
-        good = np.all(np.isfinite(z), axis=1)
+        early = s["t"] < early_limit
+        finite = np.all(np.isfinite(z), axis=1)
+        good = finite & ~early
         rows = np.flatnonzero(good)
         k = _end_step(s["t"][rows], t0, dt)
         first = np.searchsorted(k, k, side="left")
         rank = np.arange(k.size) - first
         per_step = np.bincount(k, minlength=n + 1)
-        m = int(m_max) if m_max else max(1, int(per_step.max(initial=0)))
+        m = int(m_max) if m_max else min(AUTO_M_MAX, max(1, int(per_step.max(initial=0))))
         fits = rank < m
         sonar = np.zeros((n, m, 2))
         sonar_row = np.full((n, m), -1, np.int64)
@@ -140,14 +173,15 @@ def grid_log(
             sonar_id[k[fits] - 1, rank[fits]] = ids[rows[fits]]
         overflow = np.maximum(per_step[1:] - m, 0)
         dropped = rows[~fits]
-        nonfinite_rows = np.flatnonzero(~good)
+        nonfinite_rows = np.flatnonzero(~finite & ~early)
+        early_rows = np.flatnonzero(early)
     else:
         m = int(m_max) if m_max else 1
         sonar = np.zeros((n, m, 2))
         sonar_row = np.full((n, m), -1, np.int64)
         sonar_id = np.full((n, m), -1, np.int64)
         overflow = np.zeros(n, np.int64)
-        dropped = nonfinite_rows = np.zeros(0, np.int64)
+        dropped = nonfinite_rows = early_rows = np.zeros(0, np.int64)
     nonfinite["sonar"] = int(nonfinite_rows.size)
 
     inputs = StepInputs(
@@ -173,9 +207,10 @@ def grid_log(
         if table is not None and table["t"].size:
             before = int(np.sum(table["t"] < t0))
             after = int(np.sum(table["t"] > t_end))
+            skipped = int(np.sum(table["t"] < early_limit))
             if before or after:
-                outside[name] = {"before": before, "after": after}
-    info = GridInfo(t0, t, sonar_row, dropped, nonfinite_rows, nonfinite, outside)
+                outside[name] = {"before": before, "after": after, "skipped": skipped}
+    info = GridInfo(t0, t, sonar_row, dropped, nonfinite_rows, nonfinite, outside, early_rows)
     return inputs, info
 
 

@@ -95,6 +95,7 @@ def run_reference(
     noise,
     fej=False,
     nav_gate_prob=None,
+    nav_gate_streak=5,
 ):
     """Returns a list (length T) of dicts {"x": mean (5+2L,), "P": cov, "loglik": float,
     "landmark_ids": list of true ids in state order}, one per step after that step's updates.
@@ -102,7 +103,8 @@ def run_reference(
     fej: first-estimates Jacobians (motion Jacobian at the previous step's prediction; sonar
     Jacobians at this step's prediction and each landmark's initial estimate).
     nav_gate_prob: skip a compass or DVL reading whose own NIS exceeds the chi-square
-    quantile (1 or 2 dof) of this probability."""
+    quantile (1 or 2 dof) of this probability, unless the last nav_gate_streak readings of
+    that sensor all failed the gate (then it is taken until one passes)."""
     x = np.array(x0, dtype=np.float64).copy()
     P = np.array(P0, dtype=np.float64).copy()
     dt = np.asarray(dt, dtype=np.float64)
@@ -129,6 +131,7 @@ def run_reference(
     landmark_ids = []
     first_lm = []  # initial landmark estimates (fej)
     prior = x[:5].copy()  # the last prediction (fej)
+    streak = [0, 0]  # consecutive gate rejections: compass, DVL
     out = []
     T = dt.shape[0]
     M = sonar_range.shape[1] if sonar_range.ndim == 2 else 0
@@ -156,7 +159,15 @@ def run_reference(
         cc = int(compass_count[k])
         vc = int(dvl_count[k])
         if nav_gate_prob is not None:
-            cc, vc = _nav_gate(x, P, cc, vc, compass[k], dvl[k], r_heading, r_vel, nav_gate_prob)
+            had = (cc > 0, vc > 0)
+            forced = (streak[0] >= nav_gate_streak, streak[1] >= nav_gate_streak)
+            cc2, vc2 = _nav_gate(x, P, cc, vc, compass[k], dvl[k], r_heading, r_vel, nav_gate_prob)
+            passed = (cc2 > 0, vc2 > 0)
+            cc = cc if forced[0] else cc2
+            vc = vc if forced[1] else vc2
+            for i in range(2):
+                if had[i]:
+                    streak[i] = 0 if passed[i] else streak[i] + 1
         if cc > 0 or vc > 0:
             z_parts, h_parts, rows, r_diag = [], [], [], []
             wrap_mask = []

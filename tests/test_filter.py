@@ -991,3 +991,36 @@ def test_per_sensor_nis_is_each_sensors_own_innovation_statistic():
         np.testing.assert_allclose(outs.nis_dvl[k], nu_v @ np.linalg.solve(s_v, nu_v), 1e-9)
         assert outs.dof_compass[k] == 1 and outs.dof_dvl[k] == 2
     assert np.all(np.asarray(outs.nis_compass)[np.asarray(outs.dof_compass) == 0] == 0)
+
+
+def test_nav_gate_takes_a_persistent_shift_after_the_streak():
+    """A lasting 30-sigma DVL shift (a speed step the prediction missed): the first
+    nav_gate_streak readings are rejected, the following ones taken whatever their NIS until
+    the estimate has followed and they pass on their own; the reference does the same."""
+    ms = make_mission(2)
+    k = np.arange(T)
+    ms["dvl_count"] = np.ones(T, int)
+    ms["compass_count"] = np.where(k % 2 == 0, 1, 0)
+    ms["dvl"][20:] += 30 * np.asarray(PARAMS.noise.r_vel)
+    params = PARAMS._replace(
+        nav_gate_prob=jnp.asarray(1.0 - 1e-6), nav_gate_streak=jnp.asarray(3, jnp.int32)
+    )
+    _, (beliefs, outs) = scan_beliefs(params, belief0_for(ms), missions.to_inputs(ms))
+    refs = run_ref(ms, params, nav_gate_prob=1.0 - 1e-6, nav_gate_streak=3)
+    assert_matches_reference(beliefs, outs, refs)
+    dof_v = np.asarray(outs.dof_dvl)
+    assert np.all(dof_v[20:23] == 0) and dof_v[23] == 2  # three rejected, then taken
+    assert np.all(dof_v[:20] == 2)
+    streak = np.asarray(beliefs.nav_streak)[:, 1]
+    assert list(streak[19:24]) == [0, 1, 2, 3, 4]  # still failing the gate at step 23
+    # the estimate has followed to the new speed (without the streak it never would)
+    v_end = np.asarray(beliefs.mean)[-1, 3:5]
+    assert np.abs(v_end - ms["dvl"][-1]).max() < 0.15  # the shift is 0.6 m/s
+    locked, _ = F.run_filter(
+        params._replace(nav_gate_streak=jnp.asarray(10**6, jnp.int32)),
+        belief0_for(ms),
+        missions.to_inputs(ms),
+        association="known",
+    )
+    assert int(locked.counts.nav_rejected) == T - 20  # locked out: every later DVL rejected
+    assert np.abs(np.asarray(locked.mean)[3:5] - ms["dvl"][-1]).max() > 0.45

@@ -67,7 +67,7 @@ def test_multirate_readings_each_land_in_their_interval():
     np.testing.assert_array_equal(info.sonar_dropped_rows, [2])
     np.testing.assert_array_equal(info.sonar_row[2], [3, -1])
     # The early compass reading is reported; nothing comes after the IMU's last interval.
-    assert info.outside_imu == {"compass": {"before": 1, "after": 0}}
+    assert info.outside_imu == {"compass": {"before": 1, "after": 0, "skipped": 0}}
 
 
 def test_nonfinite_readings_are_skipped_and_counted():

@@ -98,6 +98,9 @@ def test_without_compass_and_with_fej(result):
     assert result.series.dof_compass.sum() > 0
     assert np.all(blind.series.dof_dvl == result.series.dof_dvl)
     assert not np.allclose(blind.missions["ate"], result.missions["ate"])
+    drawn = sweep(chunk=3, initial_error=True)  # filters start from a draw of the prior
+    assert np.all(np.isfinite(drawn.missions["ate"]))
+    assert not np.allclose(drawn.missions["dr_ate"], result.missions["dr_ate"])
     fej = sweep(chunk=3, jacobians="fej")
     assert np.all(np.isfinite(fej.missions["ate"])) and np.all(fej.missions["status"] == 0)
     assert not np.allclose(fej.series.nees, result.series.nees)
