@@ -22,6 +22,7 @@ the upper bound for the rest of the mission (none if it never settles there).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -54,7 +55,14 @@ INITIAL_STD = (0.1, 0.1, np.deg2rad(1.0), 0.05, 0.05)
 
 
 def key_of(row: dict) -> tuple:
-    return (row["scenario"], row["sensors"], row["compass"], row["jacobians"], row["noise"])
+    return (
+        row["scenario"],
+        row["sensors"],
+        row["compass"],
+        row["jacobians"],
+        row["noise"],
+        row.get("gyro_scale", 1.0),
+    )
 
 
 def optimistic_from(t: np.ndarray, anees: np.ndarray, hi: float, window_s: float = 30.0):
@@ -86,8 +94,11 @@ def matched_params(cfg: sim.SimConfig):
     return p._replace(noise=noise)
 
 
-def run_setting(scenario, sensors, compass, jacobians, missions, seed, noise) -> dict:
+def run_setting(
+    scenario, sensors, compass, jacobians, missions, seed, noise, gyro_scale=1.0
+) -> dict:
     cfg = sim.SimConfig(clutter_rate=0.0, realistic=sensors == "realistic")
+    cfg = dataclasses.replace(cfg, sigma_gyro=cfg.sigma_gyro * gyro_scale)
     params = matched_params(cfg) if noise == "matched" else default_params(jnp.float64)
     n_max = 8 * (-(-sim.n_landmarks(scenario, cfg) // 8))
     t0 = time.perf_counter()
@@ -135,6 +146,7 @@ def run_setting(scenario, sensors, compass, jacobians, missions, seed, noise) ->
         "compass": compass,
         "jacobians": jacobians,
         "noise": noise,
+        "gyro_scale": gyro_scale,
         "process_noise": {k: np.asarray(v).tolist() for k, v in params.noise._asdict().items()},
         "missions": missions,
         "seed": seed,
@@ -160,7 +172,7 @@ def run_setting(scenario, sensors, compass, jacobians, missions, seed, noise) ->
 
 def table(rows: list[dict]) -> str:
     lines = [
-        "| scenario | sensors | compass | Jacobians | process noise | ANEES (95% bounds) | "
+        "| scenario | sensors | compass | Jacobians | gyro noise | ANEES (95% bounds) | "
         "steps inside | optimistic from | NIS/dof sonar | compass | DVL | ATE median [m] |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -174,7 +186,8 @@ def table(rows: list[dict]) -> str:
         opt = "never" if opt is None else f"{opt:.0f} s of {r['duration_s']:.0f}"
         lines.append(
             f"| {r['scenario']} | {r['sensors']} | {'yes' if r['compass'] else 'no'} | "
-            f"{r['jacobians']} | {r['noise']} | {r['anees_mean']:.2f} ({lo:.2f}–{hi:.2f}) | "
+            f"{r['jacobians']} | x{r.get('gyro_scale', 1.0):g} | "
+            f"{r['anees_mean']:.2f} ({lo:.2f}–{hi:.2f}) | "
             f"{100 * r['nees_fraction_inside']:.0f}% | {opt} | {nis(r['nis']['sonar'])} | "
             f"{nis(r['nis']['compass'])} | {nis(r['nis']['dvl'])} | {r['ate_median']:.2f} |"
         )
@@ -187,7 +200,11 @@ def figure(rows: list[dict], scenario: str, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    mine = [r for r in rows if r["scenario"] == scenario and r["noise"] == "matched"]
+    mine = [
+        r
+        for r in rows
+        if r["scenario"] == scenario and r["noise"] == "matched" and r.get("gyro_scale", 1) == 1
+    ]
     if not mine:
         return
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
@@ -210,12 +227,48 @@ def figure(rows: list[dict], scenario: str, path: Path) -> None:
     plt.close(fig)
 
 
+def heading_figure(rows: list[dict], path: Path) -> None:
+    """ANEES over time of the inflated-gyro, no-compass runs: standard EKF against FEJ."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mine = [r for r in rows if r.get("gyro_scale", 1.0) != 1.0]
+    scenarios = sorted({r["scenario"] for r in mine}, key=sim.SCENARIOS.index)
+    if not scenarios:
+        return
+    fig, axes = plt.subplots(1, len(scenarios), figsize=(5 * len(scenarios), 4), squeeze=False)
+    for ax, sc in zip(axes[0], scenarios, strict=True):
+        for r in (r for r in mine if r["scenario"] == sc):
+            ax.semilogy(r["t"], r["anees"], lw=1, label=r["jacobians"])
+        lo, hi = next(r["anees_bounds_95"] for r in mine if r["scenario"] == sc)
+        ax.axhline(lo, color="k", ls=":", lw=0.8)
+        ax.axhline(hi, color="k", ls=":", lw=0.8, label="95% bounds")
+        g = next(r["gyro_scale"] for r in mine if r["scenario"] == sc)
+        ax.set_title(f"{sc}, no compass, gyro noise x{g:g}")
+        ax.set_xlabel("time [s]")
+        ax.legend(fontsize=8)
+    axes[0][0].set_ylabel("average pose NEES (3 dof)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--missions", type=int, default=50)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS), choices=sim.SCENARIOS)
     ap.add_argument("--noise", default="matched", choices=("matched", "default"))
+    ap.add_argument(
+        "--gyro-scale",
+        type=float,
+        default=None,
+        help="only the no-compass settings (standard and FEJ), with the simulator's gyro noise "
+        "times this: heading uncertainty grows faster, where Bailey et al. found EKF-SLAM "
+        "turns optimistic",
+    )
     ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
@@ -226,9 +279,12 @@ def main() -> None:
     plan = [
         (sc, *st) for group in (SETTINGS, FEJ_SETTINGS) for sc in args.scenarios for st in group
     ]
+    scale = 1.0 if args.gyro_scale is None else args.gyro_scale
+    if args.gyro_scale is not None:
+        plan = [(sc, "nominal", False, j) for sc in args.scenarios for j in ("standard", "fej")]
     for scenario, sensors, compass, jacobians in plan:
         row = run_setting(
-            scenario, sensors, compass, jacobians, args.missions, args.seed, args.noise
+            scenario, sensors, compass, jacobians, args.missions, args.seed, args.noise, scale
         )
         rows = [r for r in rows if key_of(r) != key_of(row)] + [row]
         rows.sort(key=lambda r: (sim.SCENARIOS.index(r["scenario"]), key_of(r)[1:]))
@@ -236,7 +292,10 @@ def main() -> None:
         tmp.write_text(json.dumps({"rows": rows}))
         tmp.replace(out)
         print(table([row]).splitlines()[-1], f"({row['seconds']:.0f} s)", flush=True)
-        figure(rows, scenario, out.with_name(f"consistency_{scenario}.png"))
+        if args.gyro_scale is None:
+            figure(rows, scenario, out.with_name(f"consistency_{scenario}.png"))
+        else:
+            heading_figure(rows, out.with_name("consistency_heading.png"))
     print(table(rows))
 
 
