@@ -269,6 +269,9 @@ def main() -> None:
         "times this: heading uncertainty grows faster, where Bailey et al. found EKF-SLAM "
         "turns optimistic",
     )
+    ap.add_argument(
+        "--jacobians", nargs="+", default=None, choices=("standard", "fej"), help="only these"
+    )
     ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
@@ -282,6 +285,8 @@ def main() -> None:
     scale = 1.0 if args.gyro_scale is None else args.gyro_scale
     if args.gyro_scale is not None:
         plan = [(sc, "nominal", False, j) for sc in args.scenarios for j in ("standard", "fej")]
+    if args.jacobians is not None:
+        plan = [p for p in plan if p[3] in args.jacobians]
     for scenario, sensors, compass, jacobians in plan:
         row = run_setting(
             scenario, sensors, compass, jacobians, args.missions, args.seed, args.noise, scale
