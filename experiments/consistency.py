@@ -207,7 +207,7 @@ def figure(rows: list[dict], scenario: str, path: Path) -> None:
     ]
     if not mine:
         return
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))  # realistic NEES is orders larger
     for ax, sensors in zip(axes, ("nominal", "realistic"), strict=True):
         for r in mine:
             if r["sensors"] != sensors:
@@ -221,7 +221,7 @@ def figure(rows: list[dict], scenario: str, path: Path) -> None:
         ax.set_title(f"{scenario}, {sensors} sensors ({mine[0]['missions']} missions)")
         ax.set_xlabel("time [s]")
         ax.legend(fontsize=8)
-    axes[0].set_ylabel("average pose NEES (3 dof)")
+        ax.set_ylabel("average pose NEES (3 dof)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -273,11 +273,18 @@ def main() -> None:
         "--jacobians", nargs="+", default=None, choices=("standard", "fej"), help="only these"
     )
     ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
+    ap.add_argument("--replot", action="store_true", help="redraw the figures of --out, no runs")
     args = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = json.loads(out.read_text())["rows"] if out.exists() else []
+    if args.replot:
+        for scenario in args.scenarios:
+            figure(rows, scenario, out.with_name(f"consistency_{scenario}.png"))
+        heading_figure(rows, out.with_name("consistency_heading.png"))
+        print(table(rows))
+        return
     # every scenario's sensor settings first, FEJ after: an interrupted run has the most rows
     plan = [
         (sc, *st) for group in (SETTINGS, FEJ_SETTINGS) for sc in args.scenarios for st in group

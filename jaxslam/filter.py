@@ -108,7 +108,7 @@ class Belief(NamedTuple):
     counts: Counters
     nav_streak: Int[Array, " 2"]  # consecutive nav-gate rejections (compass, DVL)
     # First estimates (FEJ-EKF, Huang et al. 2008), used only with jacobians="fej": the
-    # pose predicted at the last step, x(k|k-1), and each landmark's initial position.
+    # pose predicted at the last real step, x(k|k-1), and each landmark's initial position.
     prior_pose: Float[Array, " 5"]
     first_landmarks: Float[Array, "N 2"]
 
@@ -255,12 +255,19 @@ def predict(
 ) -> Belief:
     """Eq. (2): propagate the pose; touches the pose block and pose-map cross-covariances only.
 
-    ``jacobians="fej"`` evaluates the motion Jacobian at the pose's first estimate, the
-    prediction of the previous step ``x(k|k-1)``, instead of the updated ``x(k|k)``.
+    ``jacobians="fej"`` takes the heading column of the position rows from the first
+    estimates, ``J (p(k+1|k) - p(k|k-1))`` with J the 90-degree rotation, instead of
+    ``J (p(k+1|k) - p(k|k))``: so the products of the Jacobians keep the direction of a
+    global rotation unobservable, as it is (Huang, Mourikis and Roumeliotis 2008).
     """
     pose = belief.mean[:5]
-    at = belief.prior_pose if jacobians == "fej" else pose
-    f = models.motion_jacobian(at, control, dt)
+    f = models.motion_jacobian(pose, control, dt)
+    new_pose = models.motion(pose, control, dt)
+    if jacobians == "fej":
+        d = new_pose[0:2] - belief.prior_pose[0:2]
+        fej_col = jnp.stack([-d[1], d[0]])
+        # a padding step (dt = 0) stays the identity
+        f = f.at[0:2, 2].set(jnp.where(dt > 0, fej_col, f[0:2, 2]))
     q = models.process_noise_cov(noise.q_xy, noise.q_phi, noise.q_v, dt)
     cov = belief.cov
     p_pp = f @ cov[:5, :5] @ f.T + q
@@ -270,7 +277,7 @@ def predict(
     # several times a step (measured 300 us against 6 us at n = 517).
     rows = jnp.concatenate([0.5 * (p_pp + p_pp.T), p_pm], axis=1)
     cov = cov.at[:5, :].set(rows).at[5:, :5].set(p_pm.T)
-    mean = _wrap_heading(belief.mean.at[:5].set(models.motion(pose, control, dt)))
+    mean = _wrap_heading(belief.mean.at[:5].set(new_pose))
     # padding steps (dt = 0) keep the last real prediction as the first estimate
     prior = jnp.where(dt > 0, mean[:5], belief.prior_pose)
     return belief._replace(mean=mean, cov=cov, t=belief.t + dt, prior_pose=prior)
@@ -595,8 +602,9 @@ def step(
     """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks.
 
     ``jacobians``: ``"standard"`` (EKF, at the current estimate) or ``"fej"`` (first-estimates
-    Jacobians, Huang, Mourikis and Roumeliotis 2008: motion at ``x(k|k-1)``, sonar at the
-    predicted pose and each landmark's initial estimate).
+    Jacobians, Huang, Mourikis and Roumeliotis 2008: the motion Jacobian's heading column from
+    the predicted positions, see :func:`predict`; sonar Jacobians at the predicted pose and
+    each landmark's initial estimate).
     """
     belief, out, _ = _step(params, belief, inputs, association, None, jacobians)
     return belief, out

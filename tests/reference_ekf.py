@@ -100,8 +100,9 @@ def run_reference(
     """Returns a list (length T) of dicts {"x": mean (5+2L,), "P": cov, "loglik": float,
     "landmark_ids": list of true ids in state order}, one per step after that step's updates.
 
-    fej: first-estimates Jacobians (motion Jacobian at the previous step's prediction; sonar
-    Jacobians at this step's prediction and each landmark's initial estimate).
+    fej: first-estimates Jacobians (the motion Jacobian's heading column J (p(k+1|k) -
+    p(k|k-1)) from the predicted positions; sonar Jacobians at this step's prediction and each
+    landmark's initial estimate).
     nav_gate_prob: skip a compass or DVL reading whose own NIS exceeds the chi-square
     quantile (1 or 2 dof) of this probability, unless the last nav_gate_streak readings of
     that sensor all failed the gate (then it is taken until one passes)."""
@@ -143,10 +144,11 @@ def run_reference(
         dtk = float(dt[k])
         uk = (float(u[k, 0]), float(u[k, 1]), float(u[k, 2]))
         pose_new, F = predict_pose(x[:5], dtk, *uk)
-        if fej:
-            _, F = predict_pose(prior, dtk, *uk)
-            if dtk > 0:
-                prior = wrapped(pose_new)
+        if fej and dtk > 0:
+            # heading column from the predicted positions: J (p(k+1|k) - p(k|k-1))
+            F[0, 2] = -(pose_new[1] - prior[1])
+            F[1, 2] = pose_new[0] - prior[0]
+            prior = wrapped(pose_new)
         F_full = np.eye(n)
         F_full[:5, :5] = F
         Q_full = np.zeros((n, n))

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from jaxslam import filter as F
+from jaxslam import models
 from jaxslam.association import Assoc
 from jaxslam.filter import RESULTS
 from tests import missions
@@ -1024,3 +1025,30 @@ def test_nav_gate_takes_a_persistent_shift_after_the_streak():
     )
     assert int(locked.counts.nav_rejected) == T - 20  # locked out: every later DVL rejected
     assert np.abs(np.asarray(locked.mean)[3:5] - ms["dvl"][-1]).max() > 0.45
+
+
+def test_fej_prediction_keeps_a_global_rotation_unobservable():
+    """The FEJ property itself (Huang et al. 2008), independent of the reference: with P the
+    outer product of the rotation direction N = [J p, 1, 0, 0] at the first estimate p(k|k-1)
+    and no process noise, the FEJ prediction gives the rotation direction at p(k+1|k); the
+    standard EKF, linearised at p(k|k), does not once an update has moved the estimate."""
+    jmat = np.array([[0.0, -1.0], [1.0, 0.0]])
+    prior = np.array([2.0, -1.0, 0.4, 1.0, 0.2])  # x(k|k-1)
+    updated = prior + np.array([0.3, -0.2, 0.05, 0.1, -0.05])  # x(k|k), after updates
+    n_k = np.concatenate([jmat @ prior[:2], [1.0, 0.0, 0.0]])
+    b = F.init_belief(updated, np.zeros(5), 2)
+    b = b._replace(cov=b.cov.at[:5, :5].set(np.outer(n_k, n_k)), prior_pose=jnp.asarray(prior))
+    noise = PARAMS.noise._replace(q_xy=jnp.zeros(2), q_phi=jnp.asarray(0.0), q_v=jnp.zeros(2))
+    u, dt = jnp.asarray([0.1, -0.05, 0.2]), jnp.asarray(0.5)
+    for jac, holds in (("fej", True), ("standard", False)):
+        nb = F.predict(noise, b, u, dt, jacobians=jac)
+        n_next = np.concatenate([jmat @ np.asarray(nb.mean[:2]), [1.0, 0.0, 0.0]])
+        same = np.allclose(np.asarray(nb.cov[:5, :5]), np.outer(n_next, n_next), atol=1e-12)
+        assert same == holds, jac
+        np.testing.assert_allclose(np.asarray(nb.prior_pose), np.asarray(nb.mean[:5]))
+    # and the FEJ sonar Jacobians annihilate the rotation direction of pose and landmark
+    lm = np.array([8.0, 3.0])
+    h_pose, h_lm = (np.asarray(a) for a in models.sonar_jacobians(prior[:3], lm))
+    np.testing.assert_allclose(
+        h_pose @ np.concatenate([jmat @ prior[:2], [1.0]]) + h_lm @ (jmat @ lm), 0, atol=1e-12
+    )
