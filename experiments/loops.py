@@ -162,6 +162,7 @@ def run(
     scenarios=sim.SCENARIOS,
     sensors=("nominal", "realistic"),
     on_row=None,
+    progress_dir: Path | None = None,
 ) -> dict:
     params = default_params(jnp.float64)._replace(tentative_window=jnp.asarray(15.0))
     settings = {k: float(v) for k, v in lc.default_detector()._asdict().items() if k != "rules"}
@@ -175,7 +176,22 @@ def run(
             counts = {v: np.zeros(3, int) for v in VARIANTS}  # tp, fp, fn
             detections = {v: [] for v in VARIANTS}
             n_events = []
-            for start in range(0, missions, chunk):
+            # progress after every chunk, so that an interrupted run continues where it was
+            job = {"scenario": scenario, "realistic": realistic, "missions": missions}
+            job.update(chunk=chunk, seed=seed, n_max=n_max)
+            saved = None
+            if progress_dir is not None:
+                saved = progress_dir / f".loops_progress_{scenario}_{int(realistic)}.json"
+            first = 0
+            if saved is not None and saved.is_file():
+                state = json.loads(saved.read_text())
+                if state["job"] == job:
+                    first = state["next"]
+                    counts = {v: np.asarray(c, int) for v, c in state["counts"].items()}
+                    detections, n_events = state["detections"], state["n_events"]
+                    t0 -= state["seconds"]
+                    print(f"  {scenario}: resuming at mission {first}", flush=True)
+            for start in range(first, missions, chunk):
                 idx = np.arange(start, min(missions, start + chunk))
                 keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
                 batch = sim.simulate_batch(keys, scenario, cfg)
@@ -190,6 +206,19 @@ def run(
                     counts[name] += c[name]
                     detections[name] += d[name]
                 n_events += e
+                print(f"  {scenario}: {idx[-1] + 1}/{missions} missions", flush=True)
+                if saved is not None:
+                    state = {
+                        "job": job,
+                        "next": int(idx[-1] + 1),
+                        "counts": {v: c.tolist() for v, c in counts.items()},
+                        "detections": {v: [int(x) for x in d] for v, d in detections.items()},
+                        "n_events": [int(x) for x in n_events],
+                        "seconds": time.perf_counter() - t0,
+                    }
+                    tmp = saved.with_suffix(".tmp")
+                    tmp.write_text(json.dumps(state))
+                    tmp.replace(saved)
             for name in VARIANTS:
                 tp, fp, fn = counts[name]
                 row = {
@@ -210,6 +239,8 @@ def run(
                 print(json.dumps(row), flush=True)
             if on_row is not None:  # after every scenario: an interruption loses nothing
                 on_row({"settings": settings, "association": "icnn", "rows": rows})
+            if saved is not None:
+                saved.unlink(missing_ok=True)
     return {"settings": settings, "association": "icnn", "rows": rows}
 
 
@@ -296,7 +327,14 @@ def main(argv=None) -> None:
         tmp.replace(path)
 
     results = run(
-        args.missions, args.chunk, args.n_max, args.seed, args.scenarios, args.sensors, on_row=save
+        args.missions,
+        args.chunk,
+        args.n_max,
+        args.seed,
+        args.scenarios,
+        args.sensors,
+        on_row=save,
+        progress_dir=out,
     )
     results = {**results, "rows": kept + results["rows"]}
     figure(results, out / "loops.png")
