@@ -65,7 +65,10 @@ def interrupt_when(args, env, cwd, ready, sig):
     return proc
 
 
-MC = ["montecarlo", "--scenario", "one_loop", "--missions", "8", "--chunk", "1", "--seed", "4"]
+# many short chunks: however slow the machine is to deliver the signal, the run is still going
+MISSIONS = 32
+MC = ["montecarlo", "--scenario", "one_loop", "--missions", str(MISSIONS), "--chunk", "1"]
+MC += ["--seed", "4"]
 
 
 @pytest.fixture(scope="module")
@@ -89,10 +92,10 @@ def test_montecarlo_killed_and_resumed_equals_an_uninterrupted_run(
     args = [*MC, "--config", "small.json", "--out", "out"]
     checkpoint = tmp_path / ".out.checkpoint.npz"
     proc = interrupt_when(args, env, tmp_path, checkpoint.exists, sig)
-    assert proc.returncode == (-9 if sig == signal.SIGKILL else 130), proc.stderr
+    assert proc.returncode == (-9 if sig == signal.SIGKILL else 130), (proc.returncode, proc.stderr)
     assert not (tmp_path / "out").exists()  # nothing half-written
     with np.load(checkpoint) as z:
-        assert 1 <= int(z["done"]) < 8  # interrupted part-way, progress kept
+        assert 1 <= int(z["done"]) < MISSIONS  # interrupted part-way, progress kept
 
     again = jaxslam(args, env, tmp_path)  # without --resume: refused, checkpoint kept
     assert again.returncode == 2 and "--resume" in again.stderr and checkpoint.exists()
