@@ -255,6 +255,31 @@ def heading_figure(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def write_tables() -> str:
+    """The table of every row in experiments/results/consistency*.json, written between the
+    ``<!-- consistency-table -->`` markers of README.md and docs/reliability.md."""
+    rows = []
+    for path in sorted(RESULTS.glob("consistency*.json")):
+        rows += json.loads(path.read_text())["rows"]
+    rows.sort(
+        key=lambda r: (
+            sim.SCENARIOS.index(r["scenario"]),
+            r.get("gyro_scale", 1.0),
+            r["sensors"] != "nominal",
+            not r["compass"],
+            r["jacobians"] != "standard",
+        )
+    )
+    text = table(rows)
+    start, end = "<!-- consistency-table -->", "<!-- /consistency-table -->"
+    for doc in (ROOT / "README.md", ROOT / "docs" / "reliability.md"):
+        s = doc.read_text()
+        if start in s and end in s:
+            head, rest = s.split(start, 1)
+            doc.write_text(head + start + "\n" + text + "\n" + end + rest.split(end, 1)[1])
+    return text
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--missions", type=int, default=50)
@@ -274,7 +299,15 @@ def main() -> None:
     )
     ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
     ap.add_argument("--replot", action="store_true", help="redraw the figures of --out, no runs")
+    ap.add_argument(
+        "--tables",
+        action="store_true",
+        help="only write the table of all results into README.md and docs/reliability.md",
+    )
     args = ap.parse_args()
+    if args.tables:
+        print(write_tables())
+        return
     jax.config.update("jax_enable_x64", True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
