@@ -20,10 +20,11 @@ demo: $(BIN)/.installed
 paper: $(BIN)/.installed
 	$(BIN)/python experiments/paper.py --size full
 
-# The noise-fit tests compile large programs: a process of their own keeps XLA's compiler
-# within memory (it aborted once sharing a process with the whole suite).
+# The noise-fit and Monte-Carlo tests compile large programs: processes of their own keep
+# XLA's compiler within memory (it aborted when they shared one with the whole suite).
 test: $(BIN)/.installed lint
-	$(BIN)/python -m pytest -q --ignore=tests/test_tuning_cli.py
+	$(BIN)/python -m pytest -q --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
+	$(BIN)/python -m pytest -q tests/test_montecarlo.py
 	$(BIN)/python -m pytest -q tests/test_tuning_cli.py
 
 lint: $(BIN)/.installed
