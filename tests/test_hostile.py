@@ -451,7 +451,8 @@ def test_readings_long_before_the_imu_are_skipped_and_counted(base, capsys):
     status = [r.split(",")[-1] for r in (out / "associations.csv").read_text().splitlines()[1:]]
     assert status.count("before_imu") == len(early) and len(status) == len(changed.sonar["t"])
     # Dead reckoning is unaffected by the stale 9 m/s DVL readings and heading 2 rad.
-    base_report = strict_json((base / "out" / "tiny" / "report.json").read_text())
+    # (against a run of its own: base / "out" is rewritten by the random-config tests)
+    base_report, _, _ = run_log(capsys, base, "plain", tiny_log())
     assert report["dead_reckoning"]["ate_rmse"] == pytest.approx(
         base_report["dead_reckoning"]["ate_rmse"], rel=0.05
     )
