@@ -28,7 +28,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxslam import loop_closure, models
-from jaxslam.association import Assoc, associate, gate
+from jaxslam.association import Assoc, associate, chi2_2dof, gate
 
 # ---------------------------------------------------------------------------------------------
 # Pytrees
@@ -392,8 +392,7 @@ def _skipped(mean, cov) -> _Update:
 def chi2_quantile_1_2(prob: Array, dof: Array) -> Array:
     """The chi-square quantile for 1 or 2 degrees of freedom (``prob = 1`` gives inf)."""
     one = jax.scipy.special.ndtri(0.5 * (1.0 + prob)) ** 2
-    two = -2.0 * jnp.log1p(-prob)
-    return jnp.where(dof >= 2, two, one)
+    return jnp.where(dof >= 2, chi2_2dof(prob), one)
 
 
 def _nav_gate(cov_nav, r_diag, innovation, mask, prob):
@@ -414,7 +413,7 @@ def _nav_gate(cov_nav, r_diag, innovation, mask, prob):
     # NaN (e.g. zero noise and zero variance) is let through: the update then flags it
     ok_c = ~(nis_c > chi2_quantile_1_2(prob, 1))
     ok_v = ~(nis_v > chi2_quantile_1_2(prob, dof_v))
-    return jnp.stack([ok_c, ok_v]), nis_c, jnp.where(dof_v > 0, nis_v, 0.0), dof_v
+    return jnp.stack([ok_c, ok_v]), nis_c, jnp.where(dof_v > 0, nis_v, 0.0)
 
 
 def update_nav(
@@ -440,7 +439,7 @@ def update_nav(
     r_diag = r * r / counts
     z = jnp.where(mask, z, 0.0)
     innovation = models.nav_residual(z, models.nav(belief.mean[:5]))
-    passes, nis_c, nis_v, _ = _nav_gate(belief.cov[2:5, 2:5], r_diag, innovation, mask, gate_prob)
+    passes, nis_c, nis_v = _nav_gate(belief.cov[2:5, 2:5], r_diag, innovation, mask, gate_prob)
     # a sensor whose last gate_streak readings all failed is taken until one passes again
     taken = passes | (belief.nav_streak >= gate_streak)
     keep = mask & jnp.stack([taken[0], taken[1], taken[1]])
