@@ -298,6 +298,9 @@ def main() -> None:
         "--jacobians", nargs="+", default=None, choices=("standard", "fej"), help="only these"
     )
     ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
+    ap.add_argument(
+        "--missing", action="store_true", help="skip the settings --out already has a row for"
+    )
     ap.add_argument("--replot", action="store_true", help="redraw the figures of --out, no runs")
     ap.add_argument(
         "--tables",
@@ -327,6 +330,10 @@ def main() -> None:
         plan = [(sc, "nominal", False, j) for sc in args.scenarios for j in ("standard", "fej")]
     if args.jacobians is not None:
         plan = [p for p in plan if p[3] in args.jacobians]
+    if args.missing:
+        done = {key_of(r) for r in rows}
+        plan = [p for p in plan if (*p, args.noise, scale) not in done]
+    print(f"{len(plan)} settings to run: " + "; ".join(" ".join(map(str, p)) for p in plan))
     for scenario, sensors, compass, jacobians in plan:
         row = run_setting(
             scenario, sensors, compass, jacobians, args.missions, args.seed, args.noise, scale

@@ -4,6 +4,9 @@ of ``make demo``).
     python experiments/paper.py --size demo --out demo          # a few minutes on a laptop CPU
     python experiments/paper.py --size full                     # experiments/results/paper/
 
+Progress is saved after every step and every Monte-Carlo chunk of 20 missions
+(``OUT/.paper_progress.json``): after an interruption the same command carries on.
+
 - Fig. 2 analogue: a simulated no_loop mission (``jaxslam simulate`` + ``jaxslam run``): true
   path green, estimate black, true landmarks blue *, estimated landmarks red + with 95 %
   ellipses; no detection expected.
@@ -32,6 +35,7 @@ import shutil
 import sys
 import time
 import warnings
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -213,57 +217,101 @@ def never_detect() -> lc.DetectorParams:
     return lc.default_detector(jnp.float64)._replace(dt1=jnp.asarray(jnp.inf))
 
 
-def monte_carlo(scenario: str, missions: int, realistic: bool, seed: int) -> dict:
+ERROR_KEYS = ("ate", "final_error", "pose_trace_final", "pose_trace_mean")
+RUNS = ("slam", "dead_reckoning", "ignore_old_reobservations")
+
+
+def monte_carlo(
+    scenario: str,
+    missions: int,
+    realistic: bool,
+    seed: int,
+    chunk: int = 20,
+    state: dict | None = None,
+    save=None,
+    max_duration: float | None = None,
+) -> dict:
+    """SLAM, dead reckoning and ignore-old-landmarks runs on ``missions`` missions, ``chunk``
+    at a time (memory stays bounded whatever the count). After every chunk ``save(state)`` is
+    called with the sums so far; passing that ``state`` back resumes after its last chunk.
+    Mission i is drawn from ``fold_in(key(seed), i)`` whatever the chunking; ``max_duration``
+    cuts the scenario (tests)."""
     cfg = config_mod.load(None)
     params = params_of(cfg)
-    sc = sim.SimConfig(realistic=realistic)
+    sc = sim.SimConfig(realistic=realistic, max_duration=max_duration)
     n_max = auto_n_max(scenario, sc)
     mode = batching.resolve("auto", n_max)
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(np.arange(missions))
-    batch = sim.simulate_batch(keys, scenario, sc)
     std = jnp.asarray(INITIAL_STD)
-    b0 = jax.vmap(lambda p: filt.init_belief(p, std, n_max))(batch.initial_pose)
-    t0 = time.perf_counter()
-    _, out = runner.run_batch(params, b0, batch.inputs, "icnn", mode)
-    dr0 = jax.vmap(lambda p: filt.init_belief(p, std, 1))(batch.initial_pose)
-    _, dr = runner.run_batch(params, dr0, filt.no_sonar(batch.inputs), "icnn", "vmap")
     gate = never_detect()
+    det = cfg["detector"]
+    settings = detector_settings(cfg)
 
     def ignore_old(b, inp):
         return filt.run_filter(params, b, inp, association="icnn", loop_gate=gate)
 
-    _, ign = batching.over_missions(ignore_old, mode)(b0, batch.inputs)
-    seconds = time.perf_counter() - t0
-    truth = np.asarray(batch.true_pose)[..., :2]
-
-    def errors(o):
-        e = np.hypot(*(np.asarray(o.pose)[..., :2] - truth).transpose(2, 0, 1))
-        trace = np.asarray(o.pose_cov[..., 0, 0] + o.pose_cov[..., 1, 1])
-        return {
-            "ate": float(np.mean(np.sqrt(np.mean(e**2, axis=1)))),
-            "final_error": float(np.mean(e[:, -1])),
-            "pose_trace_final": float(np.mean(trace[:, -1])),
-            "pose_trace_mean": float(np.mean(trace)),
+    ignore_old_batch = batching.over_missions(ignore_old, mode)
+    if state is None:
+        state = {
+            "next": 0,
+            "seconds": 0.0,
+            "sums": {r: [0.0] * len(ERROR_KEYS) for r in RUNS},
+            "counts": None,
+            "detections": None,
         }
-
-    result = {
+    for first in range(state["next"], missions, chunk):
+        idx = np.arange(first, min(missions, first + chunk))
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
+        batch = sim.simulate_batch(keys, scenario, sc)
+        b0 = jax.vmap(lambda p: filt.init_belief(p, std, n_max))(batch.initial_pose)
+        t0 = time.perf_counter()
+        _, out = runner.run_batch(params, b0, batch.inputs, "icnn", mode)
+        dr0 = jax.vmap(lambda p: filt.init_belief(p, std, 1))(batch.initial_pose)
+        _, dr = runner.run_batch(params, dr0, filt.no_sonar(batch.inputs), "icnn", "vmap")
+        _, ign = ignore_old_batch(b0, batch.inputs)
+        state["seconds"] += time.perf_counter() - t0
+        truth = np.asarray(batch.true_pose)[..., :2]
+        for name, o in zip(RUNS, (out, dr, ign), strict=True):
+            e = np.hypot(*(np.asarray(o.pose)[..., :2] - truth).transpose(2, 0, 1))
+            trace = np.asarray(o.pose_cov[..., 0, 0] + o.pose_cov[..., 1, 1])
+            per_mission = (
+                np.sqrt(np.mean(e**2, axis=1)),
+                e[:, -1],
+                trace[:, -1],
+                np.mean(trace, axis=1),
+            )
+            state["sums"][name] = [
+                float(a + np.sum(b)) for a, b in zip(state["sums"][name], per_mission, strict=True)
+            ]
+        # the detector on the SLAM run's outputs (no re-run), against the same truth
+        counts, detections, _ = score_variants(batch, out, sc, n_max, settings, tol=det["tol"])
+        if state["counts"] is None:
+            state["counts"] = {v: [0, 0, 0] for v in counts}
+            state["detections"] = {v: 0 for v in counts}
+        for v in counts:
+            total = zip(state["counts"][v], counts[v], strict=True)
+            state["counts"][v] = [int(a + b) for a, b in total]
+            state["detections"][v] += int(sum(detections[v]))
+        state["next"] = int(idx[-1] + 1)
+        print(f"[paper] monte_carlo {scenario}: {state['next']}/{missions} missions", flush=True)
+        if save is not None:
+            save(state)
+    return {
         "scenario": scenario,
         "realistic": realistic,
         "missions": missions,
-        "seconds_filtering": seconds,
-        "slam": errors(out),
-        "dead_reckoning": errors(dr),
-        "ignore_old_reobservations": errors(ign),
+        "seconds_filtering": state["seconds"],
+        **{
+            name: {k: v / missions for k, v in zip(ERROR_KEYS, state["sums"][name], strict=True)}
+            for name in RUNS
+        },
+        "detectors": {
+            name: {
+                "detections_per_mission": state["detections"][name] / missions,
+                **rates(*c),
+            }
+            for name, c in state["counts"].items()
+        },
     }
-    # the detector on the SLAM run's outputs (no re-run), against the same truth
-    det = cfg["detector"]
-    settings = detector_settings(cfg)
-    counts, detections, _ = score_variants(batch, out, sc, n_max, settings, tol=det["tol"])
-    result["detectors"] = {
-        name: {"detections_per_mission": sum(detections[name]) / missions, **rates(*c)}
-        for name, c in counts.items()
-    }
-    return result
 
 
 # ---------------------------------------------------------------------------------------------
@@ -439,29 +487,64 @@ def main(argv=None) -> None:
     out = Path(args.out or ROOT / "experiments" / "results" / "paper")
     (out / "work").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    res: dict = {"size": args.size, "missions": missions}
-    steps = (
+    # progress after every step (and every Monte-Carlo chunk): the same command resumes
+    job = {"size": args.size, "missions": missions, "seed": args.seed}
+    saved = out / ".paper_progress.json"
+    progress = {"job": job, "done": {}, "partial": {}, "seconds": 0.0}
+    if saved.is_file():
+        try:
+            earlier = json.loads(saved.read_text())
+        except ValueError:
+            earlier = None
+        if earlier is not None and earlier.get("job") == job:
+            progress = earlier
+            t0 -= progress["seconds"]
+            print(f"[paper] resuming: {', '.join(progress['done']) or 'nothing'} done", flush=True)
+
+    def save() -> None:
+        progress["seconds"] = time.perf_counter() - t0
+        tmp = saved.with_suffix(".tmp")
+        tmp.write_text(json.dumps(progress))
+        tmp.replace(saved)
+
+    def mc(scenario: str) -> dict:
+        key = f"monte_carlo/{scenario}"
+
+        def keep(state):
+            progress["partial"][key] = state
+            save()
+
+        state = progress["partial"].get(key)
+        return monte_carlo(scenario, missions, False, args.seed + 1000, state=state, save=keep)
+
+    steps = [
         ("fig2", lambda: single("no_loop", args.seed, False, out, "fig2_no_loop")),
         ("fig3", lambda: single("one_loop", args.seed, False, out, "fig3_one_loop")),
         ("uncertainty", lambda: uncertainty("one_loop", args.seed, out)),
         ("fig5", lambda: single("three_loops", args.seed, True, out, "fig5_three_loops")),
         ("mrclam", lambda: mrclam(out)),
-        (
-            "monte_carlo",
-            lambda: [
-                monte_carlo(sc, missions, False, args.seed + 1000) for sc in size["scenarios"]
-            ],
-        ),
-    )
+    ]
+    steps += [(f"monte_carlo/{sc}", partial(mc, sc)) for sc in size["scenarios"]]
     for key, fn in steps:
+        if key in progress["done"]:
+            continue
         t = time.perf_counter()
-        res[key] = fn()
+        progress["done"][key] = fn()
+        progress["partial"].pop(key, None)
+        save()
         print(f"[paper] {key}: {time.perf_counter() - t:.0f} s", flush=True)
+    done = progress["done"]
+    res: dict = {"size": args.size, "missions": missions}
+    res.update({k: v for k, v in done.items() if not k.startswith("monte_carlo/")})
+    res["monte_carlo"] = [done[f"monte_carlo/{sc}"] for sc in size["scenarios"]]
     res["tuned"] = _tuned_rows()
     res["seconds"] = time.perf_counter() - t0
-    (out / "paper.json").write_text(json.dumps(res, indent=1))
+    tmp = out / "paper.json.tmp"
+    tmp.write_text(json.dumps(res, indent=1))
+    tmp.replace(out / "paper.json")
     report(res, out)
     shutil.rmtree(out / "work", ignore_errors=True)
+    saved.unlink(missing_ok=True)
     print(f"[paper] wrote {out / 'report.md'} in {res['seconds']:.0f} s")
 
 
