@@ -297,6 +297,9 @@ def main() -> None:
     ap.add_argument(
         "--jacobians", nargs="+", default=None, choices=("standard", "fej"), help="only these"
     )
+    ap.add_argument(
+        "--sensors", nargs="+", default=None, choices=("nominal", "realistic"), help="only these"
+    )
     ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
     ap.add_argument(
         "--missing", action="store_true", help="skip the settings --out already has a row for"
@@ -330,6 +333,8 @@ def main() -> None:
         plan = [(sc, "nominal", False, j) for sc in args.scenarios for j in ("standard", "fej")]
     if args.jacobians is not None:
         plan = [p for p in plan if p[3] in args.jacobians]
+    if args.sensors is not None:
+        plan = [p for p in plan if p[1] in args.sensors]
     if args.missing:
         done = {key_of(r) for r in rows}
         plan = [p for p in plan if (*p, args.noise, scale) not in done]

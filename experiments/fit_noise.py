@@ -51,11 +51,19 @@ def main(argv=None) -> None:
     ap.add_argument("--duration", type=float, default=1200.0, help="seconds per log")
     ap.add_argument("--n-max", type=int, default=None, help="default: the scenario's")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--landmark-spacing",
+        type=float,
+        default=sim.SimConfig.landmark_spacing,
+        help="one landmark per this many metres of path (the fit's cost per step is quadratic "
+        "in the number of landmarks)",
+    )
+    ap.add_argument("--verbose", action="store_true", help="print every BFGS step")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     ap.add_argument("--name", default="fit_noise", help="results file stem")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    sc = sim.SimConfig(max_duration=args.duration)
+    sc = sim.SimConfig(max_duration=args.duration, landmark_spacing=args.landmark_spacing)
     logs = [
         sim.mission_to_log(
             sim.simulate_jit(jax.random.key(args.seed + i), args.scenario, sc),
@@ -71,7 +79,9 @@ def main(argv=None) -> None:
     n_max = args.n_max or auto_n_max(args.scenario, sc)
     cfg = config_mod.merge({"noise": start, "filter": {"n_max": n_max}})
     t0 = time.perf_counter()
-    fit = noise_mod.fit_noise(logs, cfg, progress=lambda s: print(s, flush=True))
+    fit = noise_mod.fit_noise(
+        logs, cfg, progress=lambda s: print(s, flush=True), verbose=args.verbose
+    )
     seconds = time.perf_counter() - t0
     rows = []
     for name in noise_mod.NAMES:
@@ -91,6 +101,7 @@ def main(argv=None) -> None:
         "scenario": args.scenario,
         "logs": args.logs,
         "duration": args.duration,
+        "landmark_spacing": args.landmark_spacing,
         "rows": rows,
         "nis": fit.nis,
         "rounds": fit.rounds,
