@@ -300,6 +300,7 @@ def main() -> None:
     ap.add_argument(
         "--sensors", nargs="+", default=None, choices=("nominal", "realistic"), help="only these"
     )
+    ap.add_argument("--compass", default=None, choices=("yes", "no"), help="only these")
     ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
     ap.add_argument(
         "--missing", action="store_true", help="skip the settings --out already has a row for"
@@ -335,6 +336,8 @@ def main() -> None:
         plan = [p for p in plan if p[3] in args.jacobians]
     if args.sensors is not None:
         plan = [p for p in plan if p[1] in args.sensors]
+    if args.compass is not None:
+        plan = [p for p in plan if p[2] == (args.compass == "yes")]
     if args.missing:
         done = {key_of(r) for r in rows}
         plan = [p for p in plan if (*p, args.noise, scale) not in done]
