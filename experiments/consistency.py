@@ -255,12 +255,19 @@ def heading_figure(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def all_rows(directory: Path = RESULTS) -> list[dict]:
+    """Every row of every consistency*.json in ``directory`` (the figures and tables show the
+    results of every file, whichever file a run wrote to)."""
+    rows = []
+    for path in sorted(directory.glob("consistency*.json")):
+        rows += json.loads(path.read_text())["rows"]
+    return rows
+
+
 def write_tables() -> str:
     """The table of every row in experiments/results/consistency*.json, written between the
     ``<!-- consistency-table -->`` markers of README.md and docs/reliability.md."""
-    rows = []
-    for path in sorted(RESULTS.glob("consistency*.json")):
-        rows += json.loads(path.read_text())["rows"]
+    rows = all_rows()
     rows.sort(
         key=lambda r: (
             sim.SCENARIOS.index(r["scenario"]),
@@ -321,8 +328,8 @@ def main() -> None:
     rows = json.loads(out.read_text())["rows"] if out.exists() else []
     if args.replot:
         for scenario in args.scenarios:
-            figure(rows, scenario, out.with_name(f"consistency_{scenario}.png"))
-        heading_figure(rows, out.with_name("consistency_heading.png"))
+            figure(all_rows(out.parent), scenario, out.with_name(f"consistency_{scenario}.png"))
+        heading_figure(all_rows(out.parent), out.with_name("consistency_heading.png"))
         print(table(rows))
         return
     # every scenario's sensor settings first, FEJ after: an interrupted run has the most rows
@@ -353,9 +360,9 @@ def main() -> None:
         tmp.replace(out)
         print(table([row]).splitlines()[-1], f"({row['seconds']:.0f} s)", flush=True)
         if args.gyro_scale is None:
-            figure(rows, scenario, out.with_name(f"consistency_{scenario}.png"))
+            figure(all_rows(out.parent), scenario, out.with_name(f"consistency_{scenario}.png"))
         else:
-            heading_figure(rows, out.with_name("consistency_heading.png"))
+            heading_figure(all_rows(out.parent), out.with_name("consistency_heading.png"))
     print(table(rows))
 
 
