@@ -44,8 +44,15 @@ def jaxslam(args, env, cwd):
     )
 
 
+def _default_sigint() -> None:
+    # A shell starts background jobs with SIGINT ignored, and Python keeps an ignored SIGINT
+    # ignored: under `make test &` the child would never see the signal (it ran to the end).
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupt_when(args, env, cwd, ready, sig):
-    """Start ``jaxslam args``, send ``sig`` as soon as ``ready()`` holds; return the process."""
+    """Start ``jaxslam args``, send ``sig`` as soon as ``ready()`` holds; return its exit
+    status and stderr."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "jaxslam", *args],
         env=env,
@@ -53,6 +60,7 @@ def interrupt_when(args, env, cwd, ready, sig):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_default_sigint,
     )
     deadline = time.monotonic() + 600
     while not ready():
@@ -61,8 +69,8 @@ def interrupt_when(args, env, cwd, ready, sig):
             pytest.fail(f"finished before it could be interrupted: {proc.returncode} {err}")
         time.sleep(0.02)
     proc.send_signal(sig)
-    proc.communicate(timeout=120)
-    return proc
+    _, err = proc.communicate(timeout=120)
+    return proc.returncode, err
 
 
 # many short chunks: however slow the machine is to deliver the signal, the run is still going
@@ -91,8 +99,8 @@ def test_montecarlo_killed_and_resumed_equals_an_uninterrupted_run(
     (tmp_path / "small.json").write_text(json.dumps(SMALL))
     args = [*MC, "--config", "small.json", "--out", "out"]
     checkpoint = tmp_path / ".out.checkpoint.npz"
-    proc = interrupt_when(args, env, tmp_path, checkpoint.exists, sig)
-    assert proc.returncode == (-9 if sig == signal.SIGKILL else 130), (proc.returncode, proc.stderr)
+    status, err = interrupt_when(args, env, tmp_path, checkpoint.exists, sig)
+    assert status == (-9 if sig == signal.SIGKILL else 130), (status, err)
     assert not (tmp_path / "out").exists()  # nothing half-written
     with np.load(checkpoint) as z:
         assert 1 <= int(z["done"]) < MISSIONS  # interrupted part-way, progress kept
@@ -146,8 +154,8 @@ def test_tune_killed_and_resumed_equals_an_uninterrupted_run(tmp_path, env, sig)
     assert full.returncode == 0, full.stderr
 
     state = tmp_path / "cut.json.work" / "state.json"
-    proc = interrupt_when([*base, "--out", "cut.json"], env, tmp_path, state.exists, sig)
-    assert proc.returncode == -9, proc.stderr
+    status, err = interrupt_when([*base, "--out", "cut.json"], env, tmp_path, state.exists, sig)
+    assert status == -9, err
     assert not (tmp_path / "cut.json").exists()
     resumed = jaxslam([*base, "--out", "cut.json", "--resume"], env, tmp_path)
     assert resumed.returncode == 0, resumed.stderr
