@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from jaxslam import montecarlo, sim  # noqa: E402
 from jaxslam.filter import default_params  # noqa: E402
+from jaxslam.io import write_text_atomic  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results"
 # (sensors, compass, jacobians): the four sensor settings with the standard EKF first, for
@@ -327,9 +328,10 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     rows = json.loads(out.read_text())["rows"] if out.exists() else []
     if args.replot:
+        every = all_rows(out.parent)
         for scenario in args.scenarios:
-            figure(all_rows(out.parent), scenario, out.with_name(f"consistency_{scenario}.png"))
-        heading_figure(all_rows(out.parent), out.with_name("consistency_heading.png"))
+            figure(every, scenario, out.with_name(f"consistency_{scenario}.png"))
+        heading_figure(every, out.with_name("consistency_heading.png"))
         print(table(rows))
         return
     # every scenario's sensor settings first, FEJ after: an interrupted run has the most rows
@@ -355,9 +357,7 @@ def main() -> None:
         )
         rows = [r for r in rows if key_of(r) != key_of(row)] + [row]
         rows.sort(key=lambda r: (sim.SCENARIOS.index(r["scenario"]), key_of(r)[1:]))
-        tmp = out.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"rows": rows}))
-        tmp.replace(out)
+        write_text_atomic(out, json.dumps({"rows": rows}))
         print(table([row]).splitlines()[-1], f"({row['seconds']:.0f} s)", flush=True)
         if args.gyro_scale is None:
             figure(all_rows(out.parent), scenario, out.with_name(f"consistency_{scenario}.png"))

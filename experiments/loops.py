@@ -38,6 +38,7 @@ from jaxslam import batching, runner, sim  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
 from jaxslam.association import Assoc  # noqa: E402
 from jaxslam.filter import default_params, init_belief  # noqa: E402
+from jaxslam.io import write_text_atomic  # noqa: E402
 from tuning.problem import auto_n_max  # noqa: E402
 
 INITIAL_STD = (0.1, 0.1, np.deg2rad(1.0), 0.05, 0.05)
@@ -216,9 +217,7 @@ def run(
                         "n_events": [int(x) for x in n_events],
                         "seconds": time.perf_counter() - t0,
                     }
-                    tmp = saved.with_suffix(".tmp")
-                    tmp.write_text(json.dumps(state))
-                    tmp.replace(saved)
+                    write_text_atomic(saved, json.dumps(state))
             for name in VARIANTS:
                 tp, fp, fn = counts[name]
                 row = {
@@ -322,9 +321,7 @@ def main(argv=None) -> None:
 
     def save(partial):
         merged = {**partial, "rows": kept + partial["rows"]}
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(merged, indent=2))
-        tmp.replace(path)
+        write_text_atomic(path, json.dumps(merged, indent=2))
 
     results = run(
         args.missions,

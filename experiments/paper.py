@@ -53,6 +53,7 @@ from jaxslam import batching, runner, sim  # noqa: E402
 from jaxslam import config as config_mod  # noqa: E402
 from jaxslam import filter as filt  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
+from jaxslam.io import write_text_atomic  # noqa: E402
 from tuning.problem import auto_n_max  # noqa: E402
 
 SIZES = {
@@ -503,9 +504,7 @@ def main(argv=None) -> None:
 
     def save() -> None:
         progress["seconds"] = time.perf_counter() - t0
-        tmp = saved.with_suffix(".tmp")
-        tmp.write_text(json.dumps(progress))
-        tmp.replace(saved)
+        write_text_atomic(saved, json.dumps(progress))
 
     def mc(scenario: str) -> dict:
         key = f"monte_carlo/{scenario}"
@@ -539,9 +538,7 @@ def main(argv=None) -> None:
     res["monte_carlo"] = [done[f"monte_carlo/{sc}"] for sc in size["scenarios"]]
     res["tuned"] = _tuned_rows()
     res["seconds"] = time.perf_counter() - t0
-    tmp = out / "paper.json.tmp"
-    tmp.write_text(json.dumps(res, indent=1))
-    tmp.replace(out / "paper.json")
+    write_text_atomic(out / "paper.json", json.dumps(res, indent=1))
     report(res, out)
     shutil.rmtree(out / "work", ignore_errors=True)
     saved.unlink(missing_ok=True)

@@ -633,3 +633,15 @@ def test_write_log_creates_parents_and_accepts_int_arrays(tmp_path):
     np.testing.assert_array_equal(back.imu["wz"], [0.0, 1.0, 2.0])
     assert back.landmarks["id"].dtype == np.int64
     assert (out / "landmarks.csv").read_text().splitlines()[1] == "1,0.0,0.0"
+
+
+def test_write_text_atomic_replaces_whole_and_keeps_the_old_file_on_failure(tmp_path):
+    path = tmp_path / "deep" / "state.json"
+    jio.write_text_atomic(path, "first")  # creates the folder
+    assert path.read_text() == "first"
+    jio.write_text_atomic(path, "second, longer than the first")
+    assert path.read_text() == "second, longer than the first"
+    with pytest.raises(UnicodeEncodeError):  # fails while writing: the old file is untouched
+        jio.write_text_atomic(path, "bad \udc80 surrogate")
+    assert path.read_text() == "second, longer than the first"
+    assert sorted(p.name for p in path.parent.iterdir()) == ["state.json"]  # no temporary left

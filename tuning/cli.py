@@ -21,6 +21,7 @@ import numpy as np
 
 from jaxslam import config as config_mod
 from jaxslam.cli import CliError
+from jaxslam.io import write_text_atomic
 
 
 def register(sub) -> None:
@@ -74,13 +75,6 @@ def register(sub) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _check_out(out: Path) -> None:
@@ -186,7 +180,7 @@ def cmd_tune(args) -> None:
             )
         print(f"resuming from {work}", file=sys.stderr)
     work.mkdir(parents=True, exist_ok=True)
-    _atomic_write(work / "fingerprint.json", json.dumps({"fingerprint": fingerprint}))
+    write_text_atomic(work / "fingerprint.json", json.dumps({"fingerprint": fingerprint}))
 
     def problem(name: str, missions: int, seed: int):
         path = work / f"{name}.npz"
@@ -221,7 +215,7 @@ def cmd_tune(args) -> None:
         starts=args.starts,
         steps=args.steps,
         state=state,
-        checkpoint=lambda s: _atomic_write(state_path, json.dumps(s)),
+        checkpoint=lambda s: write_text_atomic(state_path, json.dumps(s)),
         progress=_Progress(f"{args.method} search rounds"),
     )
     tester = search_mod.Evaluator(test, space, objective, base)
@@ -287,8 +281,8 @@ def cmd_tune(args) -> None:
     report_path = out.with_name(out.stem + ".report.json")
     plot_path = out.with_name(out.stem + ".png")
     _plot_search(report, plot_path)
-    _atomic_write(report_path, json.dumps(report, indent=2))
-    _atomic_write(out, config_mod.dumps(tuned))
+    write_text_atomic(report_path, json.dumps(report, indent=2))
+    write_text_atomic(out, config_mod.dumps(tuned))
     shutil.rmtree(work, ignore_errors=True)
     tr, te = report["train"], report["test"]
     print(
@@ -393,8 +387,8 @@ def cmd_fit_noise(args) -> None:
         "seconds": seconds,
     }
     report_path = out.with_name(out.stem + ".report.json")
-    _atomic_write(report_path, json.dumps(report, indent=2))
-    _atomic_write(out, config_mod.dumps(written))
+    write_text_atomic(report_path, json.dumps(report, indent=2))
+    write_text_atomic(out, config_mod.dumps(written))
     floored = [n for n, f in fit.at_floor.items() if f]
     fixed = [n for n, ok in fit.identifiable.items() if not ok and n not in floored]
     parts = []
