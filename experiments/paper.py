@@ -62,6 +62,7 @@ SIZES = {
 }
 INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
 SHARED = ROOT.parent / "shared" / "data"
+DEFAULT_OUT = ROOT / "experiments" / "results" / "paper"
 
 
 def params_of(cfg: dict):
@@ -323,19 +324,10 @@ def _f(v, digits=3) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
 
-def report(res: dict, out: Path) -> str:
+def headline(res: dict) -> list[str]:
+    """The table of the paper's claims and what was measured, one row per claim."""
     f2, f3, f5 = res["fig2"], res["fig3"], res["fig5"]
     lines = [
-        "# jaxslam: the paper reproduced",
-        "",
-        '"SLAM and a Novel Loop Closure Detection for Autonomous Underwater Vehicles" '
-        "(../shared/paper.txt): EKF-SLAM with the AUV model of eqs. 2-4, ICNN association, "
-        "and the five-rule loop-closure detector, on simulated missions and on real data. "
-        f"Size `{res['size']}` ({res['missions']} missions per scenario); made by "
-        f"`python experiments/paper.py --size {res['size']}` in {res['seconds']:.0f} s.",
-        "",
-        "## Headline numbers",
-        "",
         "| claim | measured |",
         "|---|---|",
         f"| no loop, no detection (Fig. 2) | {f2['detections']} detections |",
@@ -366,20 +358,27 @@ def report(res: dict, out: Path) -> str:
             f"{m['dr_ate']:.3f} m), {m['landmarks']} landmarks (15 true), "
             f"{m['detections']} loop detections |"
         )
-    lines += [
+    return lines
+
+
+def body(res: dict, figures: str = "", level: int = 2) -> list[str]:
+    """Every figure and table of the report: figure paths prefixed with ``figures``, section
+    headings at ``level``."""
+    f2, f3, f5 = res["fig2"], res["fig3"], res["fig5"]
+    h = "#" * level
+    lines = [
+        f"{h} Fig. 2 analogue: no loop",
         "",
-        "## Fig. 2 analogue: no loop",
-        "",
-        f"![no_loop]({f2['figure']})",
+        f"![no_loop]({figures}{f2['figure']})",
         "",
         f"no_loop, seed {f2['seed']}: ATE {f2['ate']:.3f} m (dead reckoning "
         f"{f2['dr_ate']:.3f} m), {f2['landmarks']} landmarks, {f2['detections']} detections.",
         "",
-        "## Fig. 3 analogue: one loop",
+        f"{h} Fig. 3 analogue: one loop",
         "",
-        f"![one_loop]({f3['figure']})",
+        f"![one_loop]({figures}{f3['figure']})",
         "",
-        f"![uncertainty]({res['uncertainty']['figure']})",
+        f"![uncertainty]({figures}{res['uncertainty']['figure']})",
         "",
         "| detection at [s] | pose trace 60 s before → 60 s after [m²] | mean trace of the "
         "landmarks mapped 60 s before, then → 60 s after [m²] |",
@@ -393,9 +392,9 @@ def report(res: dict, out: Path) -> str:
         )
     lines += [
         "",
-        "## Fig. 5 analogue: three loops, realistic sensors",
+        f"{h} Fig. 5 analogue: three loops, realistic sensors",
         "",
-        f"![three_loops]({f5['figure']})",
+        f"![three_loops]({figures}{f5['figure']})",
         "",
         f"three_loops (realistic: compass bias, DVL scale error), seed {f5['seed']}: "
         f"{f5['detections']} detections against {f5['true_events']} true events "
@@ -406,7 +405,7 @@ def report(res: dict, out: Path) -> str:
         m = res["mrclam"]
         lines += [
             "",
-            f"![mrclam]({m['figure']})",
+            f"![mrclam]({figures}{m['figure']})",
             "",
             f"MRCLAM dataset 7, robot 3 (Leung et al., IJRR 2011; noise from `{m['config']}`): "
             f"{m['detections']} detections against {m['true_events']} revisit events "
@@ -414,7 +413,7 @@ def report(res: dict, out: Path) -> str:
         ]
     lines += [
         "",
-        "## Each loop improves the estimate",
+        f"{h} Each loop improves the estimate",
         "",
         'Mean over missions; "ignoring old landmarks" rejects re-observations of landmarks '
         "first seen more than dt2 ago (gate mode with a detector that never fires).",
@@ -435,7 +434,7 @@ def report(res: dict, out: Path) -> str:
             )
     lines += [
         "",
-        "## The detector's value (paper's settings: dt1 60 s, dt2 120 s, dt3 300 s, Dist 0.5 % "
+        f"{h} The detector's value (paper's settings: dt1 60 s, dt2 120 s, dt3 300 s, Dist 0.5 % "
         "of the distance travelled)",
         "",
         "| scenario | variant | detections / mission | precision | recall | F1 |",
@@ -458,9 +457,64 @@ def report(res: dict, out: Path) -> str:
         ]
         for row in res["tuned"]:
             lines.append(f"| {row['scenario']} | {_f(row['default'])} | {_f(row['tuned'])} |")
+    return lines
+
+
+def made_by(res: dict) -> str:
+    return (
+        f"Size `{res['size']}` ({res['missions']} missions per scenario); made by "
+        f"`python experiments/paper.py --size {res['size']}` in {res['seconds']:.0f} s."
+    )
+
+
+def report(res: dict, out: Path) -> str:
+    """``out/report.md``: the headline table, then every figure and table."""
+    lines = [
+        "# jaxslam: the paper reproduced",
+        "",
+        '"SLAM and a Novel Loop Closure Detection for Autonomous Underwater Vehicles" '
+        "(../shared/paper.txt): EKF-SLAM with the AUV model of eqs. 2-4, ICNN association, "
+        "and the five-rule loop-closure detector, on simulated missions and on real data. "
+        + made_by(res),
+        "",
+        "## Headline numbers",
+        "",
+        *headline(res),
+        "",
+        *body(res),
+    ]
     text = "\n".join(lines) + "\n"
-    (out / "report.md").write_text(text)
+    write_text_atomic(out / "report.md", text)
     return text
+
+
+def replace_between(doc: Path, marker: str, text: str) -> bool:
+    """Replace what lies between ``<!-- marker -->`` and ``<!-- /marker -->`` in ``doc`` with
+    ``text``; False (and ``doc`` untouched) where the markers are missing."""
+    start, end = f"<!-- {marker} -->", f"<!-- /{marker} -->"
+    s = doc.read_text()
+    if start not in s or end not in s:
+        return False
+    head, rest = s.split(start, 1)
+    write_text_atomic(doc, head + start + "\n" + text + "\n" + end + rest.split(end, 1)[1])
+    return True
+
+
+def write_readmes(res: dict, out: Path, root: Path = ROOT) -> list[Path]:
+    """The results of ``res`` (figures in ``out``) into the ``<!-- paper -->`` blocks of
+    experiments/README.md (every figure and table) and README.md (the headline table), so that
+    the numbers there are the script's. Returns the files changed."""
+    readme = root / "experiments" / "README.md"
+    figures = Path(out).resolve().relative_to(readme.parent.resolve()).as_posix() + "/"
+    full = [made_by(res), "", *headline(res), "", *body(res, figures, level=3)]
+    short = [made_by(res) + " Every figure and table: "
+             "[experiments/README.md](experiments/README.md#the-paper-reproduced).", "",
+             *headline(res)]  # fmt: skip
+    changed = []
+    for doc, lines in ((readme, full), (root / "README.md", short)):
+        if doc.is_file() and replace_between(doc, "paper", "\n".join(lines)):
+            changed.append(doc)
+    return changed
 
 
 def _tuned_rows() -> list[dict]:
@@ -481,11 +535,24 @@ def main(argv=None) -> None:
     ap.add_argument("--missions", type=int, default=None, help="override the size's count")
     ap.add_argument("--out", default=None, help="default: experiments/results/paper")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--readme",
+        action="store_true",
+        help="no runs: write OUT/paper.json's results into README.md and experiments/README.md "
+        "(a full-size run into the default OUT does this when it finishes)",
+    )
     args = ap.parse_args(argv)
+    out = Path(args.out or DEFAULT_OUT)
+    if args.readme:
+        results = out / "paper.json"
+        if not results.is_file():
+            sys.exit(f"paper: {results}: no results to write (run the same without --readme)")
+        for doc in write_readmes(json.loads(results.read_text()), out):
+            print(f"[paper] wrote {doc}")
+        return
     jax.config.update("jax_enable_x64", True)
     size = SIZES[args.size]
     missions = args.missions or size["missions"]
-    out = Path(args.out or ROOT / "experiments" / "results" / "paper")
     (out / "work").mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     # progress after every step (and every Monte-Carlo chunk): the same command resumes
@@ -543,6 +610,9 @@ def main(argv=None) -> None:
     shutil.rmtree(out / "work", ignore_errors=True)
     saved.unlink(missing_ok=True)
     print(f"[paper] wrote {out / 'report.md'} in {res['seconds']:.0f} s")
+    if args.size == "full" and out.resolve() == DEFAULT_OUT.resolve():
+        for doc in write_readmes(res, out):
+            print(f"[paper] wrote {doc}")
 
 
 if __name__ == "__main__":

@@ -73,3 +73,79 @@ def test_monte_carlo_chunked_and_resumed_equal_one_batch_and_single_runs():
     np.testing.assert_allclose(whole["dead_reckoning"]["ate"], np.mean(dr_ate), rtol=1e-9)
     assert whole["missions"] == 2
     assert set(whole["detectors"]) >= {"five_rules_first", "five_rules_nearest", "oracle"}
+
+
+def _results(missions: int) -> dict:
+    """A results dict of paper.json's shape, with numbers that differ per field."""
+    rng = np.random.default_rng(3)
+
+    def fig(name):
+        return {
+            "figure": f"{name}.png", "seed": 0, "detections": int(rng.integers(5)),
+            "true_events": 1, "loop_score": {"tp": 1}, "ate": rng.uniform(),
+            "dr_ate": rng.uniform(), "landmarks": int(rng.integers(50, 90)),
+        }  # fmt: skip
+
+    errors = {k: rng.uniform() for k in ("ate", "final_error", "pose_trace_final")}
+    mc = {
+        "scenario": "one_loop",
+        "missions": missions,
+        **{r: {k: v * (i + 1) for k, v in errors.items()} for i, r in enumerate(_paper().RUNS)},
+        "detectors": {
+            "five_rules_first": {
+                "detections_per_mission": 1.0, "precision": 0.9, "recall": 0.8, "f1": 0.85
+            }
+        },
+    }  # fmt: skip
+    loop = {
+        "t": 700.0, "pose_trace_60s_before": 0.5, "pose_trace_after_60s": 0.1,
+        "landmark_trace_60s_before": 0.4, "landmark_trace_after_60s": 0.2,
+        "landmarks_mapped_before": 30,
+    }  # fmt: skip
+    return {
+        "size": "full", "missions": missions, "seconds": 1234.0,
+        "fig2": fig("fig2_no_loop"), "fig3": fig("fig3_one_loop"),
+        "fig5": fig("fig5_three_loops"), "mrclam": None,
+        "uncertainty": {"figure": "fig3_uncertainty.png", "loops": [loop]},
+        "monte_carlo": [mc], "tuned": [],
+    }  # fmt: skip
+
+
+def test_write_readmes_fills_the_marked_blocks_from_the_results(tmp_path):
+    paper = _paper()
+    (tmp_path / "experiments").mkdir()
+    exp_readme, readme = tmp_path / "experiments" / "README.md", tmp_path / "README.md"
+    exp_readme.write_text("# Experiments\n\n<!-- paper -->\nold\n<!-- /paper -->\n\ntail\n")
+    readme.write_text("# top\n\nno markers here\n")
+    out = tmp_path / "experiments" / "results" / "paper"
+    res = _results(100)
+    assert paper.write_readmes(res, out, root=tmp_path) == [exp_readme]
+    assert readme.read_text() == "# top\n\nno markers here\n"  # no markers: untouched
+    text = exp_readme.read_text()
+    assert text.startswith("# Experiments\n\n<!-- paper -->\n") and text.endswith("\ntail\n")
+    assert "\nold\n" not in text
+    # the figures relative to experiments/README.md, the numbers the results' own
+    for name in ("fig2_no_loop", "fig3_one_loop", "fig3_uncertainty", "fig5_three_loops"):
+        assert f"(results/paper/{name}.png)" in text
+    mc = res["monte_carlo"][0]
+    for run in paper.RUNS:
+        assert "| one_loop | 100 | " in text and f"| {mc[run]['ate']:.3f} |" in text
+    assert "in 1234 s" in text and "### Fig. 2 analogue" in text
+    # written again from other results: the block is replaced, not appended to
+    readme.write_text("# top\n\n<!-- paper -->\n<!-- /paper -->\n")
+    assert paper.write_readmes(_results(7), out, root=tmp_path) == [exp_readme, readme]
+    again = exp_readme.read_text()
+    assert again.count("<!-- paper -->") == 1 and "| one_loop | 7 | " in again
+    assert "| one_loop | 100 | " not in again
+    top = readme.read_text()
+    assert "one_loop (7 missions)" in top and ".png" not in top
+
+
+def test_readme_without_results_is_a_one_line_error(tmp_path):
+    import pytest
+
+    with pytest.raises(SystemExit) as err:
+        _paper().main(["--readme", "--out", str(tmp_path)])
+    assert str(err.value) == f"paper: {tmp_path / 'paper.json'}: no results to write " + (
+        "(run the same without --readme)"
+    )
