@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from jaxslam import filter as filt  # noqa: E402
+from jaxslam.io import write_text_atomic  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results"
 DT, YAW_RATE, SPEED = 0.1, 0.1, 1.0  # a 10 m radius circle, 63 s a lap
@@ -222,11 +223,8 @@ def main() -> None:
     jax.config.update("jax_enable_x64", True)
     res = run(args.steps, args.chunk, args.seed)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     result = {"summary": summary(res), **res}
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    tmp.replace(out)
+    write_text_atomic(out, json.dumps(result, indent=1))
     figure(res, out.with_suffix(".png"))
     print(json.dumps(result["summary"], indent=1))
 
