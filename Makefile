@@ -16,7 +16,8 @@ demo: $(BIN)/.installed
 	$(BIN)/python experiments/paper.py --size demo --out $(DEMO)
 	@echo "report: $(DEMO)/report.md"
 
-# The same at full size (100 missions per scenario, all five scenarios): hours on 2 cores.
+# The same at full size (100 missions per scenario, all five scenarios, nominal and realistic
+# sensors): about 1.5 h on 2 cores.
 paper: $(BIN)/.installed
 	$(BIN)/python experiments/paper.py --size full
 

@@ -18,7 +18,8 @@ Progress is saved after every step and every Monte-Carlo chunk of 20 missions
 - "Each loop improves the estimate": ATE, final error and pose covariance of EKF-SLAM against
   dead reckoning (the same filter without sonar) and against a run where re-observations of
   landmarks first seen more than dt2 ago are ignored (gate mode with a detector that never
-  fires), over ``--missions`` missions per scenario.
+  fires), over ``--missions`` missions per scenario (at full size with nominal and with
+  realistic sensors: compass bias and DVL scale error).
 - The detector's value: precision / recall / F1 of the five rules (anchors ``first`` and
   ``nearest``) against the two baselines and the oracle on the same missions, at the paper's
   settings; the tuned ones from experiments/results/tuning.json when present.
@@ -57,8 +58,9 @@ from jaxslam.io import write_text_atomic  # noqa: E402
 from tuning.problem import auto_n_max  # noqa: E402
 
 SIZES = {
-    "demo": {"missions": 6, "scenarios": ("one_loop", "three_loops")},
-    "full": {"missions": 100, "scenarios": sim.SCENARIOS},
+    "demo": {"missions": 6, "scenarios": ("one_loop", "three_loops"), "realistic": ()},
+    # realistic sensors (compass bias, DVL scale error) too: where loop closures matter most
+    "full": {"missions": 100, "scenarios": sim.SCENARIOS, "realistic": sim.SCENARIOS},
 }
 INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
 SHARED = ROOT.parent / "shared" / "data"
@@ -320,6 +322,10 @@ def monte_carlo(
 # report
 
 
+def _sensors(mc: dict) -> str:
+    return "realistic" if mc.get("realistic") else "nominal"
+
+
 def _f(v, digits=3) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
@@ -347,7 +353,8 @@ def headline(res: dict) -> list[str]:
     for mc in res["monte_carlo"]:
         s, d, i = mc["slam"], mc["dead_reckoning"], mc["ignore_old_reobservations"]
         lines.append(
-            f"| loops improve the estimate, {mc['scenario']} ({mc['missions']} missions) | ATE "
+            f"| loops improve the estimate, {mc['scenario']} ({mc['missions']} missions"
+            f"{', realistic sensors' if mc.get('realistic') else ''}) | ATE "
             f"{s['ate']:.3f} m with loops, {i['ate']:.3f} m ignoring old landmarks, "
             f"{d['ate']:.3f} m dead reckoning |"
         )
@@ -418,8 +425,9 @@ def body(res: dict, figures: str = "", level: int = 2) -> list[str]:
         'Mean over missions; "ignoring old landmarks" rejects re-observations of landmarks '
         "first seen more than dt2 ago (gate mode with a detector that never fires).",
         "",
-        "| scenario | missions | variant | ATE [m] | final error [m] | final pose trace [m²] |",
-        "|---|---|---|---|---|---|",
+        "| scenario | sensors | missions | variant | ATE [m] | final error [m] | final pose "
+        "trace [m²] |",
+        "|---|---|---|---|---|---|---|",
     ]
     for mc in res["monte_carlo"]:
         for key, label in (
@@ -429,7 +437,8 @@ def body(res: dict, figures: str = "", level: int = 2) -> list[str]:
         ):
             e = mc[key]
             lines.append(
-                f"| {mc['scenario']} | {mc['missions']} | {label} | {e['ate']:.3f} | "
+                f"| {mc['scenario']} | {_sensors(mc)} | {mc['missions']} | {label} | "
+                f"{e['ate']:.3f} | "
                 f"{e['final_error']:.3f} | {e['pose_trace_final']:.4f} |"
             )
     lines += [
@@ -437,13 +446,14 @@ def body(res: dict, figures: str = "", level: int = 2) -> list[str]:
         f"{h} The detector's value (paper's settings: dt1 60 s, dt2 120 s, dt3 300 s, Dist 0.5 % "
         "of the distance travelled)",
         "",
-        "| scenario | variant | detections / mission | precision | recall | F1 |",
-        "|---|---|---|---|---|---|",
+        "| scenario | sensors | variant | detections / mission | precision | recall | F1 |",
+        "|---|---|---|---|---|---|---|",
     ]
     for mc in res["monte_carlo"]:
         for name, d in mc["detectors"].items():
             lines.append(
-                f"| {mc['scenario']} | {name} | {d['detections_per_mission']:.2f} | "
+                f"| {mc['scenario']} | {_sensors(mc)} | {name} | "
+                f"{d['detections_per_mission']:.2f} | "
                 f"{d['precision']:.3f} | {d['recall']:.3f} | {d['f1']:.3f} |"
             )
     if res.get("tuned"):
@@ -573,15 +583,16 @@ def main(argv=None) -> None:
         progress["seconds"] = time.perf_counter() - t0
         write_text_atomic(saved, json.dumps(progress))
 
-    def mc(scenario: str) -> dict:
-        key = f"monte_carlo/{scenario}"
+    def mc(scenario: str, realistic: bool = False) -> dict:
+        key = f"monte_carlo{'_realistic' if realistic else ''}/{scenario}"
 
         def keep(state):
             progress["partial"][key] = state
             save()
 
         state = progress["partial"].get(key)
-        return monte_carlo(scenario, missions, False, args.seed + 1000, state=state, save=keep)
+        # the same missions' draws with either sensors (seed + 1000)
+        return monte_carlo(scenario, missions, realistic, args.seed + 1000, state=state, save=keep)
 
     steps = [
         ("fig2", lambda: single("no_loop", args.seed, False, out, "fig2_no_loop")),
@@ -591,6 +602,7 @@ def main(argv=None) -> None:
         ("mrclam", lambda: mrclam(out)),
     ]
     steps += [(f"monte_carlo/{sc}", partial(mc, sc)) for sc in size["scenarios"]]
+    steps += [(f"monte_carlo_realistic/{sc}", partial(mc, sc, True)) for sc in size["realistic"]]
     for key, fn in steps:
         if key in progress["done"]:
             continue
@@ -602,7 +614,9 @@ def main(argv=None) -> None:
     done = progress["done"]
     res: dict = {"size": args.size, "missions": missions}
     res.update({k: v for k, v in done.items() if not k.startswith("monte_carlo/")})
-    res["monte_carlo"] = [done[f"monte_carlo/{sc}"] for sc in size["scenarios"]]
+    res["monte_carlo"] = [done[f"monte_carlo/{sc}"] for sc in size["scenarios"]] + [
+        done[f"monte_carlo_realistic/{sc}"] for sc in size["realistic"]
+    ]
     res["tuned"] = _tuned_rows()
     res["seconds"] = time.perf_counter() - t0
     write_text_atomic(out / "paper.json", json.dumps(res, indent=1))

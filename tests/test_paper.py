@@ -107,7 +107,7 @@ def _results(missions: int) -> dict:
         "fig2": fig("fig2_no_loop"), "fig3": fig("fig3_one_loop"),
         "fig5": fig("fig5_three_loops"), "mrclam": None,
         "uncertainty": {"figure": "fig3_uncertainty.png", "loops": [loop]},
-        "monte_carlo": [mc], "tuned": [],
+        "monte_carlo": [mc, {**mc, "realistic": True}], "tuned": [],
     }  # fmt: skip
 
 
@@ -129,16 +129,18 @@ def test_write_readmes_fills_the_marked_blocks_from_the_results(tmp_path):
         assert f"(results/paper/{name}.png)" in text
     mc = res["monte_carlo"][0]
     for run in paper.RUNS:
-        assert "| one_loop | 100 | " in text and f"| {mc[run]['ate']:.3f} |" in text
+        assert "| one_loop | nominal | 100 | " in text and f"| {mc[run]['ate']:.3f} |" in text
+    assert "| one_loop | realistic | 100 | EKF-SLAM with loop closures |" in text
     assert "in 1234 s" in text and "### Fig. 2 analogue" in text
     # written again from other results: the block is replaced, not appended to
     readme.write_text("# top\n\n<!-- paper -->\n<!-- /paper -->\n")
     assert paper.write_readmes(_results(7), out, root=tmp_path) == [exp_readme, readme]
     again = exp_readme.read_text()
-    assert again.count("<!-- paper -->") == 1 and "| one_loop | 7 | " in again
-    assert "| one_loop | 100 | " not in again
+    assert again.count("<!-- paper -->") == 1 and "| one_loop | nominal | 7 | " in again
+    assert "| one_loop | nominal | 100 | " not in again
     top = readme.read_text()
-    assert "one_loop (7 missions)" in top and ".png" not in top
+    assert "one_loop (7 missions)" in top and "one_loop (7 missions, realistic sensors)" in top
+    assert ".png" not in top
 
 
 def test_readme_without_results_is_a_one_line_error(tmp_path):
