@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from jaxslam import montecarlo, sim  # noqa: E402
 from jaxslam.filter import default_params  # noqa: E402
-from jaxslam.io import write_text_atomic  # noqa: E402
+from jaxslam.io import replace_marked_block, write_text_atomic  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results"
 # (sensors, compass, jacobians): the four sensor settings with the standard EKF first, for
@@ -279,12 +279,8 @@ def write_tables() -> str:
         )
     )
     text = table(rows)
-    start, end = "<!-- consistency-table -->", "<!-- /consistency-table -->"
     for doc in (ROOT / "README.md", ROOT / "docs" / "reliability.md"):
-        s = doc.read_text()
-        if start in s and end in s:
-            head, rest = s.split(start, 1)
-            doc.write_text(head + start + "\n" + text + "\n" + end + rest.split(end, 1)[1])
+        replace_marked_block(doc, "consistency-table", text)
     return text
 
 

@@ -54,7 +54,7 @@ from jaxslam import batching, runner, sim  # noqa: E402
 from jaxslam import config as config_mod  # noqa: E402
 from jaxslam import filter as filt  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
-from jaxslam.io import write_text_atomic  # noqa: E402
+from jaxslam.io import replace_marked_block, write_text_atomic  # noqa: E402
 from tuning.problem import auto_n_max  # noqa: E402
 
 SIZES = {
@@ -498,18 +498,6 @@ def report(res: dict, out: Path) -> str:
     return text
 
 
-def replace_between(doc: Path, marker: str, text: str) -> bool:
-    """Replace what lies between ``<!-- marker -->`` and ``<!-- /marker -->`` in ``doc`` with
-    ``text``; False (and ``doc`` untouched) where the markers are missing."""
-    start, end = f"<!-- {marker} -->", f"<!-- /{marker} -->"
-    s = doc.read_text()
-    if start not in s or end not in s:
-        return False
-    head, rest = s.split(start, 1)
-    write_text_atomic(doc, head + start + "\n" + text + "\n" + end + rest.split(end, 1)[1])
-    return True
-
-
 def write_readmes(res: dict, out: Path, root: Path = ROOT) -> list[Path]:
     """The results of ``res`` (figures in ``out``) into the ``<!-- paper -->`` blocks of
     experiments/README.md (every figure and table) and README.md (the headline table), so that
@@ -522,7 +510,7 @@ def write_readmes(res: dict, out: Path, root: Path = ROOT) -> list[Path]:
              *headline(res)]  # fmt: skip
     changed = []
     for doc, lines in ((readme, full), (root / "README.md", short)):
-        if doc.is_file() and replace_between(doc, "paper", "\n".join(lines)):
+        if doc.is_file() and replace_marked_block(doc, "paper", "\n".join(lines)):
             changed.append(doc)
     return changed
 

@@ -622,6 +622,19 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def replace_marked_block(path: str | os.PathLike, marker: str, text: str) -> bool:
+    """Replace what lies between the lines ``<!-- marker -->`` and ``<!-- /marker -->`` of the
+    text file ``path`` with ``text`` (atomically; used to keep generated tables in documents).
+    Returns False, the file untouched, where either marker is missing."""
+    start, end = f"<!-- {marker} -->", f"<!-- /{marker} -->"
+    s = Path(path).read_text()
+    if start not in s or end not in s.split(start, 1)[1]:
+        return False
+    head, rest = s.split(start, 1)
+    write_text_atomic(path, head + start + "\n" + text + "\n" + end + rest.split(end, 1)[1])
+    return True
+
+
 def _swap_into_place(tmp: Path, target: Path) -> None:
     if not target.exists():
         os.rename(tmp, target)

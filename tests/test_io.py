@@ -645,3 +645,20 @@ def test_write_text_atomic_replaces_whole_and_keeps_the_old_file_on_failure(tmp_
         jio.write_text_atomic(path, "bad \udc80 surrogate")
     assert path.read_text() == "second, longer than the first"
     assert sorted(p.name for p in path.parent.iterdir()) == ["state.json"]  # no temporary left
+
+
+def test_replace_marked_block_replaces_only_between_the_markers(tmp_path):
+    doc = tmp_path / "README.md"
+    before = "# t\n\n<!-- x -->\nold\nlines\n<!-- /x -->\n\n<!-- y -->\nkeep\n<!-- /y -->\nend\n"
+    doc.write_text(before)
+    assert jio.replace_marked_block(doc, "x", "new")
+    expected = "# t\n\n<!-- x -->\nnew\n<!-- /x -->\n\n<!-- y -->\nkeep\n<!-- /y -->\nend\n"
+    assert doc.read_text() == expected
+    assert jio.replace_marked_block(doc, "x", "new")  # again: the same file, not a second block
+    assert doc.read_text() == expected
+    for missing in ("z", "/x"):  # no such block: False, the file untouched
+        assert not jio.replace_marked_block(doc, missing, "other")
+        assert doc.read_text() == expected
+    doc.write_text("<!-- /x -->\n<!-- x -->\n")  # the end before the start is no block
+    assert not jio.replace_marked_block(doc, "x", "other")
+    assert doc.read_text() == "<!-- /x -->\n<!-- x -->\n"
