@@ -228,12 +228,15 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     lm_xy = fin.mean[5:].reshape(-1, 2)[active].astype(float)
     idx = 5 + 2 * active[:, None] + np.arange(2)[None, :]
     lm_cov = fin.cov[idx[:, :, None], idx[:, None, :]].astype(float)
+    observations = fin.obs_count[active].astype(int)
+    # seen once and still inside the tentative window: not (yet) a landmark of the map
+    tentative = (observations < 2) & (cfg["association"]["tentative_window"] > 0)
     _write_csv(
         out_dir / "map.csv",
-        ["id", "x", "y", "cov_xx", "cov_xy", "cov_yy"],
+        ["id", "x", "y", "cov_xx", "cov_xy", "cov_yy", "observations"],
         (
-            [int(j), *_fmt([*xy, c[0, 0], c[0, 1], c[1, 1]])]
-            for j, xy, c in zip(fin.uid[active], lm_xy, lm_cov, strict=True)
+            [int(j), *_fmt([*xy, c[0, 0], c[0, 1], c[1, 1]]), int(n)]
+            for j, xy, c, n in zip(fin.uid[active], lm_xy, lm_cov, observations, strict=True)
         ),
     )
     loops, loop_report, loop_xy = _detect_loops(result, cfg)
@@ -298,6 +301,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
         "duration_s": float(info.t[result.steps - 1] - info.t0),
         "association": cfg["association"]["method"],
         "landmarks": int(len(active)),
+        "tentative_landmarks": int(tentative.sum()),  # of those: seen once, not yet confirmed
         "counts": {k: int(getattr(c, k)) for k in c._fields},
         "overflows": {
             "landmarks": int(c.landmark_overflow),
@@ -354,6 +358,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
         true_landmarks=true_lm,
         dead_reckoning_xy=dr_pose[:, :2],
         loop_landmarks=loop_xy,
+        tentative=tentative,
     )
     return report
 

@@ -22,7 +22,9 @@ def ellipse_params(cov: np.ndarray, chi2: float = CHI2_95[2]) -> tuple[float, fl
     return 2 * np.sqrt(chi2 * vals[1]), 2 * np.sqrt(chi2 * vals[0]), float(angle)
 
 
-def _draw(ax, estimate_xy, landmark_xy, landmark_cov, truth_xy, true_landmarks, dr_xy, loops):
+def _draw(
+    ax, estimate_xy, landmark_xy, landmark_cov, truth_xy, true_landmarks, dr_xy, loops, tentative
+):
     if truth_xy is not None:
         ax.plot(truth_xy[:, 0], truth_xy[:, 1], "-", color="green", lw=1.5, label="true path")
     if dr_xy is not None:
@@ -30,11 +32,23 @@ def _draw(ax, estimate_xy, landmark_xy, landmark_cov, truth_xy, true_landmarks, 
     ax.plot(estimate_xy[:, 0], estimate_xy[:, 1], "-", color="black", lw=1, label="SLAM estimate")
     if true_landmarks is not None and len(true_landmarks):
         ax.plot(*np.asarray(true_landmarks).T, "*", color="blue", ms=6, label="true landmarks")
-    if len(landmark_xy):
-        ax.plot(*landmark_xy.T, "+", color="red", ms=7, label="estimated landmarks (95% ellipses)")
-        for xy, c in zip(landmark_xy, landmark_cov, strict=True):
+    tentative = np.zeros(len(landmark_xy), bool) if tentative is None else np.asarray(tentative)
+    mapped = ~tentative
+    if mapped.any():
+        ax.plot(
+            *landmark_xy[mapped].T,
+            "+",
+            color="red",
+            ms=7,
+            label="estimated landmarks (95% ellipses)",
+        )
+        for xy, c in zip(landmark_xy[mapped], landmark_cov[mapped], strict=True):
             w, h, a = ellipse_params(c)
             ax.add_patch(Ellipse(xy, w, h, angle=a, fill=False, color="red", lw=0.6))
+    if tentative.any():  # seen once so far: dropped unless re-observed in time
+        ax.plot(
+            *landmark_xy[tentative].T, "+", color="darkorange", ms=6, label="tentative (seen once)"
+        )
     if loops is not None and len(loops):
         ax.plot(
             *np.asarray(loops).T,
@@ -61,10 +75,12 @@ def mission_figure(
     dead_reckoning_xy: np.ndarray | None = None,
     loop_landmarks: np.ndarray | None = None,
     zoom: float | None = None,
+    tentative: np.ndarray | None = None,
 ) -> None:
     """The whole mission (left) and a zoom of ``zoom`` metres around the final estimate (right),
     where the 95% ellipses are visible. ``None``: 30 m, or a quarter of the mission's extent
-    when that is smaller (an indoor arena of a few metres)."""
+    when that is smaller (an indoor arena of a few metres). ``tentative`` (a mask over the
+    landmarks): those drawn apart, without ellipses, as landmarks seen once so far."""
     fig, (ax, az) = plt.subplots(
         1, 2, figsize=(14, 6.5), dpi=100, gridspec_kw={"width_ratios": [1.4, 1]}
     )
@@ -76,6 +92,7 @@ def mission_figure(
         true_landmarks,
         dead_reckoning_xy,
         loop_landmarks,
+        tentative,
     )
     _draw(ax, *args)
     ax.set_title(title)

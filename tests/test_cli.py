@@ -123,6 +123,23 @@ def test_associations_cover_every_return_and_agree_with_the_map(run_dir):
     assert all(int(r[3]) in map_ids for r in body if r[5] == "fused")
 
 
+def test_map_observations_count_the_landmarks_returns_in_the_associations(run_dir):
+    _, out = run_dir
+    report = json.loads((out / "report.json").read_text())
+    rows = (out / "map.csv").read_text().splitlines()
+    assert rows[0] == "id,x,y,cov_xx,cov_xy,cov_yy,observations"
+    observations = {int(r.split(",")[0]): int(r.split(",")[6]) for r in rows[1:]}
+    body = [r.split(",") for r in (out / "associations.csv").read_text().splitlines()[1:]]
+    # one observation for the return that made it, one for every return fused into it
+    counted = {j: 0 for j in observations}
+    for r in body:
+        if r[5] in ("new", "fused") and int(r[4]) in counted:
+            counted[int(r[4])] += 1
+    assert observations == counted
+    once = sum(n == 1 for n in observations.values())
+    assert 0 < report["tentative_landmarks"] == once < report["landmarks"]
+
+
 def test_bad_config_key_is_one_line_and_writes_nothing(tmp_path, capsys):
     log_dir = short_log(tmp_path / "log", seconds=5)
     bad = tmp_path / "bad.json"
