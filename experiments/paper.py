@@ -601,7 +601,7 @@ def main(argv=None) -> None:
         print(f"[paper] {key}: {time.perf_counter() - t:.0f} s", flush=True)
     done = progress["done"]
     res: dict = {"size": args.size, "missions": missions}
-    res.update({k: v for k, v in done.items() if not k.startswith("monte_carlo/")})
+    res.update({k: v for k, v in done.items() if not k.startswith("monte_carlo")})
     res["monte_carlo"] = [done[f"monte_carlo/{sc}"] for sc in size["scenarios"]] + [
         done[f"monte_carlo_realistic/{sc}"] for sc in size["realistic"]
     ]
