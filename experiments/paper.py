@@ -59,8 +59,13 @@ from tuning.problem import auto_n_max  # noqa: E402
 
 SIZES = {
     "demo": {"missions": 6, "scenarios": ("one_loop", "three_loops"), "realistic": ()},
-    # realistic sensors (compass bias, DVL scale error) too: where loop closures matter most
-    "full": {"missions": 100, "scenarios": sim.SCENARIOS, "realistic": sim.SCENARIOS},
+    # realistic sensors (compass bias, DVL scale error) too, where loop closures matter most;
+    # run in this order (the paper's Figs. 5 and 3 first), reported in the scenarios' order
+    "full": {
+        "missions": 100,
+        "scenarios": sim.SCENARIOS,
+        "realistic": ("three_loops", "one_loop", "no_loop", "figure_eight", "lawnmower"),
+    },
 }
 INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
 SHARED = ROOT.parent / "shared" / "data"
@@ -603,7 +608,7 @@ def main(argv=None) -> None:
     res: dict = {"size": args.size, "missions": missions}
     res.update({k: v for k, v in done.items() if not k.startswith("monte_carlo")})
     res["monte_carlo"] = [done[f"monte_carlo/{sc}"] for sc in size["scenarios"]] + [
-        done[f"monte_carlo_realistic/{sc}"] for sc in size["realistic"]
+        done[f"monte_carlo_realistic/{sc}"] for sc in sim.SCENARIOS if sc in size["realistic"]
     ]
     res["tuned"] = _tuned_rows()
     res["seconds"] = time.perf_counter() - t0
