@@ -17,7 +17,7 @@ demo: $(BIN)/.installed
 	@echo "report: $(DEMO)/report.md"
 
 # The same at full size (100 missions per scenario, all five scenarios, nominal and realistic
-# sensors): about 80 min on 2 cores with nothing else running.
+# sensors): about 100 min on 2 cores with nothing else running.
 paper: $(BIN)/.installed
 	$(BIN)/python experiments/paper.py --size full
 
