@@ -576,8 +576,11 @@ def main(argv=None) -> None:
         progress["seconds"] = time.perf_counter() - t0
         write_text_atomic(saved, json.dumps(progress))
 
+    def mc_key(scenario: str, realistic: bool) -> str:
+        return f"monte_carlo{'_realistic' if realistic else ''}/{scenario}"
+
     def mc(scenario: str, realistic: bool = False) -> dict:
-        key = f"monte_carlo{'_realistic' if realistic else ''}/{scenario}"
+        key = mc_key(scenario, realistic)
 
         def keep(state):
             progress["partial"][key] = state
@@ -594,8 +597,8 @@ def main(argv=None) -> None:
         ("fig5", lambda: single("three_loops", args.seed, True, out, "fig5_three_loops")),
         ("mrclam", lambda: mrclam(out)),
     ]
-    steps += [(f"monte_carlo/{sc}", partial(mc, sc)) for sc in size["scenarios"]]
-    steps += [(f"monte_carlo_realistic/{sc}", partial(mc, sc, True)) for sc in size["realistic"]]
+    steps += [(mc_key(sc, False), partial(mc, sc)) for sc in size["scenarios"]]
+    steps += [(mc_key(sc, True), partial(mc, sc, True)) for sc in size["realistic"]]
     for key, fn in steps:
         if key in progress["done"]:
             continue
@@ -607,8 +610,8 @@ def main(argv=None) -> None:
     done = progress["done"]
     res: dict = {"size": args.size, "missions": missions}
     res.update({k: v for k, v in done.items() if not k.startswith("monte_carlo")})
-    res["monte_carlo"] = [done[f"monte_carlo/{sc}"] for sc in size["scenarios"]] + [
-        done[f"monte_carlo_realistic/{sc}"] for sc in sim.SCENARIOS if sc in size["realistic"]
+    res["monte_carlo"] = [done[mc_key(sc, False)] for sc in size["scenarios"]] + [
+        done[mc_key(sc, True)] for sc in sim.SCENARIOS if sc in size["realistic"]
     ]
     res["tuned"] = _tuned_rows()
     res["seconds"] = time.perf_counter() - t0

@@ -202,6 +202,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
 
     log, info, o, fin = result.log, result.info, result.outputs, result.final
     t = np.concatenate([[info.t0], info.t])
+    from jaxslam.filter import is_tentative
     from jaxslam.runner import initial_state
 
     pose0, std0 = initial_state(log, cfg)
@@ -230,7 +231,8 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     lm_cov = fin.cov[idx[:, :, None], idx[:, None, :]].astype(float)
     observations = fin.obs_count[active].astype(int)
     # seen once and still inside the tentative window: not (yet) a landmark of the map
-    tentative = (observations < 2) & (cfg["association"]["tentative_window"] > 0)
+    window = cfg["association"]["tentative_window"]
+    tentative = is_tentative(np.asarray(fin.active)[active], observations, window)
     _write_csv(
         out_dir / "map.csv",
         ["id", "x", "y", "cov_xx", "cov_xy", "cov_yy", "observations"],

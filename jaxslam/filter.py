@@ -562,17 +562,20 @@ def add_landmarks(
     return belief, jnp.where(placed, slot, -1), overflow, failed
 
 
+def is_tentative(active, obs_count, window):
+    """The landmarks still on trial: mapped, seen once so far, with the tentative window on
+    (``window`` > 0 seconds). Works on arrays and on numpy values alike."""
+    return active & (obs_count < 2) & (window > 0)
+
+
 def remove_tentative(belief: Belief, window: Float[Array, ""]) -> tuple[Belief, Array]:
     """Drop landmarks seen once and not re-observed within ``window`` seconds (0: never).
 
     Removing a landmark marginalizes it out: its rows and columns are zeroed and its slot is
     free again. O(n^2) only in steps that remove something.
     """
-    stale = (
-        belief.active
-        & (belief.obs_count < 2)
-        & (belief.t - belief.first_seen_t > window)
-        & (window > 0)
+    stale = is_tentative(belief.active, belief.obs_count, window) & (
+        belief.t - belief.first_seen_t > window
     )
 
     def drop(b: Belief) -> Belief:

@@ -1052,3 +1052,17 @@ def test_fej_prediction_keeps_a_global_rotation_unobservable():
     np.testing.assert_allclose(
         h_pose @ np.concatenate([jmat @ prior[:2], [1.0]]) + h_lm @ (jmat @ lm), 0, atol=1e-12
     )
+
+
+def test_is_tentative_matches_an_elementwise_rule_on_jax_and_numpy():
+    rng = np.random.default_rng(5)
+    active = rng.random(40) < 0.7
+    obs = rng.integers(0, 4, 40)
+    for window in (0.0, 15.0):
+        # element by element: mapped, seen at most once, window on
+        expected = [
+            bool(a) and n in (0, 1) and window > 0 for a, n in zip(active, obs, strict=True)
+        ]
+        np.testing.assert_array_equal(F.is_tentative(active, obs, window), expected)
+        got = F.is_tentative(jnp.asarray(active), jnp.asarray(obs), jnp.asarray(window))
+        np.testing.assert_array_equal(np.asarray(got), expected)
