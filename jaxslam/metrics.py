@@ -36,8 +36,13 @@ def pose_nees(estimate, cov, truth) -> np.ndarray:
     e = np.asarray(estimate, float)[:, :3] - np.asarray(truth, float)[:, :3]
     e[:, 2] = wrap_angle(e[:, 2])
     c = np.asarray(cov, float)[:, :3, :3]
-    sol = np.linalg.solve(c, e[:, :, None])[:, :, 0]
-    return np.einsum("ti,ti->t", e, sol)
+    # a step whose covariance is not positive definite (a zero initial std) has no NEES: NaN
+    eye = np.broadcast_to(np.eye(3), c.shape)
+    ok = np.isfinite(c).all(axis=(1, 2))
+    sym = np.where(ok[:, None, None], 0.5 * (c + np.swapaxes(c, 1, 2)), eye)
+    ok &= np.linalg.eigvalsh(sym)[:, 0] > 0
+    sol = np.linalg.solve(np.where(ok[:, None, None], c, eye), e[:, :, None])[:, :, 0]
+    return np.where(ok, np.einsum("ti,ti->t", e, sol), np.nan)
 
 
 def evaluate(t, pose, pose_cov, groundtruth: dict | None) -> dict:
@@ -54,8 +59,13 @@ def evaluate(t, pose, pose_cov, groundtruth: dict | None) -> dict:
         "ate_rmse": ate(est[:, :2], tr[:, :2]),
         "final_error": float(np.linalg.norm(est[-1, :2] - tr[-1, :2])),
         "max_error": float(np.max(np.linalg.norm(est[:, :2] - tr[:, :2], axis=1))),
-        "nees_mean": float(np.mean(nees)),
-        "nees_within_95": float(np.mean(nees <= CHI2_95[3])),
+        # over the steps that have a NEES (None where none has)
+        "nees_mean": float(np.mean(nees[np.isfinite(nees)])) if np.isfinite(nees).any() else None,
+        "nees_within_95": (
+            float(np.mean(nees[np.isfinite(nees)] <= CHI2_95[3]))
+            if np.isfinite(nees).any()
+            else None
+        ),
         "truth_steps": int(inside.sum()),
     }
 
