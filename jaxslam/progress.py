@@ -1,0 +1,170 @@
+"""Progress of a long command on stderr: a bar redrawn in place on a terminal, plain lines
+otherwise (a log file, a pipe, CI), throttled, with the time left.
+
+    bar = Progress(total=1000, label="filter", unit="steps")
+    bar.note("compiling...")         # one line, e.g. before a long compile
+    bar.start()                      # the clock of the time-left estimate starts here
+    for done in ...:
+        bar.update(done)             # drawn at most every `every` seconds
+    bar.close()                      # the final state, always drawn
+
+The time left is the elapsed time since :meth:`start` (or the first :meth:`update`) scaled by
+the work still to do; it is left out until some work is done. Nothing here touches JAX.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+TTY_EVERY = 0.2  # seconds between redraws of a bar on a terminal
+PLAIN_EVERY = 5.0  # seconds between plain lines (well within "a line every 10 s")
+
+
+def format_seconds(s: float) -> str:
+    """``42 s``, ``3 min 05 s``, ``1 h 02 min``."""
+    s = max(0.0, float(s))
+    if s < 60:
+        return f"{s:.0f} s"
+    m, sec = divmod(int(round(s)), 60)
+    if m < 60:
+        return f"{m} min {sec:02d} s"
+    h, m = divmod(m, 60)
+    return f"{h} h {m:02d} min"
+
+
+class Progress:
+    """A throttled progress report of ``total`` units of work on ``stream`` (stderr).
+
+    ``tty`` (default: ``stream.isatty()``) picks the bar; ``every`` overrides the throttle
+    (seconds); ``enabled=False`` makes every call a no-op; ``clock`` is for tests.
+    """
+
+    def __init__(
+        self,
+        total: float,
+        label: str = "",
+        unit: str = "",
+        stream: TextIO | None = None,
+        tty: bool | None = None,
+        every: float | None = None,
+        enabled: bool = True,
+        width: int = 30,
+        clock=time.monotonic,
+    ):
+        self.total = max(float(total), 0.0)
+        self.label = label
+        self.unit = unit
+        self.stream = sys.stderr if stream is None else stream
+        if tty is None:
+            isatty = getattr(self.stream, "isatty", None)
+            tty = bool(isatty and isatty())
+        self.tty = tty
+        self.every = (TTY_EVERY if tty else PLAIN_EVERY) if every is None else float(every)
+        self.enabled = enabled
+        self.width = width
+        self.clock = clock
+        self.done = 0.0
+        self._t0 = None  # start of the time-left clock
+        self._done0 = 0.0
+        self._last = None  # time of the last drawing
+        self._open_line = False  # a bar is drawn without its newline
+
+    # -- public ---------------------------------------------------------------------------------
+
+    def note(self, text: str) -> None:
+        """Print one line (e.g. ``compiling...``), keeping a bar below it."""
+        if not self.enabled:
+            return
+        self._end_line()
+        prefix = f"{self.label}: " if self.label else ""
+        self._write(f"{prefix}{text}\n")
+
+    def start(self) -> None:
+        """Start (or restart) the clock of the time-left estimate at the current ``done``."""
+        self._t0 = self.clock()
+        self._done0 = self.done
+
+    def update(self, done: float, force: bool = False) -> None:
+        """Record ``done`` units; draw if ``every`` seconds passed since the last drawing."""
+        self.done = min(float(done), self.total) if self.total else float(done)
+        if self._t0 is None:
+            self.start()
+        if not self.enabled:
+            return
+        now = self.clock()
+        if force or self._last is None or now - self._last >= self.every:
+            self._draw(now)
+
+    def close(self) -> None:
+        """Draw the final state and end the line."""
+        if not self.enabled:
+            return
+        if self._t0 is None:
+            self.start()
+        self._draw(self.clock())
+        self._end_line()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        else:
+            self._end_line()
+        return False
+
+    # -- text -----------------------------------------------------------------------------------
+
+    def remaining(self, now: float | None = None) -> float | None:
+        """Seconds left at the rate since :meth:`start`; None before any work is done."""
+        now = self.clock() if now is None else now
+        if self._t0 is None:
+            return None
+        worked = self.done - self._done0
+        if worked <= 0 or self.total <= 0:
+            return None
+        return (now - self._t0) * (self.total - self.done) / worked
+
+    def text(self, now: float | None = None) -> str:
+        now = self.clock() if now is None else now
+        frac = self.done / self.total if self.total else 1.0
+        unit = f" {self.unit}" if self.unit else ""
+        parts = [f"{100 * frac:3.0f}%", f"{self.done:.0f}/{self.total:.0f}{unit}"]
+        elapsed = 0.0 if self._t0 is None else now - self._t0
+        parts.append(f"{format_seconds(elapsed)} elapsed")
+        left = self.remaining(now)
+        if self.done >= self.total:
+            parts.append("done")
+        elif left is not None:
+            parts.append(f"about {format_seconds(left)} left")
+        body = ", ".join(parts)
+        prefix = f"{self.label}: " if self.label else ""
+        if self.tty:
+            filled = int(round(self.width * frac))
+            return f"{prefix}[{'#' * filled}{'.' * (self.width - filled)}] {body}"
+        return f"{prefix}{body}"
+
+    # -- output ---------------------------------------------------------------------------------
+
+    def _draw(self, now: float) -> None:
+        self._last = now
+        if self.tty:
+            self._write("\r" + self.text(now) + "\x1b[K")
+            self._open_line = True
+        else:
+            self._write(self.text(now) + "\n")
+
+    def _end_line(self) -> None:
+        if self._open_line:
+            self._write("\n")
+            self._open_line = False
+
+    def _write(self, s: str) -> None:
+        try:
+            self.stream.write(s)
+            self.stream.flush()
+        except (OSError, ValueError, UnicodeError):  # a closed or odd stream: progress is optional
+            self.enabled = False

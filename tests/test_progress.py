@@ -1,0 +1,66 @@
+"""jaxslam.progress: the reusable progress reporter (issue 18 item 7)."""
+
+import io
+import re
+
+from jaxslam.progress import Progress, format_seconds
+
+
+class Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+# issue 18 item 7
+def test_progress_plain_lines_throttled_with_time_left():
+    clock, out = Clock(), io.StringIO()
+    p = Progress(100, label="run", unit="steps", stream=out, tty=False, every=5.0, clock=clock)
+    p.note("compiling...")
+    p.start()
+    for k in range(1, 101):
+        clock.t = k * 0.5  # 2 steps per second, 50 s in all
+        p.update(k)
+    p.close()
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "run: compiling..."
+    # the first update draws, then at most one line per 5 s of the 50 s, then the final one
+    assert 10 <= len(lines) - 1 <= 12
+    assert all("\r" not in line for line in lines)
+    # 2 steps per second: n of 100 steps done leaves (100 - n) / 2 seconds
+    for line in lines[1:-1]:
+        n = int(re.search(r"(\d+)/100 steps", line).group(1))
+        left = float(re.search(r"about (\d+) s left", line).group(1))
+        assert abs(left - (100 - n) / 2) <= 1, line
+    assert lines[-1].startswith("run: 100%") and "done" in lines[-1]
+
+
+# issue 18 item 7
+def test_progress_bar_on_a_terminal_redraws_in_place():
+    clock, out = Clock(), io.StringIO()
+    p = Progress(10, stream=out, tty=True, every=0.0, clock=clock, width=10)
+    p.start()
+    clock.t = 3.0
+    p.update(3)
+    p.note("hello")
+    clock.t = 10.0
+    p.update(10)
+    p.close()
+    s = out.getvalue()
+    assert "\r[###.......]  30%" in s and "about 7 s left" in s
+    assert "\nhello\n" in s  # a note ends the bar's line and is a line of its own
+    assert s.endswith("\n") and "[##########] 100%" in s
+
+
+def test_progress_disabled_and_formats():
+    out = io.StringIO()
+    p = Progress(5, stream=out, tty=False, enabled=False)
+    p.note("x")
+    p.update(3)
+    p.close()
+    assert out.getvalue() == ""
+    assert format_seconds(42) == "42 s"
+    assert format_seconds(185) == "3 min 05 s"
+    assert format_seconds(3720) == "1 h 02 min"
