@@ -1,12 +1,18 @@
 """Progress of a long command on stderr: a bar redrawn in place on a terminal, plain lines
 otherwise (a log file, a pipe, CI), throttled, with the time left.
 
-    bar = Progress(total=1000, label="filter", unit="steps")
-    bar.note("compiling...")         # one line, e.g. before a long compile
-    bar.start()                      # the clock of the time-left estimate starts here
-    for done in ...:
-        bar.update(done)             # drawn at most every `every` seconds
-    bar.close()                      # the final state, always drawn
+    with Progress(total=1000, label="run", unit="steps") as bar:   # a ticker thread redraws
+        bar.phase("compiling")      # shown while a blocking call (a compile) runs
+        ...
+        bar.phase("filtering")
+        bar.start()                 # the clock of the time-left estimate starts here
+        for done in ...:
+            bar.update(done)        # drawn at most every `every` seconds
+
+The ticker redraws every ``every`` seconds even while the caller is blocked (JAX compiles and
+runs release the GIL), so a plain-text log gets a line at least every ``PLAIN_EVERY`` seconds.
+In plain mode nothing is written during the first ``every`` seconds: a command that ends
+sooner prints no progress at all (stderr stays free for its one-line error, if any).
 
 The time left is the elapsed time since :meth:`start` (or the first :meth:`update`) scaled by
 the work still to do; it is left out until some work is done. Nothing here touches JAX.
@@ -15,10 +21,11 @@ the work still to do; it is left out until some work is done. Nothing here touch
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from typing import TextIO
 
-TTY_EVERY = 0.2  # seconds between redraws of a bar on a terminal
+TTY_EVERY = 0.5  # seconds between redraws of a bar on a terminal
 PLAIN_EVERY = 5.0  # seconds between plain lines (well within "a line every 10 s")
 
 
@@ -38,7 +45,9 @@ class Progress:
     """A throttled progress report of ``total`` units of work on ``stream`` (stderr).
 
     ``tty`` (default: ``stream.isatty()``) picks the bar; ``every`` overrides the throttle
-    (seconds); ``enabled=False`` makes every call a no-op; ``clock`` is for tests.
+    (seconds); ``ticker`` (default True) redraws from a background thread between the
+    caller's updates (used as a context manager, or between :meth:`open` and :meth:`close`);
+    ``enabled=False`` makes every call a no-op; ``clock`` is for tests.
     """
 
     def __init__(
@@ -51,6 +60,7 @@ class Progress:
         every: float | None = None,
         enabled: bool = True,
         width: int = 30,
+        ticker: bool = True,
         clock=time.monotonic,
     ):
         self.total = max(float(total), 0.0)
@@ -59,61 +69,87 @@ class Progress:
         self.stream = sys.stderr if stream is None else stream
         if tty is None:
             isatty = getattr(self.stream, "isatty", None)
-            tty = bool(isatty and isatty())
+            try:
+                tty = bool(isatty and isatty())
+            except (OSError, ValueError):
+                tty = False
         self.tty = tty
         self.every = (TTY_EVERY if tty else PLAIN_EVERY) if every is None else float(every)
         self.enabled = enabled
         self.width = width
         self.clock = clock
         self.done = 0.0
+        self._phase = ""
+        self._created = clock()
         self._t0 = None  # start of the time-left clock
         self._done0 = 0.0
-        self._last = None  # time of the last drawing
+        # plain lines wait `every` seconds before the first one; a bar draws at once
+        self._last = None if tty else self._created
+        self._drawn = False
         self._open_line = False  # a bar is drawn without its newline
+        self._lock = threading.RLock()
+        self._use_ticker = ticker
+        self._stop = threading.Event()
+        self._thread = None
 
     # -- public ---------------------------------------------------------------------------------
 
+    def open(self) -> Progress:
+        """Start the ticker thread (done by ``with``)."""
+        if self.enabled and self._use_ticker and self._thread is None:
+            self._thread = threading.Thread(target=self._tick, name="progress", daemon=True)
+            self._thread.start()
+        return self
+
     def note(self, text: str) -> None:
-        """Print one line (e.g. ``compiling...``), keeping a bar below it."""
+        """Print one line now (keeping a bar below it)."""
         if not self.enabled:
             return
-        self._end_line()
-        prefix = f"{self.label}: " if self.label else ""
-        self._write(f"{prefix}{text}\n")
+        with self._lock:
+            self._end_line()
+            prefix = f"{self.label}: " if self.label else ""
+            self._write(f"{prefix}{text}\n")
+
+    def phase(self, text: str) -> None:
+        """Name what is going on (``compiling``, ``filtering``); shown in the next drawing."""
+        with self._lock:
+            self._phase = text
 
     def start(self) -> None:
         """Start (or restart) the clock of the time-left estimate at the current ``done``."""
-        self._t0 = self.clock()
-        self._done0 = self.done
+        with self._lock:
+            self._t0 = self.clock()
+            self._done0 = self.done
 
     def update(self, done: float, force: bool = False) -> None:
         """Record ``done`` units; draw if ``every`` seconds passed since the last drawing."""
-        self.done = min(float(done), self.total) if self.total else float(done)
-        if self._t0 is None:
-            self.start()
-        if not self.enabled:
-            return
-        now = self.clock()
-        if force or self._last is None or now - self._last >= self.every:
-            self._draw(now)
+        with self._lock:
+            self.done = min(float(done), self.total) if self.total else float(done)
+            if self._t0 is None:
+                self.start()
+            if self.enabled:
+                self._maybe_draw(force)
 
     def close(self) -> None:
-        """Draw the final state and end the line."""
+        """Stop the ticker; draw the final state if anything was drawn before; end the line."""
+        self._stop_ticker()
         if not self.enabled:
             return
-        if self._t0 is None:
-            self.start()
-        self._draw(self.clock())
-        self._end_line()
+        with self._lock:
+            if self._drawn:
+                self._draw(self.clock())
+            self._end_line()
 
     def __enter__(self):
-        return self
+        return self.open()
 
     def __exit__(self, exc_type, *exc):
         if exc_type is None:
             self.close()
         else:
-            self._end_line()
+            self._stop_ticker()
+            with self._lock:
+                self._end_line()
         return False
 
     # -- text -----------------------------------------------------------------------------------
@@ -133,8 +169,9 @@ class Progress:
         frac = self.done / self.total if self.total else 1.0
         unit = f" {self.unit}" if self.unit else ""
         parts = [f"{100 * frac:3.0f}%", f"{self.done:.0f}/{self.total:.0f}{unit}"]
-        elapsed = 0.0 if self._t0 is None else now - self._t0
-        parts.append(f"{format_seconds(elapsed)} elapsed")
+        if self._phase and self.done < self.total:
+            parts.insert(0, self._phase)
+        parts.append(f"{format_seconds(now - self._created)} elapsed")
         left = self.remaining(now)
         if self.done >= self.total:
             parts.append("done")
@@ -149,8 +186,26 @@ class Progress:
 
     # -- output ---------------------------------------------------------------------------------
 
+    def _maybe_draw(self, force: bool = False) -> None:
+        now = self.clock()
+        if force or self._last is None or now - self._last >= self.every:
+            self._draw(now)
+
+    def _tick(self) -> None:
+        while not self._stop.wait(min(self.every, 1.0) / 2):
+            with self._lock:
+                if self.enabled:
+                    self._maybe_draw()
+
+    def _stop_ticker(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join()
+        self._thread = None
+
     def _draw(self, now: float) -> None:
         self._last = now
+        self._drawn = True
         if self.tty:
             self._write("\r" + self.text(now) + "\x1b[K")
             self._open_line = True

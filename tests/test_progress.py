@@ -2,6 +2,7 @@
 
 import io
 import re
+import time
 
 from jaxslam.progress import Progress, format_seconds
 
@@ -17,7 +18,9 @@ class Clock:
 # issue 18 item 7
 def test_progress_plain_lines_throttled_with_time_left():
     clock, out = Clock(), io.StringIO()
-    p = Progress(100, label="run", unit="steps", stream=out, tty=False, every=5.0, clock=clock)
+    p = Progress(
+        100, label="run", unit="steps", stream=out, tty=False, every=5.0, ticker=False, clock=clock
+    )
     p.note("compiling...")
     p.start()
     for k in range(1, 101):
@@ -26,11 +29,11 @@ def test_progress_plain_lines_throttled_with_time_left():
     p.close()
     lines = out.getvalue().splitlines()
     assert lines[0] == "run: compiling..."
-    # the first update draws, then at most one line per 5 s of the 50 s, then the final one
-    assert 10 <= len(lines) - 1 <= 12
+    # one line per 5 s of the 50 s (the first after 5 s), the final one included
+    assert 9 <= len(lines) - 1 <= 11, lines
     assert all("\r" not in line for line in lines)
     # 2 steps per second: n of 100 steps done leaves (100 - n) / 2 seconds
-    for line in lines[1:-1]:
+    for line in [line for line in lines[1:] if "done" not in line]:
         n = int(re.search(r"(\d+)/100 steps", line).group(1))
         left = float(re.search(r"about (\d+) s left", line).group(1))
         assert abs(left - (100 - n) / 2) <= 1, line
@@ -38,9 +41,20 @@ def test_progress_plain_lines_throttled_with_time_left():
 
 
 # issue 18 item 7
+def test_progress_plain_is_silent_for_work_shorter_than_its_interval():
+    clock, out = Clock(), io.StringIO()
+    p = Progress(10, stream=out, tty=False, every=5.0, ticker=False, clock=clock)
+    for k in range(11):
+        clock.t = 0.4 * k
+        p.update(k)
+    p.close()
+    assert out.getvalue() == ""
+
+
+# issue 18 item 7
 def test_progress_bar_on_a_terminal_redraws_in_place():
     clock, out = Clock(), io.StringIO()
-    p = Progress(10, stream=out, tty=True, every=0.0, clock=clock, width=10)
+    p = Progress(10, stream=out, tty=True, every=0.0, ticker=False, clock=clock, width=10)
     p.start()
     clock.t = 3.0
     p.update(3)
@@ -52,6 +66,16 @@ def test_progress_bar_on_a_terminal_redraws_in_place():
     assert "\r[###.......]  30%" in s and "about 7 s left" in s
     assert "\nhello\n" in s  # a note ends the bar's line and is a line of its own
     assert s.endswith("\n") and "[##########] 100%" in s
+
+
+# issue 18 item 7
+def test_progress_ticker_draws_while_the_caller_is_blocked():
+    out = io.StringIO()
+    with Progress(4, label="run", stream=out, tty=False, every=0.05) as p:
+        p.phase("compiling")
+        time.sleep(0.5)  # a blocking call: no update from the caller
+    lines = out.getvalue().splitlines()
+    assert len(lines) >= 3 and all(line.startswith("run: compiling, ") for line in lines[:-1])
 
 
 def test_progress_disabled_and_formats():
