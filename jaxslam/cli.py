@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -68,11 +69,22 @@ def _add_convert(sub) -> None:
     s.set_defaults(func=cmd_convert)
 
 
+# Longest output folder name (bytes): its temporary siblings '.NAME.XXXXXXXX' and
+# '.NAME.old.PID' must stay under the file system's 255-byte limit on one name.
+MAX_NAME = 200
+
+
 def safe_name(name: str, fallback: str) -> str:
-    """A folder name that stays inside the output directory (``fallback`` if ``name`` is not)."""
-    for candidate in (name, fallback):
-        if _SAFE_NAME.fullmatch(candidate) and ".." not in candidate:
+    """A folder name that stays inside the output directory (``fallback`` if ``name`` is not)
+    and is at most :data:`MAX_NAME` characters (a longer one is cut, with a digest of the
+    whole name appended so that different long names stay apart)."""
+    usable = [c for c in (name, fallback) if _SAFE_NAME.fullmatch(c) and ".." not in c]
+    for candidate in usable:
+        if len(candidate) <= MAX_NAME:
             return candidate
+    if usable:
+        digest = hashlib.sha256(usable[0].encode()).hexdigest()[:12]
+        return f"{usable[0][: MAX_NAME - 13].rstrip('.')}-{digest}"
     raise CliError(f"cannot derive a safe output folder name from {name!r} or {fallback!r}")
 
 
@@ -196,12 +208,14 @@ def _fmt(a) -> list[str]:
     return [repr(float(v)) for v in a]
 
 
+@np.errstate(over="ignore", invalid="ignore")  # non-finite results: see nonfinite_outputs
 def write_result(out_dir: Path, result, cfg: dict) -> dict:
     """Write one log's outputs into ``out_dir`` (already a fresh directory); return the report."""
     from jaxslam import metrics, plotting
 
     log, info, o, fin = result.log, result.info, result.outputs, result.final
     t = np.concatenate([[info.t0], info.t])
+    from jaxslam import grid
     from jaxslam.filter import is_tentative
     from jaxslam.runner import initial_state
 
@@ -230,15 +244,19 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     idx = 5 + 2 * active[:, None] + np.arange(2)[None, :]
     lm_cov = fin.cov[idx[:, :, None], idx[:, None, :]].astype(float)
     observations = fin.obs_count[active].astype(int)
+    # the log's landmark_id of the return that started each landmark (-1: none)
+    lm_label = grid.original_ids(info, fin.label[active])
     # seen once and still inside the tentative window: not (yet) a landmark of the map
     window = cfg["association"]["tentative_window"]
     tentative = is_tentative(np.asarray(fin.active)[active], observations, window)
     _write_csv(
         out_dir / "map.csv",
-        ["id", "x", "y", "cov_xx", "cov_xy", "cov_yy", "observations"],
+        ["id", "x", "y", "cov_xx", "cov_xy", "cov_yy", "observations", "landmark_id"],
         (
-            [int(j), *_fmt([*xy, c[0, 0], c[0, 1], c[1, 1]]), int(n)]
-            for j, xy, c, n in zip(fin.uid[active], lm_xy, lm_cov, observations, strict=True)
+            [int(j), *_fmt([*xy, c[0, 0], c[0, 1], c[1, 1]]), int(n), int(lab)]
+            for j, xy, c, n, lab in zip(
+                fin.uid[active], lm_xy, lm_cov, observations, lm_label, strict=True
+            )
         ),
     )
     loops, loop_report, loop_xy = _detect_loops(result, cfg)
@@ -344,25 +362,92 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
                 "groundtruth.csv does not overlap the log's time span: no ATE/NEES computed"
             )
     if log.landmarks is not None:
-        report["map"] = metrics.map_error(lm_xy, fin.label[active], log.landmarks)
-    with open(out_dir / "report.json", "w") as fh:
-        json.dump(report, fh, indent=2)
+        report["map"] = metrics.map_error(lm_xy, lm_label, log.landmarks)
+    nonfinite = _nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov)
     true_lm = None
     if log.landmarks is not None:
         true_lm = np.stack([log.landmarks["x"], log.landmarks["y"]], axis=1)
-    plotting.mission_figure(
-        out_dir / "figure.png",
-        f"{log.name}: EKF-SLAM ({cfg['association']['method']} association)",
-        pose[:, :2],
-        lm_xy,
-        lm_cov,
-        truth_xy=truth_xy,
-        true_landmarks=true_lm,
-        dead_reckoning_xy=dr_pose[:, :2],
-        loop_landmarks=loop_xy,
-        tentative=tentative,
-    )
+    # Non-finite (or overflowing) results must not lose the others: the figure shows the
+    # finite part, and is skipped with a note where even that cannot be drawn.
+    ok_pose = _finite_rows(pose[:, :2])
+    ok_lm = _finite_rows(lm_xy) & _finite_rows(lm_cov.reshape(len(lm_cov), -1))
+    try:
+        plotting.mission_figure(
+            out_dir / "figure.png",
+            f"{log.name}: EKF-SLAM ({cfg['association']['method']} association)",
+            pose[ok_pose, :2] if ok_pose.any() else np.zeros((1, 2)),
+            lm_xy[ok_lm],
+            lm_cov[ok_lm],
+            truth_xy=truth_xy,
+            true_landmarks=true_lm,
+            dead_reckoning_xy=dr_pose[_finite_rows(dr_pose[:, :2]), :2],
+            loop_landmarks=None if loop_xy is None else loop_xy[_finite_rows(loop_xy)],
+            tentative=tentative[ok_lm],
+        )
+    except (ValueError, OverflowError, FloatingPointError, np.linalg.LinAlgError) as e:
+        Path(out_dir / "figure.png").unlink(missing_ok=True)
+        nonfinite["figure.png"] = f"not drawn: {_one_line(e)}"
+    else:
+        hidden = int(np.sum(~ok_pose)) + int(np.sum(~ok_lm))
+        if hidden:
+            nonfinite["figure.png"] = (
+                f"{hidden} non-finite or huge (|value| >= {_PLOT_LIMIT:g}) steps/landmarks "
+                "not drawn"
+            )
+    fields = []
+    clean = _json_safe(report, fields)
+    if fields:
+        nonfinite["report.json"] = fields  # written as null
+    if nonfinite:
+        report["nonfinite_outputs"] = clean["nonfinite_outputs"] = nonfinite
+    with open(out_dir / "report.json", "w") as fh:
+        json.dump(clean, fh, indent=2, allow_nan=False)
     return report
+
+
+_PLOT_LIMIT = 1e15  # |coordinate| [m] beyond which a value is not drawn (it overflows the axes)
+
+
+def _finite_rows(a: np.ndarray) -> np.ndarray:
+    """Rows of ``a`` (2-D) whose entries are all finite and drawable."""
+    a = np.asarray(a, float)
+    if a.ndim == 1:
+        a = a[:, None]
+    with np.errstate(invalid="ignore"):
+        return np.all(np.isfinite(a) & (np.abs(a) < _PLOT_LIMIT), axis=1)
+
+
+def _nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov) -> dict:
+    """Which outputs hold NaN/inf (report.json ``nonfinite_outputs``): steps or landmarks per
+    file, and the first step of the trajectory that is not finite."""
+    out = {}
+    steps = ~np.all(np.isfinite(pose), axis=1)
+    for key, bad in (
+        ("trajectory.tum", steps),
+        ("trajectory_cov.csv", ~np.all(np.isfinite(pose_cov.reshape(len(pose_cov), -1)), axis=1)),
+        ("dead_reckoning", ~np.all(np.isfinite(dr_pose), axis=1)),
+        ("map.csv", ~(np.all(np.isfinite(lm_xy), axis=1) & np.all(np.isfinite(lm_cov), (1, 2)))),
+    ):
+        if bad.any():
+            out[key] = int(bad.sum())
+    if steps.any():
+        out["first_step"] = int(np.argmax(steps))  # row of trajectory.tum (0: the initial pose)
+    return out
+
+
+def _json_safe(value, found: list, where: str = ""):
+    """``value`` with every non-finite float replaced by None (report.json is strict JSON);
+    the dotted key of each one is appended to ``found``."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v, found, f"{where}{k}.") for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v, found, f"{where}{i}.") for i, v in enumerate(value)]
+    if isinstance(value, float | np.floating) and not np.isfinite(value):
+        found.append(where[:-1])
+        return None
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 def _detect_loops(result, cfg: dict):
@@ -481,6 +566,19 @@ def _warnings(report: dict) -> list[str]:
         out.append(f"the grid step is {report['dt']:g} s: are the time stamps in seconds?")
     if report.get("truth_note"):
         out.append(report["truth_note"])
+    bad_out = report.get("nonfinite_outputs", {})
+    if bad_out:
+        files = {k: v for k, v in bad_out.items() if isinstance(v, int) and k != "first_step"}
+        if files:
+            where = ", ".join(f"{k} ({v})" for k, v in files.items())
+            first = bad_out.get("first_step")
+            since = f", from trajectory row {first}" if first is not None else ""
+            out.append(f"non-finite results (steps or landmarks) in {where}{since}")
+        if bad_out.get("report.json"):
+            keys = ", ".join(bad_out["report.json"])
+            out.append(f"report.json: non-finite {keys} written as null")
+        if "figure.png" in bad_out:
+            out.append(f"figure.png: {bad_out['figure.png']}")
     return out
 
 

@@ -52,6 +52,20 @@ class GridInfo(NamedTuple):
     # last IMU sample; "skipped": those more than one step before it (not applied)
     outside_imu: dict
     sonar_early_rows: np.ndarray = np.zeros(0, np.int64)  # rows skipped as "skipped" above
+    # The log's landmark ids (int64, sorted, distinct, >= 0): the filter sees the dense index
+    # into this table (int32 ``sonar_id``, -1 unknown), never the id itself, so ids up to
+    # 2**53 stay exact; ``landmark_ids[label]`` maps a slot's label back to the log's id.
+    landmark_ids: np.ndarray = np.zeros(0, np.int64)
+
+
+def original_ids(info: GridInfo, index) -> np.ndarray:
+    """The log's landmark ids of dense indices ``index`` (as in ``sonar_id``, ``Belief.label``);
+    -1 stays -1."""
+    index = np.asarray(index, np.int64)
+    table = np.asarray(info.landmark_ids, np.int64)
+    safe = np.clip(index, 0, max(len(table) - 1, 0))
+    ids = table[safe] if len(table) else np.zeros_like(index)
+    return np.where(index >= 0, ids, -1)
 
 
 def median_dt(log: MissionLog) -> float:
@@ -150,6 +164,7 @@ def grid_log(
     dvl, dvl_count, nonfinite["dvl"] = combine(log.dvl, ("vx", "vy"))
 
     # Sonar: slot = rank of the return within its step, in file order.
+    landmark_ids = np.zeros(0, np.int64)
     if log.sonar is not None and log.sonar["t"].size:
         s = log.sonar
         z = np.stack([s["range"], s["bearing"]], axis=1)
@@ -170,7 +185,10 @@ def grid_log(
         ids = s.get("landmark_id")
         sonar_id = np.full((n, m), -1, np.int64)
         if ids is not None:
-            sonar_id[k[fits] - 1, rank[fits]] = ids[rows[fits]]
+            ids = np.asarray(ids, np.int64)
+            landmark_ids = np.unique(ids[ids >= 0])
+            dense = np.where(ids >= 0, np.searchsorted(landmark_ids, ids), -1)
+            sonar_id[k[fits] - 1, rank[fits]] = dense[rows[fits]]
         overflow = np.maximum(per_step[1:] - m, 0)
         dropped = rows[~fits]
         nonfinite_rows = np.flatnonzero(~finite & ~early)
@@ -210,7 +228,9 @@ def grid_log(
             skipped = int(np.sum(table["t"] < early_limit))
             if before or after:
                 outside[name] = {"before": before, "after": after, "skipped": skipped}
-    info = GridInfo(t0, t, sonar_row, dropped, nonfinite_rows, nonfinite, outside, early_rows)
+    info = GridInfo(
+        t0, t, sonar_row, dropped, nonfinite_rows, nonfinite, outside, early_rows, landmark_ids
+    )
     return inputs, info
 
 

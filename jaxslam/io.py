@@ -22,10 +22,12 @@ This module uses numpy and the standard library only.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
 import shutil
+import stat
 import tempfile
 import warnings
 from collections.abc import Collection, Mapping, Sequence
@@ -60,6 +62,15 @@ FILES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
 _INT_COLUMNS = ("id", "landmark_id")
 _TIME_COLUMN = "t"
 _MISSION_FILE = "mission.json"
+# Longest line (bytes) of a CSV file or mission.json: a longer one (a file without line
+# breaks, say) is an error naming its row, found in one streaming pass of MAX_LINE_BYTES reads,
+# before a parser could hold it in memory.
+MAX_LINE_BYTES = 64 * 1024
+# mission.json 'initial_pose_std' entries lie in this range, as the config's
+# filter.initial_std does (jaxslam.config._MIN_STD, _MAX_STD): outside it, squares underflow
+# to 0 or overflow the covariance.
+_MIN_STD, _MAX_STD = 1e-9, 1e3
+_MAX_MISSION_BYTES = 16 * 2**20  # mission.json is metadata: a bigger one is refused unread
 
 
 class LogFormatError(ValueError):
@@ -111,6 +122,81 @@ def _short(text: str, limit: int = 40) -> str:
     """repr() of a cell, truncated, for error messages (repr escapes newlines)."""
     r = repr(text)
     return r if len(r) <= limit else r[: limit - 4] + "...'"
+
+
+def _not_regular(path: Path) -> str | None:
+    """Why ``path`` cannot be read as a regular file, or None if it is one; ``"missing"`` when
+    nothing (not even a dangling link) is there. Uses stat only: never opens the path, so a
+    FIFO cannot block the reader."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        try:
+            os.lstat(path)
+        except FileNotFoundError:
+            return "missing"
+        return "is a dangling symbolic link (its target does not exist)"
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            return "is a symbolic link loop"
+        if exc.errno == errno.ENAMETOOLONG:
+            return "file name too long"
+        raise
+    if stat.S_ISREG(st.st_mode):
+        return None
+    if stat.S_ISDIR(st.st_mode):
+        kind = "a directory"
+    elif stat.S_ISFIFO(st.st_mode):
+        kind = "a FIFO (named pipe)"
+    elif stat.S_ISSOCK(st.st_mode):
+        kind = "a socket"
+    elif stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode):
+        kind = "a device"
+    else:  # pragma: no cover - no other kinds on POSIX
+        kind = "not a plain file"
+    return f"is not a regular file ({kind})"
+
+
+def _check_line_lengths(path: Path) -> None:
+    """Refuse a line longer than :data:`MAX_LINE_BYTES` (``\\n``, ``\\r\\n`` or ``\\r``
+    ends a line), naming its row; reads the file once in blocks of that size (bounded memory).
+
+    A line that lies inside one block is shorter than a block, so only lines across block
+    boundaries need a check: their length is the run since the last line break."""
+    limit = MAX_LINE_BYTES
+    run = 0  # bytes since the last line break
+    offset = 0  # bytes read before this block
+    with open(path, "rb") as f:
+        while block := f.read(limit):
+            ends = [i for i in (block.find(b"\n"), block.find(b"\r")) if i >= 0]
+            if not ends:
+                run += len(block)
+                if run > limit:
+                    _line_too_long(path, offset + len(block) - run)
+            else:
+                if run + min(ends) > limit:
+                    _line_too_long(path, offset - run)
+                run = len(block) - 1 - max(block.rfind(b"\n"), block.rfind(b"\r"))
+            offset += len(block)
+
+
+def _line_too_long(path: Path, start: int) -> None:
+    """Raise for the line that starts at byte ``start`` (its row: line breaks before it)."""
+    rows, prev_cr, left = 1, False, start
+    with open(path, "rb") as f:
+        while left > 0 and (block := f.read(min(left, 1 << 20))):
+            left -= len(block)
+            # \r\n is one break: count \n, plus \r not followed by \n
+            rows += block.count(b"\n") + block.count(b"\r") - block.count(b"\r\n")
+            if prev_cr and block.startswith(b"\n"):
+                rows -= 1
+            prev_cr = block.endswith(b"\r")
+    raise LogFormatError(
+        path,
+        f"line longer than {MAX_LINE_BYTES} bytes (a file without line breaks?); "
+        "not a valid mission log file",
+        rows,
+    )
 
 
 class _Fallback(Exception):
@@ -273,17 +359,22 @@ def read_csv_table(
       LogFormatError: with a one-line message naming the file, the row and the problem.
     """
     path = Path(path)
-    if not path.is_file():
-        what = "is not a regular file" if path.exists() else "file not found"
-        raise LogFormatError(path, what)
+    why = _not_regular(path)
+    if why is not None:
+        raise LogFormatError(path, "file not found" if why == "missing" else why)
+    _check_line_lengths(path)
 
     try:
-        header, header_row = _fast_header(path)
-        names = _check_header(path, header, header_row, required, optional)
-        data = _fast_body(path, header_row, len(names))
-        rows: np.ndarray | None = None
-    except (UnicodeDecodeError, _Fallback):
-        names, data, rows = _slow_scan(path, required, optional)
+        try:
+            header, header_row = _fast_header(path)
+            names = _check_header(path, header, header_row, required, optional)
+            data = _fast_body(path, header_row, len(names))
+            rows: np.ndarray | None = None
+        except (UnicodeDecodeError, _Fallback):
+            names, data, rows = _slow_scan(path, required, optional)
+    except MemoryError:
+        size = os.stat(path).st_size
+        raise LogFormatError(path, f"out of memory reading this file ({size} bytes)") from None
 
     def row_of(i: int) -> int:
         nonlocal rows
@@ -334,10 +425,17 @@ def read_csv_table(
 
 
 def _number_list(
-    path: Path, meta: Mapping, key: str, n: int, *, positive: bool = False
+    path: Path,
+    meta: Mapping,
+    key: str,
+    n: int,
+    *,
+    bounds: tuple[float, float] | None = None,
 ) -> np.ndarray:
     value = meta[key]
-    what = f"{n} positive finite numbers" if positive else f"{n} finite numbers"
+    what = f"{n} finite numbers"
+    if bounds is not None:
+        what = f"{n} positive numbers in [{bounds[0]:g}, {bounds[1]:g}]"
     ok = isinstance(value, list) and len(value) == n
     if ok:
         try:
@@ -346,7 +444,9 @@ def _number_list(
             ]
         except OverflowError:
             nums = []
-        ok = len(nums) == n and all(math.isfinite(v) and (v > 0 or not positive) for v in nums)
+        ok = len(nums) == n and all(math.isfinite(v) for v in nums)
+        if ok and bounds is not None:
+            ok = all(bounds[0] <= v <= bounds[1] for v in nums)
     if not ok:
         raise LogFormatError(
             path, f"'{key}' must be a list of {what}, got {_short(repr(value), 60)}"
@@ -355,6 +455,11 @@ def _number_list(
 
 
 def _read_mission(path: Path) -> dict:
+    size = os.stat(path).st_size
+    if size > _MAX_MISSION_BYTES:
+        raise LogFormatError(
+            path, f"{size} bytes, more than {_MAX_MISSION_BYTES}: not a mission description"
+        )
     raw = path.read_bytes()
     try:
         text = raw.decode("utf-8").removeprefix("\ufeff")
@@ -387,7 +492,7 @@ def _read_mission(path: Path) -> dict:
     if "initial_velocity" in meta:
         _number_list(path, meta, "initial_velocity", 2)
     if "initial_pose_std" in meta:
-        _number_list(path, meta, "initial_pose_std", 3, positive=True)
+        _number_list(path, meta, "initial_pose_std", 3, bounds=(_MIN_STD, _MAX_STD))
     if "sensors" in meta and not isinstance(meta["sensors"], dict):
         raise LogFormatError(
             path, f"'sensors' must be an object, got {type(meta['sensors']).__name__}"
@@ -413,21 +518,27 @@ def read_log(path: str | os.PathLike) -> MissionLog:
         raise LogFormatError(root, "not a directory (expected a mission directory)")
 
     mission_path = root / _MISSION_FILE
-    if not mission_path.is_file():
-        raise LogFormatError(mission_path, "required file is missing")
+    why = _not_regular(mission_path)
+    if why is not None:
+        raise LogFormatError(mission_path, "required file is missing" if why == "missing" else why)
     meta = _read_mission(mission_path)
 
     tables: dict[str, dict[str, np.ndarray] | None] = {}
     for field, (fname, required, optional) in FILES.items():
         fpath = root / fname
-        if field == "imu":
-            if not fpath.is_file():
+        # An optional file is absent only when nothing is there: a directory, a FIFO, a
+        # dangling link or a link loop in its place is an error, never silently skipped.
+        why = _not_regular(fpath)
+        if why == "missing":
+            if field == "imu":
                 raise LogFormatError(fpath, "required file is missing")
-            tables[field] = read_csv_table(fpath, required, optional, min_rows=1)
-        elif fpath.is_file():
-            tables[field] = read_csv_table(fpath, required, optional)
-        else:
             tables[field] = None
+        elif why is not None:
+            raise LogFormatError(fpath, why)
+        else:
+            tables[field] = read_csv_table(
+                fpath, required, optional, min_rows=1 if field == "imu" else 0
+            )
 
     gt = tables["groundtruth"]
     if gt is not None and ("vx" in gt) != ("vy" in gt):

@@ -427,7 +427,8 @@ def run_montecarlo(
         (params, gate), std, missions, seed, chunk, {k: v for k, v in kwargs.items() if k != "mesh"}
     )
     if checkpoint is not None and Path(checkpoint).exists():
-        done, scalars, total = _load_checkpoint(Path(checkpoint), fingerprint)
+        steps = len(sim.path_of(scenario, sim_config).t) - 1
+        done, scalars, total = _load_checkpoint(Path(checkpoint), fingerprint, missions, steps)
         scalars_all.append(scalars)
     first = True
     while done < missions:
@@ -488,18 +489,56 @@ def _save_checkpoint(path: Path, fingerprint: str, done: int, scalars_all, total
     os.replace(tmp, path)
 
 
-def _load_checkpoint(path: Path, fingerprint: str) -> tuple[int, dict, Series]:
+def _load_checkpoint(
+    path: Path, fingerprint: str, missions: int, steps: int
+) -> tuple[int, dict, Series]:
+    """Load a checkpoint written by :func:`_save_checkpoint` (never unpickling anything) and
+    check its keys, shapes and dtypes; anything else is a one-line :class:`CheckpointError`."""
+
+    def bad(problem: str) -> CheckpointError:
+        problem = " ".join(str(problem).split())
+        return CheckpointError(
+            f"{path}: not a valid checkpoint ({problem}); delete it to start afresh"
+        )
+
     try:
-        with np.load(path) as z:
-            if str(z["fingerprint"]) != fingerprint:
-                raise CheckpointError(
-                    f"{path}: checkpoint of a run with other settings; delete it to start afresh"
-                )
-            scalars = {k: z[f"scalar_{k}"] for k in SCALARS}
-            total = Series(*(z[f"series_{k}"] for k in Series._fields))
-            return int(z["done"]), scalars, total
-    except (OSError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-        raise CheckpointError(f"{path}: not a readable checkpoint ({exc}); delete it") from None
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise bad(exc) from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise bad("a single array, not an .npz archive")
+    try:
+        with z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise bad(exc) from None
+    need = ["fingerprint", "done", *(f"scalar_{k}" for k in SCALARS)]
+    need += [f"series_{k}" for k in Series._fields]
+    missing = [k for k in need if k not in arrays]
+    if missing:
+        raise bad(f"missing {', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}")
+    fp = arrays["fingerprint"]
+    if fp.shape != () or fp.dtype.kind != "U":
+        raise bad(f"'fingerprint' must be a string, got {fp.dtype} of shape {fp.shape}")
+    if str(fp) != fingerprint:
+        raise CheckpointError(
+            f"{path}: checkpoint of a run with other settings; delete it to start afresh"
+        )
+    done = arrays["done"]
+    if done.shape != () or done.dtype.kind not in "iu" or not 1 <= int(done) <= missions:
+        raise bad(f"'done' must be an integer in [1, {missions}], got {done!r}")
+    done = int(done)
+    for k in SCALARS:
+        a = arrays[f"scalar_{k}"]
+        if a.shape != (done,) or a.dtype.kind not in "biuf":
+            raise bad(f"'scalar_{k}' must be {done} numbers, got {a.dtype} of shape {a.shape}")
+    for k in Series._fields:
+        a = arrays[f"series_{k}"]
+        if a.shape != (steps,) or a.dtype.kind != "f":
+            raise bad(f"'series_{k}' must be {steps} floats, got {a.dtype} of shape {a.shape}")
+    scalars = {k: arrays[f"scalar_{k}"] for k in SCALARS}
+    total = Series(*(arrays[f"series_{k}"] for k in Series._fields))
+    return done, scalars, total
 
 
 def _gather(tree):

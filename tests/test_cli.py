@@ -127,7 +127,7 @@ def test_map_observations_count_the_landmarks_returns_in_the_associations(run_di
     _, out = run_dir
     report = json.loads((out / "report.json").read_text())
     rows = (out / "map.csv").read_text().splitlines()
-    assert rows[0] == "id,x,y,cov_xx,cov_xy,cov_yy,observations"
+    assert rows[0] == "id,x,y,cov_xx,cov_xy,cov_yy,observations,landmark_id"
     observations = {int(r.split(",")[0]): int(r.split(",")[6]) for r in rows[1:]}
     body = [r.split(",") for r in (out / "associations.csv").read_text().splitlines()[1:]]
     # one observation for the return that made it, one for every return fused into it

@@ -63,7 +63,10 @@ def test_multirate_readings_each_land_in_their_interval():
     # Three returns in step 1 with two slots: one counted as overflow, none silently lost.
     np.testing.assert_array_equal(inp.sonar_overflow, [1, 0, 0, 0])
     np.testing.assert_array_equal(inp.sonar_valid, [[1, 1], [0, 0], [1, 0], [0, 0]])
-    np.testing.assert_array_equal(inp.sonar_id[0], [3, 4])
+    # The filter sees dense indices into info.landmark_ids (the log's ids, sorted).
+    np.testing.assert_array_equal(info.landmark_ids, [3, 4, 5])
+    np.testing.assert_array_equal(inp.sonar_id[0], [0, 1])
+    np.testing.assert_array_equal(grid.original_ids(info, inp.sonar_id[0]), [3, 4])
     np.testing.assert_array_equal(info.sonar_dropped_rows, [2])
     np.testing.assert_array_equal(info.sonar_row[2], [3, -1])
     # The early compass reading is reported; nothing comes after the IMU's last interval.
@@ -112,4 +115,4 @@ def test_simulated_log_round_trip_grids_back_to_the_simulator_inputs(tmp_path):
     np.testing.assert_array_equal(inp.sonar_valid, ref.sonar_valid)
     v = ref.sonar_valid
     np.testing.assert_array_equal(inp.sonar[v], ref.sonar[v])
-    np.testing.assert_array_equal(inp.sonar_id[v], ref.sonar_id[v])
+    np.testing.assert_array_equal(grid.original_ids(info, inp.sonar_id[v]), ref.sonar_id[v])

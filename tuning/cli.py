@@ -84,6 +84,26 @@ def _check_out(out: Path) -> None:
         raise CliError(f"{out}: --out must end in .json")
 
 
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+def _read_json(path: Path, kind: type):
+    """The JSON value of ``path`` (a file of the work folder), which must be a ``kind``;
+    anything else is a one-line :class:`CliError` naming the file."""
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as e:
+        problem = f"not readable ({_one_line(e)}); delete it to start afresh"
+        raise CliError(f"{path}: {problem}") from None
+    if not isinstance(value, kind):
+        raise CliError(
+            f"{path}: expected a JSON {kind.__name__}, got {type(value).__name__}; "
+            "delete it to start afresh"
+        )
+    return value
+
+
 class _Progress:
     """A progress bar on a terminal, plain lines otherwise."""
 
@@ -169,10 +189,7 @@ def cmd_tune(args) -> None:
     if work.exists() and not args.resume:
         shutil.rmtree(work)
     if args.resume and work.exists():
-        try:
-            old = json.loads((work / "fingerprint.json").read_text())["fingerprint"]
-        except (OSError, ValueError, KeyError):
-            old = None
+        old = _read_json(work / "fingerprint.json", dict).get("fingerprint")
         if old != fingerprint:
             raise CliError(
                 f"{work}: was started with other settings; rerun with the same options or "
@@ -185,7 +202,10 @@ def cmd_tune(args) -> None:
     def problem(name: str, missions: int, seed: int):
         path = work / f"{name}.npz"
         if path.is_file():
-            return problem_mod.load(path)
+            try:
+                return problem_mod.load(path)
+            except ValueError as e:  # a corrupt or foreign file: one line, nothing unpickled
+                raise CliError(f"{path}: {_one_line(e)}; delete it to start afresh") from None
         p = problem_mod.simulate(
             args.scenario,
             cfg,
@@ -206,7 +226,11 @@ def cmd_tune(args) -> None:
     space = SearchSpace()
     evaluator = search_mod.Evaluator(train, space, objective, base)
     state_path = work / "state.json"
-    state = json.loads(state_path.read_text()) if state_path.is_file() else None
+    state = _read_json(state_path, dict) if state_path.is_file() else None
+    if state is not None:
+        problem = search_mod.check_state(state, args.method, args.seed)
+        if problem:
+            raise CliError(f"{state_path}: {problem}; delete it to start afresh")
     result = search_mod.search(
         evaluator,
         args.method,

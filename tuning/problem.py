@@ -175,6 +175,30 @@ def save(problem: LoopProblem, path: Path) -> None:
 
 
 def load(path: Path) -> LoopProblem:
-    with np.load(path, allow_pickle=False) as z:
-        tables = lc.DetectionTable(**{k: z[f"tables.{k}"] for k in lc.DetectionTable._fields})
-        return LoopProblem(tables, z["events"], z["event_valid"], z["tol"])
+    """Read what :func:`save` wrote (nothing is unpickled); ValueError for anything else: not
+    an .npz archive, missing arrays, non-numeric arrays or disagreeing mission counts."""
+    import zipfile
+
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"not a saved problem ({e})") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise ValueError("not a saved problem (a single array, not an .npz archive)")
+    names = [f"tables.{k}" for k in lc.DetectionTable._fields] + ["events", "event_valid", "tol"]
+    try:
+        with z:
+            missing = [k for k in names if k not in z.files]
+            if missing:
+                raise ValueError(f"not a saved problem (missing {', '.join(missing[:3])})")
+            a = {k: z[k] for k in names}
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        raise ValueError(f"not a saved problem ({e})") from None
+    for k, v in a.items():
+        if v.dtype.kind not in "biuf":
+            raise ValueError(f"not a saved problem ('{k}' has dtype {v.dtype})")
+    batch = {v.shape[0] if v.ndim else None for k, v in a.items() if k != "tol"}
+    if len(batch) != 1 or None in batch or a["tol"].ndim != 0:
+        raise ValueError("not a saved problem (its arrays disagree in shape)")
+    tables = lc.DetectionTable(**{k: a[f"tables.{k}"] for k in lc.DetectionTable._fields})
+    return LoopProblem(tables, a["events"], a["event_valid"], a["tol"])

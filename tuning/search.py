@@ -165,6 +165,68 @@ def _new_state(method: str, seed: int, **extra) -> dict[str, Any]:
     }
 
 
+def _is_num(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def check_state(state, method: str, seed: int) -> str | None:
+    """What is wrong with a saved search ``state`` (a JSON value) for resuming ``method`` with
+    ``seed``, or None when :func:`search` can resume it: the keys of a fresh state with their
+    types, the per-evaluation lists of equal length, and the method's own entries."""
+    if not isinstance(state, dict):
+        return f"expected a JSON object, got {type(state).__name__}"
+    if state.get("method") != method or state.get("seed") != seed:
+        return (
+            f"the saved search is of method {state.get('method')!r}, seed "
+            f"{state.get('seed')!r}, not {method!r}, {seed!r}"
+        )
+    checks = {
+        "round": lambda v: _is_int(v) and v >= 0,
+        "done": lambda v: isinstance(v, bool),
+        "unit": lambda v: (
+            isinstance(v, list) and all(isinstance(r, list) and all(map(_is_num, r)) for r in v)
+        ),
+        "score": lambda v: (
+            isinstance(v, list)
+            and all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)
+        ),
+        "counts": lambda v: (
+            isinstance(v, list)
+            and all(isinstance(r, list) and len(r) == 3 and all(map(_is_int, r)) for r in v)
+        ),
+        "rounds": lambda v: isinstance(v, list) and all(map(_is_int, v)),
+        "evaluations": lambda v: _is_int(v) and v >= 0,
+        "gradient_evaluations": lambda v: _is_int(v) and v >= 0,
+        "seconds": lambda v: _is_num(v) and v >= 0,
+        # the method's own entries, where present
+        "mean": lambda v: isinstance(v, list) and all(map(_is_num, v)),
+        "std": lambda v: isinstance(v, list) and all(map(_is_num, v)),
+        "logits": lambda v: (
+            isinstance(v, list) and all(isinstance(r, list) and all(map(_is_num, r)) for r in v)
+        ),
+        "step": lambda v: _is_int(v) and v >= 0,
+        "opt": lambda v: v is None or isinstance(v, list),
+    }
+    optional = {"mean", "std", "logits", "step", "opt"}
+    for key, ok in checks.items():
+        if key not in state:
+            if key in optional:
+                continue
+            return f"missing key {key!r}"
+        if not ok(state[key]):
+            return f"key {key!r} has a wrong type or value: {str(state[key])[:60]!r}"
+    n = len(state["score"])
+    if not len(state["unit"]) == len(state["counts"]) == len(state["rounds"]) == n:
+        return "'unit', 'score', 'counts' and 'rounds' differ in length"
+    if len({len(r) for r in state["unit"]}) > 1:
+        return "the rows of 'unit' differ in length"
+    return None
+
+
 def _record(state, unit, scores, counts):
     state["unit"] += np.asarray(unit).tolist()
     state["score"] += np.asarray(scores, float).tolist()
