@@ -30,6 +30,7 @@ import shutil
 import stat
 import tempfile
 import warnings
+import zipfile
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -254,6 +255,8 @@ def _fast_body(path: Path, header_row: int, ncols: int) -> np.ndarray:
                 ndmin=2,
                 encoding="utf-8",
             )
+    except MemoryError:
+        raise  # the slow scan would need more
     except Exception as exc:  # any parse/decoding problem: let the slow scan explain it
         raise _Fallback from exc
     if data.size == 0:
@@ -718,6 +721,30 @@ def write_log(path: str | os.PathLike, log: MissionLog, overwrite: bool = False)
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return target
+
+
+def read_npz_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` archive ``path``, loaded without unpickling anything.
+
+    Raises:
+      ValueError: a one-line problem (without the path) for anything but such an archive: a
+        text file, a single ``.npy`` array, a truncated archive, an array of Python objects.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(6)
+    if not zipfile.is_zipfile(path):
+        if head == b"\x93NUMPY":
+            raise ValueError("a single .npy array, not an .npz archive")
+        raise ValueError("not an .npz archive")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except ValueError as exc:
+        if "pickle" in str(exc) or "Object arrays" in str(exc):
+            raise ValueError("holds Python objects (never unpickled)") from None
+        raise ValueError(" ".join(str(exc).split())) from None
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        raise ValueError(f"unreadable archive ({' '.join(str(exc).split())})") from None
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:

@@ -13,7 +13,6 @@ import hashlib
 import math
 import os
 import time
-import zipfile
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
@@ -27,6 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxslam import batching, loop_closure, models, sim
 from jaxslam import filter as filt
 from jaxslam.association import Assoc
+from jaxslam.io import read_npz_arrays
 
 SCALARS = (
     "ate",
@@ -502,15 +502,8 @@ def _load_checkpoint(
         )
 
     try:
-        z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise bad(exc) from None
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise bad("a single array, not an .npz archive")
-    try:
-        with z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        arrays = read_npz_arrays(path)
+    except (OSError, ValueError) as exc:
         raise bad(exc) from None
     need = ["fingerprint", "done", *(f"scalar_{k}" for k in SCALARS)]
     need += [f"series_{k}" for k in Series._fields]

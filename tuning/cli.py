@@ -197,6 +197,13 @@ def cmd_tune(args) -> None:
             )
         print(f"resuming from {work}", file=sys.stderr)
     work.mkdir(parents=True, exist_ok=True)
+    # What --resume reads back is checked before any work: one line naming a bad file.
+    state_path = work / "state.json"
+    state = _read_json(state_path, dict) if state_path.is_file() else None
+    if state is not None:
+        why = search_mod.check_state(state, args.method, args.seed)
+        if why:
+            raise CliError(f"{state_path}: {why}; delete it to start afresh")
     write_text_atomic(work / "fingerprint.json", json.dumps({"fingerprint": fingerprint}))
 
     def problem(name: str, missions: int, seed: int):
@@ -225,12 +232,6 @@ def cmd_tune(args) -> None:
     base = config_mod.detector_params(cfg, dtype)
     space = SearchSpace()
     evaluator = search_mod.Evaluator(train, space, objective, base)
-    state_path = work / "state.json"
-    state = _read_json(state_path, dict) if state_path.is_file() else None
-    if state is not None:
-        problem = search_mod.check_state(state, args.method, args.seed)
-        if problem:
-            raise CliError(f"{state_path}: {problem}; delete it to start afresh")
     result = search_mod.search(
         evaluator,
         args.method,

@@ -23,6 +23,7 @@ from jaxslam import batching, runner, sim
 from jaxslam import config as config_mod
 from jaxslam import loop_closure as lc
 from jaxslam.filter import init_belief
+from jaxslam.io import read_npz_arrays
 
 
 class LoopProblem(NamedTuple):
@@ -177,23 +178,15 @@ def save(problem: LoopProblem, path: Path) -> None:
 def load(path: Path) -> LoopProblem:
     """Read what :func:`save` wrote (nothing is unpickled); ValueError for anything else: not
     an .npz archive, missing arrays, non-numeric arrays or disagreeing mission counts."""
-    import zipfile
-
-    try:
-        z = np.load(path, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"not a saved problem ({e})") from None
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise ValueError("not a saved problem (a single array, not an .npz archive)")
     names = [f"tables.{k}" for k in lc.DetectionTable._fields] + ["events", "event_valid", "tol"]
     try:
-        with z:
-            missing = [k for k in names if k not in z.files]
-            if missing:
-                raise ValueError(f"not a saved problem (missing {', '.join(missing[:3])})")
-            a = {k: z[k] for k in names}
-    except (OSError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        a = read_npz_arrays(path)
+    except (OSError, ValueError) as e:
         raise ValueError(f"not a saved problem ({e})") from None
+    missing = [k for k in names if k not in a]
+    if missing:
+        raise ValueError(f"not a saved problem (missing {', '.join(missing[:3])})")
+    a = {k: a[k] for k in names}
     for k, v in a.items():
         if v.dtype.kind not in "biuf":
             raise ValueError(f"not a saved problem ('{k}' has dtype {v.dtype})")
