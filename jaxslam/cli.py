@@ -370,7 +370,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     # Non-finite (or overflowing) results must not lose the others: the figure shows the
     # finite part, and is skipped with a note where even that cannot be drawn.
     ok_pose = _finite_rows(pose[:, :2])
-    ok_lm = _finite_rows(lm_xy) & _finite_rows(lm_cov.reshape(len(lm_cov), -1))
+    ok_lm = _finite_rows(lm_xy) & _finite_rows(lm_cov.reshape(len(lm_cov), 4))
     try:
         plotting.mission_figure(
             out_dir / "figure.png",

@@ -81,6 +81,20 @@ def test_item15_huge_reading_writes_every_log_and_says_what_was_not_finite(
     assert "nonfinite_outputs" not in good and math.isfinite(good["slam"]["ate_rmse"])
 
 
+# issue 18 item 15
+def test_item15_a_run_without_landmarks_still_writes_its_figure(tmp_path, capsys, cfg_path):
+    """The finite-part selection of the figure copes with an empty map."""
+    log = dataclasses.replace(tiny_log(), sonar=None)
+    io.write_log(tmp_path / "m", log)
+    rc, _, err = run_cli(
+        capsys, "run", tmp_path / "m", "--out", tmp_path / "o", "--config", cfg_path
+    )
+    assert rc == 0, err
+    report = strict_json((tmp_path / "o" / "tiny" / "report.json").read_text())
+    assert report["landmarks"] == 0 and "nonfinite_outputs" not in report
+    assert (tmp_path / "o" / "tiny" / "figure.png").stat().st_size > 0
+
+
 # ---------------------------------------------------------------------------------------------
 # item 16: optional files that are not regular files
 
