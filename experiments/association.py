@@ -141,7 +141,7 @@ def _problem(rng, n_active, n_max, m, dtype, scale=0.3):
 
 
 def cost(repeats: int) -> list[dict]:
-    params = default_params()
+    params = default_params()._replace(tentative_window=jnp.asarray(0.0))  # as when measured
     noise = params.noise
     m, batch_size = 4, 64
     rows = []

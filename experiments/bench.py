@@ -237,7 +237,8 @@ def run(full: bool, steps: int, repeats: int, batch_steps: int) -> dict:
             if peer is not None:
                 _, med = timed(peer, max(1, repeats // 2))
                 row[f"dynamax_{tag}_steps_s"] = steps / med
-            params = default_params(dtype)
+            # the peers keep every landmark: so does jaxslam here (the paper's filter)
+            params = default_params(dtype)._replace(tentative_window=jnp.asarray(0.0, dtype))
             inputs = to_inputs(ms, dtype)
             b0 = init_belief(ms["x0"], np.sqrt(np.diag(ms["P0"])), n_lm, dtype)
             single = partial(run_filter, params, b0, inputs, association="known")

@@ -85,7 +85,7 @@ def matched_params(cfg: sim.SimConfig):
     per-sample acceleration sigma s over dt moves the velocity by s dt (density s sqrt(dt)),
     the position by s dt^2 / 2; the gyro's moves the heading by s dt."""
     root = np.sqrt(cfg.dt)
-    p = default_params(jnp.float64)
+    p = default_params(jnp.float64)._replace(tentative_window=jnp.asarray(0.0))  # the paper's
     f = partial(jnp.asarray, dtype=jnp.float64)
     noise = p.noise._replace(
         q_xy=f([0.5 * cfg.sigma_acc * cfg.dt * root] * 2),
@@ -100,7 +100,10 @@ def run_setting(
 ) -> dict:
     cfg = sim.SimConfig(clutter_rate=0.0, realistic=sensors == "realistic")
     cfg = dataclasses.replace(cfg, sigma_gyro=cfg.sigma_gyro * gyro_scale)
-    params = matched_params(cfg) if noise == "matched" else default_params(jnp.float64)
+    if noise == "matched":
+        params = matched_params(cfg)
+    else:  # the paper's filter: every landmark kept (the library's default drops them at 15 s)
+        params = default_params(jnp.float64)._replace(tentative_window=jnp.asarray(0.0))
     n_max = 8 * (-(-sim.n_landmarks(scenario, cfg) // 8))
     t0 = time.perf_counter()
     res = montecarlo.run_montecarlo(

@@ -109,7 +109,7 @@ def covariance_health(belief) -> dict:
 def run(steps: int, chunk: int, seed: int) -> dict:
     landmarks = landmark_field(seed)
     rng = np.random.default_rng(seed + 1)
-    params = filt.default_params(jnp.float64)
+    params = filt.default_params(jnp.float64)._replace(tentative_window=jnp.asarray(0.0))
     std0 = np.array([0.1, 0.1, 0.01, 0.05, 0.05])
     pose0 = np.array([0.0, 0.0, 0.0, SPEED, 0.0])
     beliefs = {

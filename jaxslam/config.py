@@ -1,6 +1,7 @@
 """Run configuration: JSON with documented defaults; unknown keys are errors.
 
-Every setting, its default and its unit (SI, radians; process sigmas per sqrt(second)):
+Every setting, its default and its unit (SI, radians; process sigmas per sqrt(second)); the
+values live in :mod:`jaxslam.defaults`, which the library's defaults read too:
 
 .. code-block:: json
 
@@ -47,6 +48,7 @@ from typing import Any
 
 import jax.numpy as jnp
 
+from jaxslam import defaults as _defaults
 from jaxslam.association import METHODS
 from jaxslam.filter import JACOBIANS, FilterParams, NoiseParams
 from jaxslam.loop_closure import ANCHORS, DetectorParams
@@ -54,44 +56,13 @@ from jaxslam.sim import SimConfig
 
 _DEG = math.radians(1.0)
 
+# One set of defaults, shared with the library (jaxslam.defaults): default_params(),
+# default_detector() and the keywords of run_filter / loop_closure.detect read the same values.
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "noise": {
-        "q_xy": [0.01, 0.01],
-        "q_phi": 0.001,
-        "q_v": [0.005, 0.005],
-        "r_range": 0.5,
-        "r_bearing": _DEG,
-        "r_heading": _DEG,
-        "r_vel": [0.02, 0.02],
-    },
-    "association": {
-        "method": "icnn",
-        "gate_prob": 0.99,
-        "new_landmark_prob": 0.9999,
-        "max_nodes": 1000,
-        "tentative_window": 15.0,
-        "nav_gate_prob": 1.0 - 1e-6,
-        "nav_gate_streak": 5,
-    },
-    "detector": {
-        "dt1": 60.0,
-        "dt2": 120.0,
-        "dt3": 300.0,
-        "dist": 0.0,
-        "dist_fraction": 0.005,
-        "anchor": "nearest",
-        "anchor_spacing": 5.0,
-        "buffer": 8,
-        "tol": 15.0,
-    },
-    "filter": {
-        "n_max": 256,
-        "m_max": None,
-        "dt": None,
-        "dtype": "float64",
-        "initial_std": [0.1, 0.1, _DEG, 0.05, 0.05],
-        "jacobians": "standard",
-    },
+    "noise": copy.deepcopy(_defaults.NOISE),
+    "association": copy.deepcopy(_defaults.ASSOCIATION),
+    "detector": copy.deepcopy(_defaults.DETECTOR),
+    "filter": copy.deepcopy(_defaults.FILTER),
     "sim": {f.name: f.default for f in dataclasses.fields(SimConfig)},
 }
 

@@ -24,11 +24,14 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxslam import loop_closure, models
 from jaxslam.association import Assoc, associate, chi2_2dof, gate
+from jaxslam.defaults import ASSOCIATION as _A
+from jaxslam.defaults import DETECTOR as _D
+from jaxslam.defaults import FILTER as _F
+from jaxslam.defaults import NOISE as _N
 
 # ---------------------------------------------------------------------------------------------
 # Pytrees
@@ -64,19 +67,19 @@ class FilterParams(NamedTuple):
     noise: NoiseParams
     gate_prob: Float[Array, ""]  # fuse a return when D^2 < chi2_2(gate_prob)
     new_landmark_prob: Float[Array, ""]  # start a landmark when D^2 > chi2_2(this) for all
-    max_nodes: Int[Array, ""] = 1000  # JCBB: hypotheses evaluated per step at most
+    max_nodes: Int[Array, ""] = _A["max_nodes"]  # JCBB: hypotheses evaluated per step at most
     # A new landmark not re-observed within this many seconds is removed (clutter
-    # rejection); 0 keeps every landmark.
-    tentative_window: Float[Array, ""] = 0.0
+    # rejection); 0 keeps every landmark (the paper). Defaults: jaxslam.defaults.
+    tentative_window: Float[Array, ""] = _A["tentative_window"]
     # Compass and DVL outlier gate: a sensor's reading is skipped (and counted) when its
     # marginal NIS exceeds chi2_dof(nav_gate_prob); 1.0 switches the gate off. The default
     # rejects 1 good reading in 10^6 and any spike beyond ~4.9 sigma of the predicted spread.
-    nav_gate_prob: Float[Array, ""] = 1.0 - 1e-6
+    nav_gate_prob: Float[Array, ""] = _A["nav_gate_prob"]
     # ... but after this many consecutive readings of a sensor fail the gate, its readings are
     # taken whatever their NIS until one passes again: a run of "outliers" means the
     # estimate, not the sensor, has moved (e.g. a speed step the prediction missed), and
     # rejecting them would lock the filter out.
-    nav_gate_streak: Int[Array, ""] = 5
+    nav_gate_streak: Int[Array, ""] = _A["nav_gate_streak"]
 
 
 class Counters(NamedTuple):
@@ -176,29 +179,24 @@ class StepOutputs(NamedTuple):
 
 
 def default_noise(dtype=None) -> NoiseParams:
-    """Noise levels matching the simulator's nominal sensors (see ``jaxslam.sim``)."""
+    """Noise levels matching the simulator's nominal sensors (see ``jaxslam.sim``); the values
+    are :data:`jaxslam.defaults.NOISE`, as in the run config."""
     f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
-    return NoiseParams(
-        q_xy=f([0.01, 0.01]),
-        q_phi=f(0.001),
-        q_v=f([0.005, 0.005]),
-        r_range=f(0.5),
-        r_bearing=f(np.deg2rad(1.0)),
-        r_heading=f(np.deg2rad(1.0)),
-        r_vel=f([0.02, 0.02]),
-    )
+    return NoiseParams(**{k: f(v) for k, v in _N.items()})
 
 
 def default_params(dtype=None) -> FilterParams:
+    """The defaults of :data:`jaxslam.defaults.ASSOCIATION` (the run config's): among them a
+    15 s ``tentative_window``; ``._replace(tentative_window=0.0)`` gives the paper's filter."""
     f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
     return FilterParams(
         default_noise(dtype),
-        gate_prob=f(0.99),
-        new_landmark_prob=f(0.9999),
-        max_nodes=jnp.asarray(1000, jnp.int32),
-        tentative_window=f(0.0),
-        nav_gate_prob=f(1.0 - 1e-6),
-        nav_gate_streak=jnp.asarray(5, jnp.int32),
+        gate_prob=f(_A["gate_prob"]),
+        new_landmark_prob=f(_A["new_landmark_prob"]),
+        max_nodes=jnp.asarray(_A["max_nodes"], jnp.int32),
+        tentative_window=f(_A["tentative_window"]),
+        nav_gate_prob=f(_A["nav_gate_prob"]),
+        nav_gate_streak=jnp.asarray(_A["nav_gate_streak"], jnp.int32),
     )
 
 
@@ -251,7 +249,12 @@ def _wrap_heading(mean: Array) -> Array:
 
 
 def predict(
-    noise: NoiseParams, belief: Belief, control: Array, dt: Array, *, jacobians: str = "standard"
+    noise: NoiseParams,
+    belief: Belief,
+    control: Array,
+    dt: Array,
+    *,
+    jacobians: str = _F["jacobians"],
 ) -> Belief:
     """Eq. (2): propagate the pose; touches the pose block and pose-map cross-covariances only.
 
@@ -598,8 +601,8 @@ def step(
     belief: Belief,
     inputs: StepInputs,
     *,
-    association: str = "icnn",
-    jacobians: str = "standard",
+    association: str = _A["method"],
+    jacobians: str = _F["jacobians"],
 ) -> tuple[Belief, StepOutputs]:
     """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks.
 
@@ -618,9 +621,9 @@ def gated_step(
     carry: tuple[Belief, loop_closure.DetectorState],
     inputs: StepInputs,
     *,
-    association: str = "icnn",
-    anchor: str = "first",
-    jacobians: str = "standard",
+    association: str = _A["method"],
+    anchor: str = _D["anchor"],
+    jacobians: str = _F["jacobians"],
 ) -> tuple[tuple[Belief, loop_closure.DetectorState], StepOutputs]:
     """:func:`step` with the loop detector in ``gate`` mode: a return associated with a
     landmark first seen more than ``dt2`` ago is fused only at a detected loop and for ``dt3``
@@ -834,12 +837,12 @@ def run_filter(
     belief0: Belief,
     inputs: StepInputs,
     *,
-    association: str = "icnn",
+    association: str = _A["method"],
     throw: bool = False,
     loop_gate: loop_closure.DetectorParams | None = None,
-    anchor: str = "first",
-    buffer: int = 8,
-    jacobians: str = "standard",
+    anchor: str = _D["anchor"],
+    buffer: int = _D["buffer"],
+    jacobians: str = _F["jacobians"],
 ) -> tuple[Belief, StepOutputs]:
     """Run the EKF-SLAM over a whole mission: ``lax.scan(partial(step, params), belief0, inputs)``.
 

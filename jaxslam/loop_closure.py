@@ -41,6 +41,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxslam.association import Assoc
+from jaxslam.defaults import DETECTOR as _D
 
 ANCHORS = ("first", "nearest")
 RULES = 5
@@ -56,7 +57,9 @@ class DetectorParams(NamedTuple):
     dt3: Float[Array, ""]  # [s] no loop this soon after the last one
     dist: Float[Array, ""]  # [m] absolute part of the deviation threshold
     dist_fraction: Float[Array, ""]  # part proportional to the distance travelled
-    anchor_spacing: Float[Array, ""] = 5.0  # [s] between entries of the "nearest" buffer
+    anchor_spacing: Float[Array, ""] = _D[
+        "anchor_spacing"
+    ]  # [s] between entries of the "nearest" buffer
     rules: Bool[Array, " 5"] = (True, True, True, True, True)  # rule k+1 is used
 
 
@@ -64,13 +67,9 @@ def default_detector(dtype=None) -> DetectorParams:
     f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
     # Chosen on simulated missions of all five scenarios (experiments/loops.py): dt3 must
     # outlast a loop's re-observation phase, or one loop is reported several times.
+    # The values: jaxslam.defaults.DETECTOR (as in the run config).
     return DetectorParams(
-        dt1=f(60.0),
-        dt2=f(120.0),
-        dt3=f(300.0),
-        dist=f(0.0),
-        dist_fraction=f(0.005),
-        anchor_spacing=f(5.0),
+        **{k: f(_D[k]) for k in ("dt1", "dt2", "dt3", "dist", "dist_fraction", "anchor_spacing")},
         rules=jnp.ones(RULES, bool),
     )
 
@@ -120,7 +119,7 @@ class Detection(NamedTuple):
     deviation: Float[Array, ""]
 
 
-def init_detector(n_max: int, buffer: int = 8, dtype=None) -> DetectorState:
+def init_detector(n_max: int, buffer: int = _D["buffer"], dtype=None) -> DetectorState:
     """A fresh detector for ``n_max`` landmark slots; ``buffer`` entries per slot for the
     ``nearest`` anchor (pass 0 for ``first``)."""
     dtype = dtype or jnp.asarray(1.0).dtype
@@ -195,7 +194,7 @@ def _advance(state: DetectorState, inp: DetectorInputs, params, anchor) -> Detec
 
 
 def detector_step(
-    params: DetectorParams, state: DetectorState, inp: DetectorInputs, *, anchor: str = "first"
+    params: DetectorParams, state: DetectorState, inp: DetectorInputs, *, anchor: str = _D["anchor"]
 ) -> tuple[DetectorState, Detection]:
     """Apply the five rules to one step's returns; then update the path length and buffers."""
     if anchor not in ANCHORS:
@@ -237,8 +236,8 @@ def detect(
     inputs: DetectorInputs,
     *,
     n_max: int,
-    anchor: str = "first",
-    buffer: int = 8,
+    anchor: str = _D["anchor"],
+    buffer: int = _D["buffer"],
 ) -> Detection:
     """Run the hard detector over a whole mission (inputs with a leading time axis)."""
     dtype = inputs.xy.dtype
@@ -322,8 +321,8 @@ def detect_smooth(
     temperature: Float[Array, ""],
     *,
     n_max: int,
-    anchor: str = "first",
-    buffer: int = 8,
+    anchor: str = _D["anchor"],
+    buffer: int = _D["buffer"],
 ) -> Float[Array, " T"]:
     """Differentiable detection intensity in [0, 1] per step; -> :func:`detect` as
     ``temperature -> 0``. Time margins are scaled by 10 s and distances by 1 m per unit."""
@@ -369,7 +368,7 @@ def score_events(
     t: Float[Array, " T"],
     events: Float[Array, "E 2"],
     event_valid: Bool[Array, " E"] | None = None,
-    tol: float | Array = 15.0,
+    tol: float | Array = _D["tol"],
 ) -> Score:
     """Event-based precision / recall / F1 (traced; events padded to a fixed E with a mask).
 
@@ -399,7 +398,7 @@ def smooth_counts(
     t: Float[Array, " T"],
     events: Float[Array, "E 2"],
     event_valid: Bool[Array, " E"] | None = None,
-    tol: float | Array = 15.0,
+    tol: float | Array = _D["tol"],
 ) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
     """Soft (true positives, detections, events): ``sum_e 1 - prod_{t in W_e} (1 - p_t)``,
     ``sum_t p_t`` and the number of events; the hard counts when ``p`` is 0/1 and the windows
@@ -419,7 +418,7 @@ def smooth_f1(
     t: Float[Array, " T"],
     events: Float[Array, "E 2"],
     event_valid: Bool[Array, " E"] | None = None,
-    tol: float | Array = 15.0,
+    tol: float | Array = _D["tol"],
 ) -> Float[Array, ""]:
     """Smooth counterpart of F1 from :func:`smooth_counts`: 2 TP / (detections + events)."""
     tp, n_det, n_ev = smooth_counts(intensity, t, events, event_valid, tol)
@@ -485,9 +484,9 @@ def build_table(
     *,
     capacity: int,
     n_max: int,
-    anchor: str = "first",
-    buffer: int = 8,
-    anchor_spacing: Float[Array, ""] | float = 5.0,
+    anchor: str = _D["anchor"],
+    buffer: int = _D["buffer"],
+    anchor_spacing: Float[Array, ""] | float = _D["anchor_spacing"],
 ) -> DetectionTable:
     """The :class:`DetectionTable` of one mission (``inputs`` with a leading time axis)."""
     if anchor not in ANCHORS:

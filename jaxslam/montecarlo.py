@@ -26,6 +26,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxslam import batching, loop_closure, models, sim
 from jaxslam import filter as filt
 from jaxslam.association import Assoc
+from jaxslam.defaults import DETECTOR as _D
 from jaxslam.io import read_npz_arrays
 
 SCALARS = (
@@ -95,7 +96,7 @@ def _scored_scan(
     true_pose,
     association,
     loop_gate=None,
-    anchor="first",
+    anchor=_D["anchor"],
     jacobians="standard",
 ):
     if loop_gate is None:
@@ -105,7 +106,7 @@ def _scored_scan(
             return filt.step(params, belief, inp, association=association, jacobians=jacobians)
     else:
         state0 = loop_closure.init_detector(
-            belief0.n_max, 8 if anchor == "nearest" else 0, belief0.mean.dtype
+            belief0.n_max, _D["buffer"] if anchor == "nearest" else 0, belief0.mean.dtype
         )
         carry0 = (belief0, state0)
         kernel = partial(
@@ -273,7 +274,7 @@ def run_chunk(
     association,
     mode,
     mesh,
-    anchor="first",
+    anchor=_D["anchor"],
     jacobians="standard",
     compass=True,
     initial_error=False,
@@ -373,7 +374,7 @@ def run_montecarlo(
     batch: str = "auto",
     progress: Callable[[int, int, float], None] | None = None,
     loop_gate: loop_closure.DetectorParams | None = None,
-    anchor: str = "first",
+    anchor: str = _D["anchor"],
     jacobians: str = "standard",
     compass: bool = True,
     initial_error: bool = False,

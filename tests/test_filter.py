@@ -112,8 +112,11 @@ def dense_active(belief):
     return np.asarray(belief.mean)[:n], np.asarray(belief.cov)[:n, :n]
 
 
-# The references have no compass/DVL outlier gate (it has tests of its own below).
-PARAMS = F.default_params()._replace(nav_gate_prob=jnp.asarray(1.0))
+# The references have no compass/DVL outlier gate (it has tests of its own below) and keep
+# every landmark (the paper's filter: tentative_window 0, not the library's 15 s default).
+PARAMS = F.default_params()._replace(
+    nav_gate_prob=jnp.asarray(1.0), tentative_window=jnp.asarray(0.0)
+)
 
 
 # ------------------------------------------------------------------------------------------
@@ -426,7 +429,10 @@ def test_float32_agrees_with_float64():
     ms = make_mission(0, clutter=0.1)
     f64, o64 = F.run_filter(PARAMS, belief0_for(ms), missions.to_inputs(ms), association="known")
     f32, o32 = F.run_filter(
-        F.default_params(jnp.float32)._replace(nav_gate_prob=jnp.asarray(1.0, jnp.float32)),
+        F.default_params(jnp.float32)._replace(
+            nav_gate_prob=jnp.asarray(1.0, jnp.float32),
+            tentative_window=jnp.asarray(0.0, jnp.float32),
+        ),
         belief0_for(ms, dtype=jnp.float32),
         missions.to_inputs(ms, jnp.float32),
         association="known",

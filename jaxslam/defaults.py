@@ -1,0 +1,63 @@
+"""The one set of defaults of jaxslam: the library (:func:`jaxslam.default_noise`,
+:func:`jaxslam.default_params`, :class:`jaxslam.FilterParams`,
+:func:`jaxslam.loop_closure.default_detector`, the ``association``, ``anchor``, ``buffer`` and
+``jacobians`` keywords of :func:`jaxslam.run_filter`, :func:`jaxslam.loop_closure.detect` and
+their kin) and the command line's run configuration (:data:`jaxslam.config.DEFAULTS`) both
+read these plain Python values, so they cannot drift apart.
+
+Two values differ from the paper (Ribas et al.) and were chosen by measurement (README,
+experiments/README.md): ``tentative_window`` 15 s (landmarks seen once and not re-observed
+within 15 s are dropped: clutter rejection; 0 switches it off, as in the paper) and the
+detector's ``anchor`` ``"nearest"`` (the closest earlier position from which the landmark was
+seen; ``"first"`` is the paper's rule 4). Pass ``tentative_window=0`` and ``anchor="first"``
+to reproduce the paper's setting.
+
+This module imports nothing (no JAX), so any module may read it.
+"""
+
+from __future__ import annotations
+
+import math
+
+_DEG = math.radians(1.0)
+
+NOISE = {  # standard deviations; process sigmas per sqrt(s); matches the simulator's sensors
+    "q_xy": [0.01, 0.01],
+    "q_phi": 0.001,
+    "q_v": [0.005, 0.005],
+    "r_range": 0.5,
+    "r_bearing": _DEG,
+    "r_heading": _DEG,
+    "r_vel": [0.02, 0.02],
+}
+
+ASSOCIATION = {
+    "method": "icnn",
+    "gate_prob": 0.99,
+    "new_landmark_prob": 0.9999,
+    "max_nodes": 1000,
+    "tentative_window": 15.0,  # [s]; 0: off (the paper)
+    "nav_gate_prob": 1.0 - 1e-6,
+    "nav_gate_streak": 5,
+}
+
+DETECTOR = {
+    "dt1": 60.0,
+    "dt2": 120.0,
+    "dt3": 300.0,
+    "dist": 0.0,
+    "dist_fraction": 0.005,
+    "anchor": "nearest",  # "first": the paper
+    "anchor_spacing": 5.0,
+    "buffer": 8,
+    "tol": 15.0,
+}
+
+FILTER = {
+    "n_max": 256,
+    "m_max": None,
+    "dt": None,
+    "dtype": "float64",
+    "initial_std": [0.1, 0.1, _DEG, 0.05, 0.05],
+    "jacobians": "standard",
+}
