@@ -13,6 +13,7 @@ import csv
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import re
 import shutil
@@ -37,6 +38,28 @@ _EPILOG_CONFIG = (
 
 class CliError(Exception):
     pass
+
+
+# Warnings go through logging to stderr (stdout carries the results, and can be piped).
+logger = logging.getLogger("jaxslam")
+
+
+class _StderrHandler(logging.Handler):
+    """Writes to the sys.stderr of the moment (not the one at set-up)."""
+
+    def emit(self, record):
+        try:
+            text = f"jaxslam: {record.levelname.lower()}: {record.getMessage()}"
+            print(text, file=sys.stderr, flush=True)
+        except Exception:  # noqa: BLE001 - logging must not fail the command
+            self.handleError(record)
+
+
+def _setup_logging() -> None:
+    if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
+        logger.addHandler(_StderrHandler())
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
 
 
 _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
@@ -102,6 +125,38 @@ def check_target(target: Path, marker: str, what: str) -> None:
             if not parent.is_dir():
                 raise CliError(f"{parent}: is not a directory")
             break
+
+
+def _provenance() -> dict:
+    from jaxslam.provenance import provenance
+
+    return provenance()
+
+
+def _same_json(a, b) -> bool:
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def check_same_config(target: Path, record: str, expected: dict, force: bool) -> None:
+    """Refuse to replace an earlier output (``target/record``, a JSON file) that was made with
+    other settings than ``expected`` (the keys it must hold, e.g. ``{"config": cfg}``), unless
+    ``force``: a parameter sweep into one --out must not overwrite its own results."""
+    path = target / record
+    if force or not path.is_file():
+        return
+    try:
+        old = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        old = None
+    same = isinstance(old, dict) and all(
+        k in old and _same_json(old[k], v) for k, v in expected.items()
+    )
+    if not same:
+        what = ", ".join(expected)
+        raise CliError(
+            f"{target}: holds an output made with another {what} (see its {record}); pass "
+            "--force to replace it, or choose another --out"
+        )
 
 
 @contextmanager
@@ -208,6 +263,17 @@ def _fmt(a) -> list[str]:
     return [repr(float(v)) for v in a]
 
 
+def _write_tum(path: Path, t, x, y, heading) -> None:
+    """TUM trajectory format (evo): ``t x y z qx qy qz qw``, z = 0, a yaw-only quaternion."""
+    half = np.asarray(heading, float) / 2
+    with open(path, "w") as fh:
+        fh.write("# t x y z qx qy qz qw\n")
+        for row in zip(t, x, y, half, strict=True):
+            ti, xi, yi, h = (float(v) for v in row)
+            vals = (ti, xi, yi, 0.0, 0.0, 0.0, np.sin(h), np.cos(h))
+            fh.write(" ".join(_fmt(vals)) + "\n")
+
+
 @np.errstate(over="ignore", invalid="ignore")  # non-finite results: see nonfinite_outputs
 def write_result(out_dir: Path, result, cfg: dict) -> dict:
     """Write one log's outputs into ``out_dir`` (already a fresh directory); return the report."""
@@ -225,12 +291,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     pose_cov = np.concatenate([cov0, o.pose_cov.astype(float)])
     dr_pose = np.concatenate([pose0[None], result.dead_reckoning.pose.astype(float)])
 
-    half = pose[:, 2] / 2
-    with open(out_dir / "trajectory.tum", "w") as fh:
-        fh.write("# t x y z qx qy qz qw\n")
-        for ti, p, h in zip(t, pose, half, strict=True):
-            vals = (ti, p[0], p[1], 0.0, 0.0, 0.0, np.sin(h), np.cos(h))
-            fh.write(" ".join(_fmt(vals)) + "\n")
+    _write_tum(out_dir / "trajectory.tum", t, pose[:, 0], pose[:, 1], pose[:, 2])
     _write_csv(
         out_dir / "trajectory_cov.csv",
         ["t", "xx", "xy", "yy", "phiphi"],
@@ -347,6 +408,9 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
         report["truth_nonfinite_rows"] = nonfinite_truth
     if nonfinite_truth:
         log = dataclasses.replace(log, groundtruth=gt, landmarks=lm_truth)
+    if log.groundtruth is not None and len(log.groundtruth["t"]):
+        g = log.groundtruth  # beside trajectory.tum, for evo (finite rows, the log's stamps)
+        _write_tum(out_dir / "groundtruth.tum", g["t"], g["x"], g["y"], g["heading"])
     if log.groundtruth is not None:
         # Step 0 is the given initial pose (zero covariance): score the filtered steps only.
         report["slam"] = metrics.evaluate(
@@ -363,6 +427,9 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
             )
     if log.landmarks is not None:
         report["map"] = metrics.map_error(lm_xy, lm_label, log.landmarks)
+    # what made this output: the resolved config (every section, defaults filled) and the code
+    report["config"] = cfg
+    report.update(_provenance())
     nonfinite = _nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov)
     true_lm = None
     if log.landmarks is not None:
@@ -602,8 +669,18 @@ def cmd_run(args) -> None:
     out = Path(args.out)
     for name in names:  # before the (possibly long) run, not after
         check_target(out / name, "report.json", "jaxslam run output")
+        check_same_config(out / name, "report.json", {"config": cfg}, args.force)
     _enable_x64(cfg)
-    results = runner.run_logs(logs, cfg)
+    from jaxslam.progress import Progress
+
+    label = f"run ({len(logs)} logs)" if len(logs) > 1 else "run"
+    progress = Progress(0, label=label, unit="steps")
+    try:
+        results = runner.run_logs(logs, cfg, progress=progress)
+    except BaseException:
+        progress.abandon()  # stop the ticker, end the bar's line
+        raise
+    progress.close()
     for name, result in zip(names, results, strict=True):
         with atomic_dir(out / name) as tmp:
             report = write_result(tmp, result, cfg)
@@ -615,9 +692,9 @@ def cmd_run(args) -> None:
                 f", ATE {slam['ate_rmse']:.3f} m (dead reckoning {dr['ate_rmse']:.3f} m), "
                 f"final error {slam['final_error']:.3f} m"
             )
-        print(line)
+        print(line, flush=True)
         for warning in _warnings(report):
-            print(f"  warning: {warning}")
+            logger.warning("%s: %s", out / name, warning)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -653,8 +730,17 @@ def cmd_montecarlo(args) -> None:
     params = config_mod.filter_params(cfg)
     out = Path(args.out)
     writer = jax.process_index() == 0  # in a multi-process run, process 0 writes the results
+    identity = {
+        "config": cfg,
+        "scenario": args.scenario,
+        "missions": args.missions,
+        "seed": args.seed,
+        "realistic": bool(sc.realistic),
+        "compass": not args.no_compass,
+    }
     if writer:
         check_target(out, "summary.json", "jaxslam montecarlo output")
+        check_same_config(out, "summary.json", identity, args.force)
     if args.chunk is not None and args.chunk < 1:
         raise CliError("--chunk must be at least 1")
     devices = args.devices if args.devices is not None else (None if distributed else 1)
@@ -702,6 +788,8 @@ def cmd_montecarlo(args) -> None:
         device_kind=jax.devices()[0].device_kind,
         compass=not args.no_compass,
         config=cfg,
+        missions=args.missions,
+        **_provenance(),
     )
     with atomic_dir(out) as tmp:
         with open(tmp / "summary.json", "w") as fh:
@@ -756,6 +844,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="jaxslam", description="EKF-SLAM with loop-closure detection for AUVs (JAX)."
     )
+    from jaxslam import __version__
+
+    p.add_argument("--version", action="version", version=f"jaxslam {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     s = sub.add_parser(
         "simulate",
@@ -780,6 +871,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("logs", nargs="+", metavar="LOG_DIR", help="mission log directories")
     r.add_argument("--out", required=True, help="output directory (one folder per log)")
     r.add_argument("--config", default=None, help="JSON config; defaults shown below")
+    r.add_argument(
+        "--force",
+        action="store_true",
+        help="replace outputs in OUT made with another config (refused otherwise)",
+    )
     r.set_defaults(func=cmd_run)
     mc = sub.add_parser(
         "montecarlo",
@@ -813,6 +909,11 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--num-processes", type=int, default=None, help="processes in the run")
     mc.add_argument("--process-id", type=int, default=None, help="this process's id")
     mc.add_argument("--out", required=True, help="output directory")
+    mc.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an output in OUT made with other settings (refused otherwise)",
+    )
     mc.set_defaults(func=cmd_montecarlo)
     b = sub.add_parser(
         "bench",
@@ -839,6 +940,7 @@ def _one_line(e: BaseException) -> str:
 
 
 def main(argv=None) -> int:
+    _setup_logging()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -15,6 +15,27 @@ def ate(estimate_xy, true_xy) -> float:
     return float(np.sqrt(np.mean(np.sum(d * d, axis=-1))))
 
 
+def align_se2(estimate_xy, true_xy) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation ``R`` (2x2) and translation ``t`` that minimise
+    ``sum |R e_i + t - g_i|^2`` (Umeyama / Horn least squares without scale, as evo's ``-a``):
+    apply as ``estimate_xy @ R.T + t``."""
+    e = np.asarray(estimate_xy, float)
+    g = np.asarray(true_xy, float)
+    me, mg = e.mean(axis=0), g.mean(axis=0)
+    u, _, vt = np.linalg.svd((g - mg).T @ (e - me))
+    d = np.diag([1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    r = u @ d @ vt
+    return r, mg - r @ me
+
+
+def ate_aligned(estimate_xy, true_xy) -> float:
+    """ATE after the least-squares SE(2) alignment of the estimate onto the truth
+    (:func:`align_se2`): evo's ``evo_ape ... -a`` translation RMSE."""
+    e = np.asarray(estimate_xy, float)
+    r, t = align_se2(e, true_xy)
+    return ate(e @ r.T + t, true_xy)
+
+
 def interpolate_truth(groundtruth: dict, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Truth pose ``[x, y, heading]`` at times ``t`` and a mask of the times it covers."""
     gt_t = np.asarray(groundtruth["t"], float)
@@ -57,6 +78,8 @@ def evaluate(t, pose, pose_cov, groundtruth: dict | None) -> dict:
     nees = pose_nees(est, np.asarray(pose_cov)[inside], tr)
     return {
         "ate_rmse": ate(est[:, :2], tr[:, :2]),
+        "ate_aligned": False,  # ate_rmse compares in the log's own frame, as the filter ran
+        "ate_rmse_se2_aligned": ate_aligned(est[:, :2], tr[:, :2]),  # evo's -a
         "final_error": float(np.linalg.norm(est[-1, :2] - tr[-1, :2])),
         "max_error": float(np.max(np.linalg.norm(est[:, :2] - tr[:, :2], axis=1))),
         # over the steps that have a NEES (None where none has)

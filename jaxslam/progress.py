@@ -95,7 +95,12 @@ class Progress:
     # -- public ---------------------------------------------------------------------------------
 
     def open(self) -> Progress:
-        """Start the ticker thread (done by ``with``)."""
+        """Start the ticker thread (done by ``with``); the elapsed time and the quiet first
+        interval count from here."""
+        with self._lock:
+            if self._thread is None and not self._drawn:
+                self._created = self.clock()
+                self._last = None if self.tty else self._created
         if self.enabled and self._use_ticker and self._thread is None:
             self._thread = threading.Thread(target=self._tick, name="progress", daemon=True)
             self._thread.start()
@@ -140,6 +145,12 @@ class Progress:
                 self._draw(self.clock())
             self._end_line()
 
+    def abandon(self) -> None:
+        """Stop the ticker and end the line, drawing nothing more (the work failed)."""
+        self._stop_ticker()
+        with self._lock:
+            self._end_line()
+
     def __enter__(self):
         return self.open()
 
@@ -147,9 +158,7 @@ class Progress:
         if exc_type is None:
             self.close()
         else:
-            self._stop_ticker()
-            with self._lock:
-                self._end_line()
+            self.abandon()
         return False
 
     # -- text -----------------------------------------------------------------------------------

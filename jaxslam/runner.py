@@ -49,9 +49,62 @@ def run_batch(params, belief0, inputs, association, mode, jacobians="standard"):
     return batching.over_missions(one, mode)(belief0, inputs)
 
 
-def run_logs(logs: list[MissionLog], cfg: dict, batch: str = "auto") -> list[LogResult]:
+# Steps per segment of the time axis: the filter runs segment by segment (one compiled
+# function, the belief carried across) so that progress can be reported between segments.
+# About SEGMENTS segments per run, at least MIN_SEGMENT steps each.
+SEGMENTS = 100
+MIN_SEGMENT = 64
+
+
+def segment_length(steps: int) -> int:
+    return max(MIN_SEGMENT, -(-steps // SEGMENTS))
+
+
+def run_segments(params, belief0, inputs, association, mode, jacobians, segment, progress=None):
+    """:func:`run_batch` over the time axis (axis 1 of ``inputs``) in segments of ``segment``
+    steps, the belief carried from one to the next; the outputs concatenated. The number of
+    steps must be a multiple of ``segment`` (pad with no-op steps, :func:`grid.pad_inputs`).
+    Equal to one :func:`run_batch` over the whole axis (padding steps leave the belief
+    unchanged). ``progress``: a :class:`jaxslam.progress.Progress` (units: steps)."""
+    steps = inputs.dt.shape[1]
+    if steps % segment:
+        raise ValueError(f"{steps} steps are not a multiple of the segment length {segment}")
+
+    def piece(k):
+        return jax.tree.map(lambda a: a[:, k * segment : (k + 1) * segment], inputs)
+
+    if progress is not None:
+        progress.open()
+        progress.phase("compiling")
+    belief, outs = belief0, []
+    for k in range(steps // segment):
+        # the first call compiles (or finds the compiled function in JAX's cache)
+        belief, out = run_batch(params, belief, piece(k), association, mode, jacobians)
+        outs.append(jax.tree.map(np.asarray, out))  # waits for the segment
+        if progress is not None:
+            if k == 0:  # the time left from the segments after the compile
+                progress.phase("filtering")
+                progress.update(segment)
+                progress.start()
+            else:
+                progress.update((k + 1) * segment)
+    out = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *outs)
+    return belief, out
+
+
+def run_logs(
+    logs: list[MissionLog],
+    cfg: dict,
+    batch: str = "auto",
+    progress=None,
+    segment: int | None = None,
+) -> list[LogResult]:
     """Filter every log in one batched, compiled call (``batch``: see :mod:`jaxslam.batching`),
-    then its dead-reckoning twin (the same filter without sonar) in another."""
+    then its dead-reckoning twin (the same filter without sonar) in another.
+
+    The time axis runs in segments of ``segment`` steps (default :func:`segment_length`; the
+    results are the same for any length); ``progress`` (a
+    :class:`jaxslam.progress.Progress`, or None) is told the steps done after each."""
     f = cfg["filter"]
     dtype = jnp.float64 if f["dtype"] == "float64" else jnp.float32
     if dtype == jnp.float64 and not jax.config.read("jax_enable_x64"):
@@ -60,6 +113,10 @@ def run_logs(logs: list[MissionLog], cfg: dict, batch: str = "auto") -> list[Log
         )
     gridded = [grid.grid_log(log, dt=f["dt"], m_max=f["m_max"]) for log in logs]
     steps = max(inp.dt.shape[0] for inp, _ in gridded)
+    segment = segment_length(steps) if segment is None else int(segment)
+    if segment < 1:
+        raise ValueError(f"segment must be at least 1 step, got {segment}")
+    steps = segment * -(-steps // segment)  # no-op padding steps up to whole segments
     m = max(inp.sonar_valid.shape[1] for inp, _ in gridded)
     padded = [grid.pad_inputs(inp, steps, m) for inp, _ in gridded]
     inputs = jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *padded)
@@ -73,19 +130,24 @@ def run_logs(logs: list[MissionLog], cfg: dict, batch: str = "auto") -> list[Log
         return jax.tree.map(lambda *a: jnp.stack(a), *b)
 
     params = config_mod.filter_params(cfg, dtype)
+    if progress is not None:
+        progress.total = float(steps)
     start = time.perf_counter()
     mode = batching.resolve(batch, f["n_max"])
     method = cfg["association"]["method"]
-    final, out = run_batch(params, beliefs(f["n_max"]), inputs, method, mode, f["jacobians"])
-    jax.block_until_ready(out)
+    final, out = run_segments(
+        params, beliefs(f["n_max"]), inputs, method, mode, f["jacobians"], segment, progress
+    )
+    jax.block_until_ready(final)
     elapsed = time.perf_counter() - start
+    if progress is not None:
+        progress.phase("dead reckoning")
     # Dead reckoning: the same filter without sonar. Landmark slots never open then, so one
     # slot gives exactly the same pose track at a fraction of the cost.
     _, dr = run_batch(
         params, beliefs(1), no_sonar(inputs), "nn", batching.resolve(batch, 1), f["jacobians"]
     )
     final = jax.tree.map(np.asarray, final)
-    out = jax.tree.map(np.asarray, out)
     dr = jax.tree.map(np.asarray, dr)
     results = []
     for i, (log, (inp, info)) in enumerate(zip(logs, gridded, strict=True)):

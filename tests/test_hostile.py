@@ -119,7 +119,9 @@ def base(tmp_path_factory):
 
 def run(capsys, log_dir: Path, out: Path, config: Path):
     capsys.readouterr()
-    rc = cli.main(["run", str(log_dir), "--out", str(out), "--config", str(config)])
+    # --force: these tests rerun one OUT with many configs (refused without it: issue 18 item 4)
+    args = ["run", str(log_dir), "--out", str(out), "--config", str(config), "--force"]
+    rc = cli.main(args)
     cap = capsys.readouterr()
     return rc, cap.out, cap.err
 
@@ -359,7 +361,8 @@ def run_log(capsys, base: Path, name: str, log: MissionLog, expect_rc: int = 0):
     rc, stdout, err = run(capsys, base / name, out, base / "cfg.json")
     if expect_rc == 0:
         assert rc == 0, err
-        return assert_good_output(out / "tiny"), stdout, out / "tiny"
+        # the warnings: on stderr, stdout has the results only (issue 18 item 9)
+        return assert_good_output(out / "tiny"), err, out / "tiny"
     assert_one_line_error(rc, err)
     assert not out.exists()
     return None, err, None
