@@ -31,9 +31,14 @@ def align_se2(estimate_xy, true_xy) -> tuple[np.ndarray, np.ndarray]:
 def ate_aligned(estimate_xy, true_xy) -> float:
     """ATE after the least-squares SE(2) alignment of the estimate onto the truth
     (:func:`align_se2`): evo's ``evo_ape ... -a`` translation RMSE."""
-    e = np.asarray(estimate_xy, float)
-    r, t = align_se2(e, true_xy)
-    return ate(e @ r.T + t, true_xy)
+    e, g = np.asarray(estimate_xy, float), np.asarray(true_xy, float)
+    if not (np.isfinite(e).all() and np.isfinite(g).all()):
+        return float("nan")  # a non-finite track has no alignment (report.json: null)
+    try:
+        r, t = align_se2(e, g)
+    except np.linalg.LinAlgError:  # e.g. values so huge that the SVD overflows
+        return float("nan")
+    return ate(e @ r.T + t, g)
 
 
 def interpolate_truth(groundtruth: dict, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

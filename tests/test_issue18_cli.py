@@ -215,3 +215,13 @@ def test_issue18_se2_alignment_against_closed_form_and_brute_force(seed):
         ta = g.mean(0) - ra @ e.mean(0)  # the best shift for this angle
         assert metrics.ate(e @ ra.T + ta, g) >= best - 1e-12
     assert abs(np.angle(np.exp(1j * (theta - theta0)))) < 0.1
+
+
+# issue 18 item 13
+def test_issue18_aligned_ate_of_a_nonfinite_track_is_nan_not_an_error():
+    from jaxslam import metrics
+
+    g = np.arange(10.0).reshape(5, 2)
+    e = g.copy()
+    e[2, 0] = np.inf
+    assert np.isnan(metrics.ate_aligned(e, g))
