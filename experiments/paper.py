@@ -147,7 +147,13 @@ def uncertainty(scenario: str, seed: int, out: Path) -> dict:
     @jax.jit
     def run(b0, inputs):
         def body(b, inp):
-            b, o = filt.step(params, b, inp, association=cfg["association"]["method"])
+            b, o = filt.step(
+                params,
+                b,
+                inp,
+                association=cfg["association"]["method"],
+                **config_mod.static_settings(cfg),
+            )
             d = jnp.diagonal(b.cov)[filt.models.POSE_DIM :].reshape(-1, 2).sum(-1)
             return b, (o, jnp.where(b.active, d, jnp.nan))
 
@@ -256,7 +262,9 @@ def monte_carlo(
     settings = detector_settings(cfg)
 
     def ignore_old(b, inp):
-        return filt.run_filter(params, b, inp, association="icnn", loop_gate=gate)
+        return filt.run_filter(
+            params, b, inp, association="icnn", loop_gate=gate, **config_mod.static_settings(cfg)
+        )
 
     ignore_old_batch = batching.over_missions(ignore_old, mode)
     if state is None:

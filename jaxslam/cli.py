@@ -771,6 +771,7 @@ def cmd_montecarlo(args) -> None:
         progress=progress if writer else None,
         jacobians=cfg["filter"]["jacobians"],
         compass=not args.no_compass,
+        **config_mod.static_settings(cfg),
     )
     try:
         result = run(checkpoint=checkpoint if writer else None)

@@ -305,7 +305,8 @@ def load(path: str | Path | None) -> dict:
 
 
 def filter_params(cfg: dict, dtype=None) -> FilterParams:
-    """Traced parameters (noise, gates) from a merged config."""
+    """Traced parameters (noise, gates; floats only) from a merged config; the integer
+    settings are :func:`static_settings`."""
     dtype = dtype or cfg["filter"]["dtype"]
     n = cfg["noise"]
 
@@ -326,11 +327,18 @@ def filter_params(cfg: dict, dtype=None) -> FilterParams:
         noise,
         gate_prob=f(a["gate_prob"]),
         new_landmark_prob=f(a["new_landmark_prob"]),
-        max_nodes=jnp.asarray(a["max_nodes"], jnp.int32),
         tentative_window=f(a["tentative_window"]),
         nav_gate_prob=f(a["nav_gate_prob"]),
-        nav_gate_streak=jnp.asarray(a["nav_gate_streak"], jnp.int32),
     )
+
+
+def static_settings(cfg: dict) -> dict[str, int]:
+    """The filter's static (integer) settings from a merged config, as keyword arguments of
+    :func:`jaxslam.filter.run_filter`, ``step`` and ``gated_step``: ``max_nodes`` and
+    ``nav_gate_streak`` (the ``association`` section). :func:`filter_params` holds the traced,
+    floating ones."""
+    a = cfg["association"]
+    return {"max_nodes": int(a["max_nodes"]), "nav_gate_streak": int(a["nav_gate_streak"])}
 
 
 def detector_params(cfg: dict, dtype=None) -> DetectorParams:

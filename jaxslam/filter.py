@@ -24,6 +24,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxslam import loop_closure, models
@@ -41,12 +42,64 @@ JACOBIANS = ("standard", "fej")
 
 
 class RESULTS(IntFlag):
-    """Status bits of a belief (sticky over a run): 0 means nothing went wrong."""
+    """Status bits of a belief (sticky over a run): 0 means nothing went wrong.
+
+    - ``UPDATE_FAILED``: an innovation covariance was not positive definite or a gain not
+      finite; that update was skipped.
+    - ``LANDMARK_OVERFLOW``: a return would have started a landmark but all N_max slots were
+      used (a larger ``n_max``).
+    - ``RETURN_OVERFLOW``: a step had more returns than M_max (counted by the gridder; a larger
+      ``m_max``).
+    - ``INVALID_PARAMS``: ``gate_prob`` or ``new_landmark_prob`` outside (0, 1), or
+      ``nav_gate_prob`` outside (0, 1] (NaN included). Only traced parameters can get this
+      far: concrete ones are refused with a ValueError by :func:`run_filter` and :func:`step`.
+
+    :meth:`describe` names the bits of a status; ``run_filter(..., throw=True)`` raises a
+    :class:`FilterError` with that text.
+    """
 
     SUCCESSFUL = 0
     UPDATE_FAILED = 1  # innovation covariance not positive definite / non-finite gain: skipped
     LANDMARK_OVERFLOW = 2  # a return would have started a landmark but all N_max slots are used
     RETURN_OVERFLOW = 4  # a step had more returns than M_max (counted by the gridder)
+    INVALID_PARAMS = 8  # a gate probability of traced params outside its range
+
+    @classmethod
+    def describe(cls, status) -> str:
+        """The set bits of ``status`` by name and meaning, e.g. ``"RETURN_OVERFLOW (a step had
+        more returns than M_max ...)"``; ``"SUCCESSFUL"`` for 0."""
+        status = int(status)
+        parts = [f"{bit.name} ({_RESULT_MEANINGS[bit]})" for bit in cls if bit and status & bit]
+        unknown = status & ~sum(int(b) for b in cls)
+        if unknown:
+            parts.append(f"unknown bits {unknown:#x}")
+        return "; ".join(parts) or "SUCCESSFUL"
+
+
+_RESULT_MEANINGS = {
+    RESULTS.UPDATE_FAILED: "an innovation covariance was not positive definite or a gain not "
+    "finite: that update was skipped",
+    RESULTS.LANDMARK_OVERFLOW: "a return would have started a landmark but all n_max slots were "
+    "used: a larger n_max",
+    RESULTS.RETURN_OVERFLOW: "a step had more returns than m_max: returns were dropped; a larger "
+    "m_max",
+    RESULTS.INVALID_PARAMS: "gate_prob or new_landmark_prob outside (0, 1), or nav_gate_prob "
+    "outside (0, 1]",
+}
+
+
+STATIC_ARGNAMES = (
+    "association",
+    "anchor",
+    "buffer",
+    "jacobians",
+    "max_nodes",
+    "nav_gate_streak",
+)  # static arguments of the jitted run (the rest are traced)
+
+
+class FilterError(RuntimeError):
+    """Raised by ``run_filter(..., throw=True)`` when the final status is not SUCCESSFUL."""
 
 
 class NoiseParams(NamedTuple):
@@ -62,24 +115,30 @@ class NoiseParams(NamedTuple):
 
 
 class FilterParams(NamedTuple):
-    """Everything the filter reads that may be traced (swept, tuned, differentiated)."""
+    """Everything the filter reads that may be traced (swept, tuned, differentiated): a pytree
+    of floating leaves only, so ``jax.grad`` with respect to it works. The integer settings
+    (``max_nodes``, ``nav_gate_streak``) are static keyword arguments of :func:`run_filter`,
+    :func:`step` and :func:`gated_step`."""
 
     noise: NoiseParams
     gate_prob: Float[Array, ""]  # fuse a return when D^2 < chi2_2(gate_prob)
     new_landmark_prob: Float[Array, ""]  # start a landmark when D^2 > chi2_2(this) for all
-    max_nodes: Int[Array, ""] = _A["max_nodes"]  # JCBB: hypotheses evaluated per step at most
     # A new landmark not re-observed within this many seconds is removed (clutter
     # rejection); 0 keeps every landmark (the paper). Defaults: jaxslam.defaults.
     tentative_window: Float[Array, ""] = _A["tentative_window"]
     # Compass and DVL outlier gate: a sensor's reading is skipped (and counted) when its
     # marginal NIS exceeds chi2_dof(nav_gate_prob); 1.0 switches the gate off. The default
     # rejects 1 good reading in 10^6 and any spike beyond ~4.9 sigma of the predicted spread.
+    # After ``nav_gate_streak`` (a static argument of run_filter / step) consecutive readings
+    # of a sensor fail the gate, its readings are taken whatever their NIS until one passes
+    # again: a run of "outliers" means the estimate, not the sensor, has moved (e.g. a speed
+    # step the prediction missed), and rejecting them would lock the filter out.
     nav_gate_prob: Float[Array, ""] = _A["nav_gate_prob"]
-    # ... but after this many consecutive readings of a sensor fail the gate, its readings are
-    # taken whatever their NIS until one passes again: a run of "outliers" means the
-    # estimate, not the sensor, has moved (e.g. a speed step the prediction missed), and
-    # rejecting them would lock the filter out.
-    nav_gate_streak: Int[Array, ""] = _A["nav_gate_streak"]
+
+
+# Static settings of the filter (keyword arguments of run_filter / step / gated_step).
+MAX_NODES = _A["max_nodes"]  # JCBB: hypotheses evaluated per step at most
+NAV_GATE_STREAK = _A["nav_gate_streak"]  # consecutive nav-gate rejections, then taken
 
 
 class Counters(NamedTuple):
@@ -178,6 +237,11 @@ class StepOutputs(NamedTuple):
 # Construction
 
 
+def _default_float():
+    """JAX's default floating dtype (float64 with x64 on, else float32)."""
+    return jnp.asarray(1.0).dtype
+
+
 def default_noise(dtype=None) -> NoiseParams:
     """Noise levels matching the simulator's nominal sensors (see ``jaxslam.sim``); the values
     are :data:`jaxslam.defaults.NOISE`, as in the run config."""
@@ -193,10 +257,8 @@ def default_params(dtype=None) -> FilterParams:
         default_noise(dtype),
         gate_prob=f(_A["gate_prob"]),
         new_landmark_prob=f(_A["new_landmark_prob"]),
-        max_nodes=jnp.asarray(_A["max_nodes"], jnp.int32),
         tentative_window=f(_A["tentative_window"]),
         nav_gate_prob=f(_A["nav_gate_prob"]),
-        nav_gate_streak=jnp.asarray(_A["nav_gate_streak"], jnp.int32),
     )
 
 
@@ -206,18 +268,30 @@ def init_belief(
     n_max: int,
     dtype=None,
 ) -> Belief:
-    """A belief with no landmarks. ``initial_pose`` is ``[x, y, phi, vx, vy]`` (or the first 3)."""
-    pose = jnp.asarray(initial_pose, dtype=dtype)
-    dtype = pose.dtype
-    std = jnp.asarray(initial_std, dtype=dtype)
+    """A belief with no landmarks. ``initial_pose`` is ``[x, y, phi, vx, vy]`` (or the first 3).
+
+    The belief is floating: ``dtype``, else that of ``initial_pose`` when it is floating, else
+    JAX's default float (Python ints give a float belief). ``n_max`` (landmark slots) is a
+    positive Python int. One belief only: map over a batch of initial states with
+    ``jax.vmap``."""
+    if isinstance(n_max, bool) or not isinstance(n_max, int | np.integer):
+        raise TypeError(f"n_max must be a positive int (landmark slots), got {n_max!r}")
+    if n_max < 1:
+        raise ValueError(f"n_max must be at least 1 (landmark slots), got {n_max}")
+    n_max = int(n_max)
+    pose = jnp.asarray(initial_pose)
+    if dtype is None:
+        dtype = pose.dtype if jnp.issubdtype(pose.dtype, jnp.floating) else _default_float()
+    pose = pose.astype(dtype)
+    std = jnp.asarray(initial_std).astype(dtype)
+    for name, a in (("initial_pose", pose), ("initial_std", std)):
+        if a.shape not in ((3,), (5,)):
+            hint = " (a batch? map over it with jax.vmap)" if a.ndim > 1 else ""
+            raise ValueError(f"{name} must have 3 or 5 entries, got shape {a.shape}{hint}")
     if pose.shape == (3,):
         pose = jnp.concatenate([pose, jnp.zeros(2, dtype)])
     if std.shape == (3,):
         std = jnp.concatenate([std, jnp.zeros(2, dtype)])
-    if pose.shape != (5,) or std.shape != (5,):
-        raise ValueError(
-            f"initial pose/std must have 3 or 5 entries, got {pose.shape}, {std.shape}"
-        )
     n = models.POSE_DIM + 2 * n_max
     mean = jnp.zeros(n, dtype).at[:5].set(pose)
     cov = jnp.zeros((n, n), dtype).at[:5, :5].set(jnp.diag(std * std))
@@ -603,15 +677,20 @@ def step(
     *,
     association: str = _A["method"],
     jacobians: str = _F["jacobians"],
+    max_nodes: int = MAX_NODES,
+    nav_gate_streak: int = NAV_GATE_STREAK,
 ) -> tuple[Belief, StepOutputs]:
     """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks.
 
     ``jacobians``: ``"standard"`` (EKF, at the current estimate) or ``"fej"`` (first-estimates
     Jacobians, Huang, Mourikis and Roumeliotis 2008: the motion Jacobian's heading column from
     the predicted positions, see :func:`predict`; sonar Jacobians at the predicted pose and
-    each landmark's initial estimate).
+    each landmark's initial estimate). Static settings: ``max_nodes``, the JCBB hypotheses
+    evaluated per step at most; ``nav_gate_streak``, the consecutive nav-gate rejections of a
+    sensor after which its readings are taken until one passes (see :class:`FilterParams`).
     """
-    belief, out, _ = _step(params, belief, inputs, association, None, jacobians)
+    static = (jacobians, max_nodes, nav_gate_streak)
+    belief, out, _ = _step(params, belief, inputs, association, None, *static)
     return belief, out
 
 
@@ -624,19 +703,46 @@ def gated_step(
     association: str = _A["method"],
     anchor: str = _D["anchor"],
     jacobians: str = _F["jacobians"],
+    max_nodes: int = MAX_NODES,
+    nav_gate_streak: int = NAV_GATE_STREAK,
 ) -> tuple[tuple[Belief, loop_closure.DetectorState], StepOutputs]:
     """:func:`step` with the loop detector in ``gate`` mode: a return associated with a
     landmark first seen more than ``dt2`` ago is fused only at a detected loop and for ``dt3``
     seconds after it (the loop's re-observation phase); otherwise it is rejected."""
     belief, state = carry
     loop = (detector, state, anchor)
-    belief, out, state = _step(params, belief, inputs, association, loop, jacobians)
+    static = (jacobians, max_nodes, nav_gate_streak)
+    belief, out, state = _step(params, belief, inputs, association, loop, *static)
     return (belief, state), out
 
 
-def _step(params, belief, inputs, association, loop, jacobians="standard"):
+def _step(
+    params,
+    belief,
+    inputs,
+    association,
+    loop,
+    jacobians="standard",
+    max_nodes=MAX_NODES,
+    nav_gate_streak=NAV_GATE_STREAK,
+):
     if jacobians not in JACOBIANS:
         raise ValueError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
+    max_nodes, nav_gate_streak = _check_static(max_nodes, nav_gate_streak)
+    _check_params(params)
+    _check_type("belief", belief, Belief)
+    _check_type("inputs", inputs, StepInputs)
+    m = inputs.sonar.shape[0] if inputs.sonar.ndim == 2 else None
+    if m == 0:  # no sonar slots: run with one empty slot, drop it from the outputs
+        inputs = inputs._replace(
+            sonar=jnp.zeros((1, 2), inputs.sonar.dtype),
+            sonar_valid=jnp.zeros(1, bool),
+            sonar_id=jnp.full(1, -1, jnp.int32),
+        )
+        belief, out, state = _step(
+            params, belief, inputs, association, loop, jacobians, max_nodes, nav_gate_streak
+        )
+        return belief, _drop_sonar_slots(out), state
     noise = params.noise
     belief = predict(noise, belief, inputs.control, inputs.dt, jacobians=jacobians)
     belief, nis_nav, dof_nav, ll_nav, per_sensor = update_nav(
@@ -647,7 +753,7 @@ def _step(params, belief, inputs, association, loop, jacobians="standard"):
         inputs.dvl,
         inputs.dvl_count,
         params.nav_gate_prob,
-        params.nav_gate_streak,
+        nav_gate_streak,
     )
     detect_xy = belief.mean[0:2]
     z = inputs.sonar
@@ -666,7 +772,7 @@ def _step(params, belief, inputs, association, loop, jacobians="standard"):
         cov=belief.cov,
         r_range=noise.r_range,
         r_bearing=noise.r_bearing,
-        max_nodes=params.max_nodes,
+        max_nodes=max_nodes,
     )
     loop_detected = jnp.zeros((), bool)
     if loop is not None:
@@ -713,6 +819,7 @@ def _step(params, belief, inputs, association, loop, jacobians="standard"):
         | jnp.where(n_overflow > 0, RESULTS.LANDMARK_OVERFLOW, 0)
         | jnp.where(inputs.sonar_overflow > 0, RESULTS.RETURN_OVERFLOW, 0)
         | jnp.where(any_init_failed, RESULTS.UPDATE_FAILED, 0)
+        | jnp.where(_params_invalid(params), RESULTS.INVALID_PARAMS, 0)
     ).astype(jnp.int32)
     belief = belief._replace(counts=counts, status=status)
     out = StepOutputs(
@@ -763,15 +870,176 @@ def _loop_gate(belief: Belief, assoc, detect_xy, loop):
     return assoc, det.detected, (detector, state, anchor)
 
 
-def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
-    n = belief.mean.shape[-1]
-    if belief.cov.shape[-2:] != (n, n) or n != models.POSE_DIM + 2 * belief.active.shape[-1]:
-        raise ValueError(
-            f"belief shapes disagree: mean {belief.mean.shape}, cov {belief.cov.shape}, "
-            f"active {belief.active.shape}"
+# ---------------------------------------------------------------------------------------------
+# Entry checks: types, shapes and ranges at trace time, with messages naming the argument
+
+
+_NOISE_SHAPES = {
+    "q_xy": (2,),
+    "q_phi": (),
+    "q_v": (2,),
+    "r_range": (),
+    "r_bearing": (),
+    "r_heading": (),
+    "r_vel": (2,),
+}
+# Probabilities of FilterParams: (name, whether 1 is allowed)
+_PROBABILITIES = (("gate_prob", False), ("new_landmark_prob", False), ("nav_gate_prob", True))
+# Kinds of the pytree fields: "f" floating (the belief's dtype), "i" int32, "b" bool
+_INPUT_KINDS = {
+    "dt": "f",
+    "control": "f",
+    "compass": "f",
+    "compass_count": "i",
+    "dvl": "f",
+    "dvl_count": "i",
+    "sonar": "f",
+    "sonar_valid": "b",
+    "sonar_id": "i",
+    "sonar_overflow": "i",
+}
+_BELIEF_KINDS = {
+    "mean": "f",
+    "cov": "f",
+    "active": "b",
+    "label": "i",
+    "uid": "i",
+    "first_seen_t": "f",
+    "first_seen_pose": "f",
+    "obs_count": "i",
+    "t": "f",
+    "status": "i",
+    "counts": "i",
+    "nav_streak": "i",
+    "prior_pose": "f",
+    "first_landmarks": "f",
+}
+
+
+def _check_type(name, value, cls):
+    if not isinstance(value, cls):
+        raise TypeError(
+            f"{name} must be a jaxslam.{cls.__name__}, got {type(value).__name__} "
+            f"(build it with {cls.__name__}(...) or the jaxslam functions that return one)"
         )
-    t = inputs.dt.shape
-    m = inputs.sonar.shape[1:2]
+
+
+def _check_static(max_nodes, nav_gate_streak):
+    for name, v, low in (("max_nodes", max_nodes, 1), ("nav_gate_streak", nav_gate_streak, 0)):
+        if isinstance(v, bool) or not isinstance(v, int | np.integer):
+            raise TypeError(f"{name} must be a Python int (a static setting), got {v!r}")
+        if v < low:
+            raise ValueError(f"{name} must be at least {low}, got {v}")
+    return int(max_nodes), int(nav_gate_streak)
+
+
+def _concrete(x):
+    """``x`` as a numpy array, or None when it is traced (inside jit, vmap, grad)."""
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def _check_params(params) -> None:
+    """Types and shapes of ``params``; the gate probabilities' ranges when they are concrete
+    (traced ones out of range set :attr:`RESULTS.INVALID_PARAMS` in the run instead)."""
+    _check_type("params", params, FilterParams)
+    _check_type("params.noise", params.noise, NoiseParams)
+    expect = {f"noise.{k}": v for k, v in _NOISE_SHAPES.items()}
+    expect.update(gate_prob=(), new_landmark_prob=(), tentative_window=(), nav_gate_prob=())
+    for name, shape in expect.items():
+        value = params.noise if name.startswith("noise.") else params
+        value = getattr(value, name.removeprefix("noise."))
+        got = jnp.shape(value)
+        if got != shape:
+            hint = (
+                " (a batch of parameters? map over it with jax.vmap)"
+                if len(got) > len(shape)
+                else ""
+            )
+            raise ValueError(f"params.{name} has shape {got}, expected {shape}{hint}")
+        dtype = jnp.result_type(value)
+        if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)):
+            raise TypeError(f"params.{name} must be a real number, got dtype {dtype}")
+    for name, one_ok in _PROBABILITIES:
+        value = _concrete(getattr(params, name))
+        if value is None:
+            continue
+        if not (0 < value < 1 or (one_ok and value == 1)):
+            interval = "(0, 1] (1: off)" if one_ok else "(0, 1)"
+            raise ValueError(
+                f"params.{name} must lie in {interval}, got {value} (as {value.dtype})"
+            )
+
+
+def _params_invalid(params) -> Array:
+    """True when a gate probability lies outside its range (traced check, for the status)."""
+    bad = jnp.zeros((), bool)
+    for name, one_ok in _PROBABILITIES:
+        p = jnp.asarray(getattr(params, name))
+        bad = bad | ~((p > 0) & ((p <= 1) if one_ok else (p < 1)))
+    return bad
+
+
+def _drop_sonar_slots(out: StepOutputs) -> StepOutputs:
+    """The outputs of a run padded to one sonar slot, with that slot removed (M = 0)."""
+    return out._replace(
+        **{
+            k: getattr(out, k)[..., :0] if k != "assoc_first_xy" else out.assoc_first_xy[..., :0, :]
+            for k in ("assoc_slot", "assoc_uid", "assoc_kind", "assoc_first_t", "assoc_first_xy")
+        }
+    )
+
+
+def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
+    mean_shape = jnp.shape(belief.mean)
+    if len(mean_shape) != 1:
+        raise ValueError(
+            f"belief0.mean has shape {mean_shape}, expected (n,): run_filter takes one belief; "
+            "for a batch of beliefs (and inputs) use jax.vmap(run_filter, ...)"
+        )
+    n_max = jnp.shape(belief.active)[-1] if jnp.ndim(belief.active) else -1
+    if n_max < 1:
+        raise ValueError(
+            f"belief0 has {max(n_max, 0)} landmark slots (active {jnp.shape(belief.active)}); "
+            "init_belief(..., n_max) needs n_max >= 1"
+        )
+    n = models.POSE_DIM + 2 * n_max
+    expect_belief = {
+        "mean": (n,),
+        "cov": (n, n),
+        "active": (n_max,),
+        "label": (n_max,),
+        "uid": (n_max,),
+        "first_seen_t": (n_max,),
+        "first_seen_pose": (n_max, 3),
+        "obs_count": (n_max,),
+        "t": (),
+        "status": (),
+        "nav_streak": (2,),
+        "prior_pose": (models.POSE_DIM,),
+        "first_landmarks": (n_max, 2),
+    }
+    expect_belief.update({f"counts.{k}": () for k in Counters._fields})
+    for name, shape in expect_belief.items():
+        value = belief.counts if name.startswith("counts.") else belief
+        got = jnp.shape(getattr(value, name.removeprefix("counts.")))
+        if got != shape:
+            raise ValueError(
+                f"belief0.{name} has shape {got}, expected {shape} (n_max={n_max}; "
+                "build beliefs with init_belief)"
+            )
+    t = jnp.shape(inputs.dt)
+    if len(t) != 1:
+        what = (
+            "a single step (use jaxslam.step, or add a time axis)"
+            if len(t) == 0
+            else "a batch of missions? use jax.vmap(run_filter, ...)"
+        )
+        raise ValueError(f"inputs need one leading time axis; inputs.dt has shape {t} ({what})")
+    sonar = jnp.shape(inputs.sonar)
+    m = sonar[1:2] if len(sonar) == 3 else (jnp.shape(inputs.sonar_valid)[1:2] or (0,))
     expect = {
         "control": t + (3,),
         "compass": t,
@@ -784,52 +1052,65 @@ def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
         "sonar_overflow": t,
     }
     for name, shape in expect.items():
-        got = getattr(inputs, name).shape
+        got = jnp.shape(getattr(inputs, name))
         if got != shape:
-            raise ValueError(f"StepInputs.{name} has shape {got}, expected {shape} (T={t})")
+            raise ValueError(f"inputs.{name} has shape {got}, expected {shape} (T={t[0]})")
 
 
-@partial(jax.jit, static_argnames=("association", "throw", "anchor", "buffer", "jacobians"))
+@partial(jax.jit, static_argnames=STATIC_ARGNAMES)
 def _run_filter_jit(
-    params, belief0, inputs, association, throw, loop_gate, anchor, buffer, jacobians
+    params,
+    belief0,
+    inputs,
+    association,
+    loop_gate,
+    anchor,
+    buffer,
+    jacobians,
+    max_nodes=MAX_NODES,
+    nav_gate_streak=NAV_GATE_STREAK,
 ):
-    if inputs.dt.ndim != 1:
-        raise ValueError(f"inputs need one leading time axis; dt has shape {inputs.dt.shape}")
-    _check_shapes(belief0, inputs)
+    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
     if loop_gate is None:
-        kernel = partial(step, params, association=association, jacobians=jacobians)
+        kernel = partial(step, params, association=association, **static)
         final, out = jax.lax.scan(kernel, belief0, inputs)
     else:
         state0 = loop_closure.init_detector(
             belief0.n_max, buffer if anchor == "nearest" else 0, belief0.mean.dtype
         )
         kernel = partial(
-            gated_step,
-            params,
-            loop_gate,
-            association=association,
-            anchor=anchor,
-            jacobians=jacobians,
+            gated_step, params, loop_gate, association=association, anchor=anchor, **static
         )
         (final, _), out = jax.lax.scan(kernel, (belief0, state0), inputs)
-    if throw:
-        final = eqx.error_if(final, final.status != 0, "jaxslam: filter status is not SUCCESSFUL")
     return final, out
 
 
-def _as_dtype(tree, dtype):
-    """Cast floating leaves (and Python scalars) to ``dtype``: one compile per dtype, whatever
-    mix of floats, weakly typed scalars or float64 arrays the caller passes."""
+def _cast(x, kind, dtype, name):
+    x = jnp.asarray(x)
+    if not (
+        jnp.issubdtype(x.dtype, jnp.floating)
+        or jnp.issubdtype(x.dtype, jnp.integer)
+        or jnp.issubdtype(x.dtype, jnp.bool_)
+    ):
+        raise TypeError(f"{name} must be real numbers, got dtype {x.dtype}")
+    return x.astype({"f": dtype, "i": jnp.int32, "b": jnp.bool_}[kind])
 
-    def cast(x):
-        x = jnp.asarray(x)
-        if jnp.issubdtype(x.dtype, jnp.floating):
-            return x.astype(dtype)
-        if jnp.issubdtype(x.dtype, jnp.integer):  # also drops weak typing of Python ints
-            return x.astype(jnp.int32)
-        return x
 
-    return jax.tree.map(cast, tree)
+def _cast_fields(tree, kinds, dtype, name):
+    return type(tree)(
+        **{
+            k: jax.tree.map(
+                lambda x, k=k: _cast(x, kinds[k], dtype, f"{name}.{k}"), getattr(tree, k)
+            )
+            for k in tree._fields
+        }
+    )
+
+
+def _as_dtype(tree, dtype, name="params"):
+    """Every leaf (Python scalars, ints, float32 or float64 arrays) as ``dtype``: one compile
+    per dtype, whatever mix the caller passes; the parameters stay a pytree of floats."""
+    return jax.tree.map(lambda x: _cast(x, "f", dtype, name), tree)
 
 
 def run_filter(
@@ -843,31 +1124,72 @@ def run_filter(
     anchor: str = _D["anchor"],
     buffer: int = _D["buffer"],
     jacobians: str = _F["jacobians"],
+    max_nodes: int = MAX_NODES,
+    nav_gate_streak: int = NAV_GATE_STREAK,
 ) -> tuple[Belief, StepOutputs]:
     """Run the EKF-SLAM over a whole mission: ``lax.scan(partial(step, params), belief0, inputs)``.
 
     ``inputs`` carries a leading time axis. Returns the final belief and per-step outputs.
     Errors inside the run are reported in ``belief.status`` (:class:`RESULTS`); with
-    ``throw=True`` a non-zero status raises instead. Floating parameters and inputs are cast to
-    the belief's dtype, so the caller picks float32 or float64 through ``init_belief``.
-    Compiled once per shape, dtype and ``association``; jit, vmap and grad compose with it.
+    ``throw=True`` a non-zero status raises :class:`FilterError` naming the status bits (or,
+    when ``run_filter`` is itself traced, an equinox runtime error listing them). The belief
+    picks the dtype: floating parameters, inputs and belief leaves are cast to the dtype of
+    ``belief0.mean`` (JAX's default float if that is not floating), counts to int32 and masks to
+    bool, so the caller picks float32 or float64 through ``init_belief``. Types, shapes and
+    the gate probabilities are checked at trace time (TypeError / ValueError naming the
+    argument). Compiled once per shape, dtype and static setting; jit, vmap and grad (with
+    respect to ``params``, a pytree of floats) compose with it.
 
     ``loop_gate`` (loop-detector thresholds) switches on the detector's ``gate`` mode (see
     :func:`gated_step`; ``anchor`` and ``buffer`` as in :func:`jaxslam.loop_closure.detect`);
     by default the filter fuses every association and loops are detected afterwards from the
-    outputs (``monitor`` mode). ``jacobians="fej"`` selects the first-estimates EKF (see
-    :func:`step`).
+    outputs (``monitor`` mode). ``jacobians="fej"`` selects the first-estimates EKF;
+    ``max_nodes`` and ``nav_gate_streak`` are static settings (see :func:`step`).
     """
     if jacobians not in JACOBIANS:
         raise ValueError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
+    max_nodes, nav_gate_streak = _check_static(max_nodes, nav_gate_streak)
+    _check_type("params", params, FilterParams)
+    _check_type("belief0", belief0, Belief)
+    _check_type("belief0.counts", belief0.counts, Counters)
+    _check_type("inputs", inputs, StepInputs)
     dtype = jnp.asarray(belief0.mean).dtype
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = _default_float()
+    belief0 = _cast_fields(belief0, _BELIEF_KINDS, dtype, "belief0")
+    inputs = _cast_fields(inputs, _INPUT_KINDS, dtype, "inputs")
     params = _as_dtype(params, dtype)
-    inputs = _as_dtype(inputs, dtype)
+    _check_shapes(belief0, inputs)
+    _check_params(params)
     if loop_gate is not None:
         loop_gate = loop_closure.cast_params(loop_gate, dtype)
-    return _run_filter_jit(
-        params, belief0, inputs, association, throw, loop_gate, anchor, buffer, jacobians
+    final, out = _run_filter_jit(
+        params,
+        belief0,
+        inputs,
+        association,
+        loop_gate,
+        anchor,
+        buffer,
+        jacobians,
+        max_nodes=max_nodes,
+        nav_gate_streak=nav_gate_streak,
     )
+    if throw:
+        status = _concrete(final.status)
+        if status is None:  # run_filter is itself traced: a runtime check
+            message = (
+                "jaxslam: filter status is not SUCCESSFUL (bits: "
+                + "; ".join(f"{b.name}={int(b)}: {m}" for b, m in _RESULT_MEANINGS.items())
+                + ")"
+            )
+            final = eqx.error_if(final, final.status != 0, message)
+        elif int(status) != 0:
+            raise FilterError(
+                f"jaxslam: filter status is not SUCCESSFUL: status {int(status)} = "
+                f"{RESULTS.describe(status)}"
+            )
+    return final, out
 
 
 def no_sonar(inputs: StepInputs) -> StepInputs:

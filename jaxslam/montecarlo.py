@@ -98,12 +98,15 @@ def _scored_scan(
     loop_gate=None,
     anchor=_D["anchor"],
     jacobians="standard",
+    max_nodes=filt.MAX_NODES,
+    nav_gate_streak=filt.NAV_GATE_STREAK,
 ):
+    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
     if loop_gate is None:
         carry0 = belief0
 
         def kernel(belief, inp):
-            return filt.step(params, belief, inp, association=association, jacobians=jacobians)
+            return filt.step(params, belief, inp, association=association, **static)
     else:
         state0 = loop_closure.init_detector(
             belief0.n_max, _D["buffer"] if anchor == "nearest" else 0, belief0.mean.dtype
@@ -115,7 +118,7 @@ def _scored_scan(
             loop_gate,
             association=association,
             anchor=anchor,
-            jacobians=jacobians,
+            **static,
         )
 
     def scored(carry, xs):
@@ -172,6 +175,8 @@ def _one_mission(
     jacobians="standard",
     compass=True,
     initial_error=False,
+    max_nodes=filt.MAX_NODES,
+    nav_gate_streak=filt.NAV_GATE_STREAK,
 ):
     params, loop_gate = packed  # loop_gate: detector thresholds of gate mode, or None
     mission = sim.simulate(key, scenario, sim_config)
@@ -185,14 +190,15 @@ def _one_mission(
         noise = jax.random.normal(jax.random.fold_in(key, 0x1E), (5,), dtype)
         pose0 = pose0 + std * noise
     belief0 = filt.init_belief(pose0, std, n_max, dtype)
+    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
     final, ys = _scored_scan(
-        params, belief0, inputs, mission.true_pose, association, loop_gate, anchor, jacobians
+        params, belief0, inputs, mission.true_pose, association, loop_gate, anchor, **static
     )
     nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
     dr0 = filt.init_belief(pose0, std, 1, dtype)
     _, dr = _scored_scan(
-        params, dr0, filt.no_sonar(inputs), mission.true_pose, association, jacobians=jacobians
+        params, dr0, filt.no_sonar(inputs), mission.true_pose, association, **static
     )
     dr_sq = dr[5]
     c = final.counts
@@ -259,6 +265,8 @@ def _one_mission(
         "jacobians",
         "compass",
         "initial_error",
+        "max_nodes",
+        "nav_gate_streak",
     ),
 )
 def run_chunk(
@@ -278,6 +286,8 @@ def run_chunk(
     jacobians="standard",
     compass=True,
     initial_error=False,
+    max_nodes=filt.MAX_NODES,
+    nav_gate_streak=filt.NAV_GATE_STREAK,
 ):
     """Score the missions ``indices`` (mission i uses ``fold_in(key(seed), i)``); returns
     (per-mission scalars, Series summed over the missions with index below ``n_real``; the
@@ -303,6 +313,8 @@ def run_chunk(
             jacobians=jacobians,
             compass=compass,
             initial_error=initial_error,
+            max_nodes=max_nodes,
+            nav_gate_streak=nav_gate_streak,
         )
         scalars, series = batching.over_missions(one, mode)(keys)
         w = weights.astype(series[0].dtype)
@@ -379,6 +391,8 @@ def run_montecarlo(
     compass: bool = True,
     initial_error: bool = False,
     checkpoint: str | Path | None = None,
+    max_nodes: int = filt.MAX_NODES,
+    nav_gate_streak: int = filt.NAV_GATE_STREAK,
 ) -> MonteCarloResult:
     """Simulate, filter and score ``missions`` missions of ``scenario``.
 
@@ -386,7 +400,8 @@ def run_montecarlo(
     (:func:`jaxslam.filter.gated_step`, with ``anchor``). ``jacobians`` as in
     :func:`jaxslam.filter.step`; ``compass=False`` drops every compass reading;
     ``initial_error=True`` starts each filter from a draw of ``N(true pose, initial_std^2)``
-    instead of the true pose (what a consistency test assumes of the prior).
+    instead of the true pose (what a consistency test assumes of the prior). ``max_nodes``
+    and ``nav_gate_streak``: the filter's static settings (see :func:`jaxslam.filter.step`).
 
     ``checkpoint``: a file (``.npz``) where the results so far are saved after every chunk
     (atomically: written beside it, then renamed). If it exists when the run starts, the run
@@ -417,6 +432,7 @@ def run_montecarlo(
         anchor=anchor,
     )
     kwargs.update(jacobians=jacobians, compass=compass, initial_error=initial_error)
+    kwargs.update(max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
     std = jnp.asarray(initial_std, dtype)
     gate = None if loop_gate is None else loop_closure.cast_params(loop_gate, dtype)
     scalars_all: list[dict] = []

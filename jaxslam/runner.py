@@ -13,7 +13,15 @@ import numpy as np
 
 from jaxslam import batching, grid
 from jaxslam import config as config_mod
-from jaxslam.filter import Belief, StepOutputs, init_belief, no_sonar, run_filter
+from jaxslam.filter import (
+    MAX_NODES,
+    NAV_GATE_STREAK,
+    Belief,
+    StepOutputs,
+    init_belief,
+    no_sonar,
+    run_filter,
+)
 from jaxslam.io import MissionLog
 
 
@@ -39,12 +47,25 @@ def initial_state(log: MissionLog, cfg: dict) -> tuple[np.ndarray, np.ndarray]:
     return pose, std
 
 
-@partial(jax.jit, static_argnames=("association", "mode", "jacobians"))
-def run_batch(params, belief0, inputs, association, mode, jacobians="standard"):
-    """``run_filter`` over a leading mission axis (``mode``: see :mod:`jaxslam.batching`)."""
+@partial(
+    jax.jit, static_argnames=("association", "mode", "jacobians", "max_nodes", "nav_gate_streak")
+)
+def run_batch(
+    params,
+    belief0,
+    inputs,
+    association,
+    mode,
+    jacobians="standard",
+    max_nodes=MAX_NODES,
+    nav_gate_streak=NAV_GATE_STREAK,
+):
+    """``run_filter`` over a leading mission axis (``mode``: see :mod:`jaxslam.batching`);
+    ``max_nodes`` and ``nav_gate_streak``: the static settings of ``run_filter``."""
+    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
 
     def one(belief, inp):
-        return run_filter(params, belief, inp, association=association, jacobians=jacobians)
+        return run_filter(params, belief, inp, association=association, **static)
 
     return batching.over_missions(one, mode)(belief0, inputs)
 
@@ -60,12 +81,15 @@ def segment_length(steps: int) -> int:
     return max(MIN_SEGMENT, -(-steps // SEGMENTS))
 
 
-def run_segments(params, belief0, inputs, association, mode, jacobians, segment, progress=None):
+def run_segments(
+    params, belief0, inputs, association, mode, jacobians, segment, progress=None, **static
+):
     """:func:`run_batch` over the time axis (axis 1 of ``inputs``) in segments of ``segment``
     steps, the belief carried from one to the next; the outputs concatenated. The number of
     steps must be a multiple of ``segment`` (pad with no-op steps, :func:`grid.pad_inputs`).
     Equal to one :func:`run_batch` over the whole axis (padding steps leave the belief
-    unchanged). ``progress``: a :class:`jaxslam.progress.Progress` (units: steps)."""
+    unchanged). ``progress``: a :class:`jaxslam.progress.Progress` (units: steps);
+    ``static``: ``max_nodes`` and ``nav_gate_streak`` of :func:`run_batch`."""
     steps = inputs.dt.shape[1]
     if steps % segment:
         raise ValueError(f"{steps} steps are not a multiple of the segment length {segment}")
@@ -79,7 +103,7 @@ def run_segments(params, belief0, inputs, association, mode, jacobians, segment,
     belief, outs = belief0, []
     for k in range(steps // segment):
         # the first call compiles (or finds the compiled function in JAX's cache)
-        belief, out = run_batch(params, belief, piece(k), association, mode, jacobians)
+        belief, out = run_batch(params, belief, piece(k), association, mode, jacobians, **static)
         outs.append(jax.tree.map(np.asarray, out))  # waits for the segment
         if progress is not None:
             if k == 0:  # the time left from the segments after the compile
@@ -135,8 +159,17 @@ def run_logs(
     start = time.perf_counter()
     mode = batching.resolve(batch, f["n_max"])
     method = cfg["association"]["method"]
+    static = config_mod.static_settings(cfg)
     final, out = run_segments(
-        params, beliefs(f["n_max"]), inputs, method, mode, f["jacobians"], segment, progress
+        params,
+        beliefs(f["n_max"]),
+        inputs,
+        method,
+        mode,
+        f["jacobians"],
+        segment,
+        progress,
+        **static,
     )
     jax.block_until_ready(final)
     elapsed = time.perf_counter() - start
@@ -145,7 +178,13 @@ def run_logs(
     # Dead reckoning: the same filter without sonar. Landmark slots never open then, so one
     # slot gives exactly the same pose track at a fraction of the cost.
     _, dr = run_batch(
-        params, beliefs(1), no_sonar(inputs), "nn", batching.resolve(batch, 1), f["jacobians"]
+        params,
+        beliefs(1),
+        no_sonar(inputs),
+        "nn",
+        batching.resolve(batch, 1),
+        f["jacobians"],
+        **static,
     )
     final = jax.tree.map(np.asarray, final)
     dr = jax.tree.map(np.asarray, dr)

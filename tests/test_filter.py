@@ -62,12 +62,26 @@ def run_ref(ms, params, P0=None, **options):
     )
 
 
-@partial(jax.jit, static_argnames=("association", "jacobians"))
-def scan_beliefs(params, belief0, inputs, association="known", jacobians="standard"):
+@partial(jax.jit, static_argnames=("association", "jacobians", "nav_gate_streak"))
+def scan_beliefs(
+    params,
+    belief0,
+    inputs,
+    association="known",
+    jacobians="standard",
+    nav_gate_streak=F.NAV_GATE_STREAK,
+):
     """Like run_filter, but also returns the full belief after every step."""
 
     def body(b, inp):
-        nb, out = F.step(params, b, inp, association=association, jacobians=jacobians)
+        nb, out = F.step(
+            params,
+            b,
+            inp,
+            association=association,
+            jacobians=jacobians,
+            nav_gate_streak=nav_gate_streak,
+        )
         return nb, (nb, out)
 
     return jax.lax.scan(body, belief0, inputs)
@@ -1009,10 +1023,10 @@ def test_nav_gate_takes_a_persistent_shift_after_the_streak():
     ms["dvl_count"] = np.ones(T, int)
     ms["compass_count"] = np.where(k % 2 == 0, 1, 0)
     ms["dvl"][20:] += 30 * np.asarray(PARAMS.noise.r_vel)
-    params = PARAMS._replace(
-        nav_gate_prob=jnp.asarray(1.0 - 1e-6), nav_gate_streak=jnp.asarray(3, jnp.int32)
+    params = PARAMS._replace(nav_gate_prob=jnp.asarray(1.0 - 1e-6))
+    _, (beliefs, outs) = scan_beliefs(
+        params, belief0_for(ms), missions.to_inputs(ms), nav_gate_streak=3
     )
-    _, (beliefs, outs) = scan_beliefs(params, belief0_for(ms), missions.to_inputs(ms))
     refs = run_ref(ms, params, nav_gate_prob=1.0 - 1e-6, nav_gate_streak=3)
     assert_matches_reference(beliefs, outs, refs)
     dof_v = np.asarray(outs.dof_dvl)
@@ -1024,10 +1038,7 @@ def test_nav_gate_takes_a_persistent_shift_after_the_streak():
     v_end = np.asarray(beliefs.mean)[-1, 3:5]
     assert np.abs(v_end - ms["dvl"][-1]).max() < 0.15  # the shift is 0.6 m/s
     locked, _ = F.run_filter(
-        params._replace(nav_gate_streak=jnp.asarray(10**6, jnp.int32)),
-        belief0_for(ms),
-        missions.to_inputs(ms),
-        association="known",
+        params, belief0_for(ms), missions.to_inputs(ms), association="known", nav_gate_streak=10**6
     )
     assert int(locked.counts.nav_rejected) == T - 20  # locked out: every later DVL rejected
     assert np.abs(np.asarray(locked.mean)[3:5] - ms["dvl"][-1]).max() > 0.45

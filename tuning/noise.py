@@ -96,19 +96,20 @@ def _dtype(cfg):
     return jnp.float64 if cfg["filter"]["dtype"] == "float64" else jnp.float32
 
 
-def _filter_logs(params, inputs, pose0, std0, n_max, association):
-    """Per-step outputs of every log (leading log axis), each from its own initial state."""
+def _filter_logs(params, inputs, pose0, std0, n_max, association, static=()):
+    """Per-step outputs of every log (leading log axis), each from its own initial state
+    (``static``: ``run_filter``'s static settings as (name, value) pairs)."""
 
     def one(inp, p0, s0):
         b0 = init_belief(p0, s0, n_max, dtype=p0.dtype)
-        return run_filter(params, b0, inp, association=association)[1]
+        return run_filter(params, b0, inp, association=association, **dict(static))[1]
 
     return jax.vmap(one)(inputs, pose0, std0)
 
 
-@partial(jax.jit, static_argnames=("association", "n_max"))
-def _associate_pass(params, inputs, pose0, std0, association, n_max):
-    out = _filter_logs(params, inputs, pose0, std0, n_max, association)
+@partial(jax.jit, static_argnames=("association", "n_max", "static"))
+def _associate_pass(params, inputs, pose0, std0, association, n_max, static=()):
+    out = _filter_logs(params, inputs, pose0, std0, n_max, association, static)
     return out.assoc_kind, out.assoc_uid
 
 
@@ -125,6 +126,7 @@ def associate(prep: Prepared, cfg: dict, noise: NoiseParams) -> np.ndarray:
         jnp.asarray(prep.std0, dtype),
         cfg["association"]["method"],
         cfg["filter"]["n_max"],
+        tuple(config_mod.static_settings(cfg).items()),
     )
     kind, uid = np.asarray(kind), np.asarray(uid)
     labels = np.where((kind == Assoc.FUSED) | (kind == Assoc.NEW), uid, -1)

@@ -142,7 +142,14 @@ def simulate(
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
         batch = sim.simulate_batch(keys, scenario, sim_cfg)
         b0 = jax.vmap(lambda p: init_belief(p, std, n_max, dtype=dtype))(batch.initial_pose)
-        _, out = runner.run_batch(params, b0, batch.inputs, cfg["association"]["method"], mode)
+        _, out = runner.run_batch(
+            params,
+            b0,
+            batch.inputs,
+            cfg["association"]["method"],
+            mode,
+            **config_mod.static_settings(cfg),
+        )
         for b in range(idx.size):
             mission = jax.tree.map(lambda a, b=b: a[b], batch)
             events.append(sim.mission_loop_truth(mission, sim_cfg).events)
