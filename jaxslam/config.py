@@ -47,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 from jaxslam import defaults as _defaults
 from jaxslam.association import METHODS
@@ -263,6 +264,7 @@ def _validate(cfg: dict, where: str) -> None:
         raise ConfigError(f"{where}: 'filter.dt' must be positive (at most {_MAX_DT:g} s) or null")
     if f["dtype"] not in ("float32", "float64"):
         raise ConfigError(f"{where}: 'filter.dtype' must be 'float32' or 'float64'")
+    _check_probabilities_in_dtype(a, f["dtype"], where)
     if f["jacobians"] not in JACOBIANS:
         raise ConfigError(f"{where}: 'filter.jacobians' must be one of {JACOBIANS}")
     if any(x < 0 for x in f["initial_std"]):
@@ -276,6 +278,20 @@ def _validate(cfg: dict, where: str) -> None:
         SimConfig(**cfg["sim"])
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: 'sim': {e}") from None
+
+
+def _check_probabilities_in_dtype(a: dict, dtype: str, where: str) -> None:
+    """The gate probabilities must survive the cast to the filter's dtype: in float32,
+    0.99999999 is 1.0 (every return is then rejected, or the nav gate silently off)."""
+    for key in ("gate_prob", "new_landmark_prob", "nav_gate_prob"):
+        v = a[key]
+        r = float(np.asarray(v, dtype))
+        if 0 < v < 1 and r in (0.0, 1.0):
+            edge = np.nextafter(np.asarray(r, dtype), np.asarray(0.5, dtype))
+            raise ConfigError(
+                f"{where}: 'association.{key}' = {v!r} rounds to {r:g} in {dtype} (filter.dtype): "
+                f"use a value {'at most' if r else 'at least'} {float(edge)!r}, or float64"
+            )
 
 
 def load(path: str | Path | None) -> dict:
