@@ -33,7 +33,10 @@ both components) and an informational ``standard_errors`` object.
 Limits (anything else is a :class:`ConfigError`): noise sigmas lie in [1e-9, 1e3] and
 ``initial_std`` entries are 0 or in that range (outside it squares underflow or the
 covariance overflows); ``filter.dt`` is at most 3600 s; ``n_max`` <= 16384, ``m_max`` <= 1024,
-``detector.buffer`` <= 1024, other integers < 2**31.
+``detector.buffer`` <= 1024, other integers < 2**31; a gate probability below 1 must not round
+to 1 (or 0) in ``filter.dtype`` (in float32, 0.99999999 is 1). ``max_nodes`` and
+``nav_gate_streak`` reach the filter as static arguments (:func:`static_settings`), the rest of
+``noise`` and ``association`` as traced floats (:func:`filter_params`).
 """
 
 from __future__ import annotations
