@@ -665,7 +665,7 @@ def test_shape_errors_raise_at_trace_time(bad):
 def test_belief_shape_error_raises():
     ms = make_mission(0, steps=8)
     b0 = belief0_for(ms)
-    with pytest.raises(ValueError, match="belief shapes"):
+    with pytest.raises(ValueError, match=r"belief0\.cov has shape \(24, 24\), expected \(25, 25\)"):
         jax.eval_shape(
             partial(F.run_filter, association="known"),
             PARAMS,
