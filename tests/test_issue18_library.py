@@ -320,3 +320,42 @@ def test_item30_bad_arguments_raise_errors_naming_the_argument(small, case):
     _, inputs, b0 = small
     with pytest.raises(error, match=pattern):
         jax.block_until_ready(call(inputs, b0))
+
+
+class _Stop(Exception):
+    pass
+
+
+# issue 18 item 2
+def test_item2_config_static_settings_reach_run_logs_and_montecarlo(tmp_path, monkeypatch):
+    """The config's association.max_nodes / nav_gate_streak are no longer in the params: the
+    command line's two filter drivers must pass them as static arguments (stopped before any
+    compile)."""
+    from jaxslam import cli, io, montecarlo, runner
+
+    settings = {"max_nodes": 7, "nav_gate_streak": 2}
+    cfg = config_mod.merge({"association": settings})
+    seen = {}
+
+    def record(name):
+        def fake(*args, **kwargs):
+            seen[name] = kwargs
+            raise _Stop
+
+        return fake
+
+    monkeypatch.setattr(runner, "run_batch", record("run_batch"))
+    imu = {"t": np.arange(5) * 0.1, "ax": np.zeros(5), "ay": np.zeros(5), "wz": np.zeros(5)}
+    log = io.MissionLog("m", {}, np.zeros(3), imu, None, None, None, None, None, None)
+    with pytest.raises(_Stop):
+        runner.run_logs([log], cfg)
+    assert {k: seen["run_batch"][k] for k in settings} == settings
+
+    monkeypatch.setattr(montecarlo, "run_montecarlo", record("run_montecarlo"))
+    path = tmp_path / "c.json"
+    path.write_text(config_mod.dumps({"association": settings}))
+    out = tmp_path / "mc"
+    with pytest.raises(_Stop):
+        cli.main(["montecarlo", "--scenario", "no_loop", "--missions", "1", "--out", str(out),
+                  "--config", str(path)])  # fmt: skip
+    assert {k: seen["run_montecarlo"][k] for k in settings} == settings
