@@ -36,7 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from jaxslam import montecarlo, sim  # noqa: E402
+from jaxslam import montecarlo, outputs, sim  # noqa: E402
 from jaxslam.filter import default_params  # noqa: E402
 from jaxslam.io import replace_marked_block, write_text_atomic  # noqa: E402
 
@@ -324,7 +324,10 @@ def main() -> None:
         return
     jax.config.update("jax_enable_x64", True)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    try:  # before any work: the folder exists and can be written, or one line now
+        outputs.prepare_output(out)
+    except OSError as e:
+        sys.exit(f"consistency: {e.filename}: {e.strerror}")
     rows = json.loads(out.read_text())["rows"] if out.exists() else []
     if args.replot:
         every = all_rows(out.parent)

@@ -34,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from jaxslam import batching, runner, sim  # noqa: E402
+from jaxslam import batching, outputs, runner, sim  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
 from jaxslam.association import Assoc  # noqa: E402
 from jaxslam.filter import default_params, init_belief  # noqa: E402
@@ -308,8 +308,11 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     path = out / "loops.json"
+    try:  # before any work: the folder exists and can be written, or one line now
+        outputs.prepare_output(path)
+    except OSError as e:
+        sys.exit(f"loops: {e.filename}: {e.strerror}")
     kept = []
     if args.merge and path.is_file():
         mine = {(sc, se == "realistic") for sc in args.scenarios for se in args.sensors}

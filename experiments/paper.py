@@ -50,7 +50,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 from loops import THRESHOLDS, rates, score_variants  # noqa: E402
 from real_data import jaxslam  # noqa: E402
 
-from jaxslam import batching, runner, sim  # noqa: E402
+from jaxslam import batching, outputs, runner, sim  # noqa: E402
 from jaxslam import config as config_mod  # noqa: E402
 from jaxslam import filter as filt  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
@@ -564,7 +564,11 @@ def main(argv=None) -> None:
     jax.config.update("jax_enable_x64", True)
     size = SIZES[args.size]
     missions = args.missions or size["missions"]
-    (out / "work").mkdir(parents=True, exist_ok=True)
+    try:  # before any work: OUT can be written (parents created), or one line now
+        outputs.prepare_output(out / "work")
+    except OSError as e:
+        sys.exit(f"paper: {e.filename}: {e.strerror}")
+    (out / "work").mkdir(exist_ok=True)
     t0 = time.perf_counter()
     # progress after every step (and every Monte-Carlo chunk): the same command resumes
     job = {"size": args.size, "missions": missions, "seed": args.seed}
@@ -575,10 +579,17 @@ def main(argv=None) -> None:
             earlier = json.loads(saved.read_text())
         except ValueError:
             earlier = None
-        if earlier is not None and earlier.get("job") == job:
-            progress = earlier
-            t0 -= progress["seconds"]
-            print(f"[paper] resuming: {', '.join(progress['done']) or 'nothing'} done", flush=True)
+        if not isinstance(earlier, dict) or earlier.get("job") != job:
+            # never discard saved work silently: it may be hours of Monte-Carlo missions
+            was = earlier.get("job") if isinstance(earlier, dict) else "unreadable"
+            sys.exit(
+                f"paper: {saved}: progress of another job ({was}), not {job}; rerun with "
+                "those settings to finish it, or remove the file (or choose another --out) to "
+                "start afresh"
+            )
+        progress = earlier
+        t0 -= progress["seconds"]
+        print(f"[paper] resuming: {', '.join(progress['done']) or 'nothing'} done", flush=True)
 
     def save() -> None:
         progress["seconds"] = time.perf_counter() - t0

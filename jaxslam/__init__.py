@@ -16,26 +16,52 @@ Importing jaxslam never changes JAX's global configuration: enable float64 yours
 ``jax.config.update("jax_enable_x64", True)`` when you want it.
 """
 
-from jaxslam import association, grid, io, loop_closure, metrics, models, sim
-from jaxslam.filter import (
-    RESULTS,
-    Belief,
-    Counters,
-    FilterParams,
-    NoiseParams,
-    StepInputs,
-    StepOutputs,
-    default_noise,
-    default_params,
-    gated_step,
-    init_belief,
-    no_sonar,
-    predict,
-    run_filter,
-    step,
-    update_nav,
-    update_sonar,
+import importlib as _importlib
+
+# Everything below is imported on first use (PEP 562), so that ``python -m jaxslam`` and the
+# ``jaxslam`` command can handle Ctrl-C before JAX is imported: ``jaxslam.run_filter`` and
+# ``from jaxslam import run_filter`` work as if these lines were plain imports.
+_SUBMODULES = ("association", "grid", "io", "loop_closure", "metrics", "models", "sim")
+_FROM_FILTER = (
+    "RESULTS",
+    "Belief",
+    "Counters",
+    "FilterParams",
+    "NoiseParams",
+    "StepInputs",
+    "StepOutputs",
+    "default_noise",
+    "default_params",
+    "gated_step",
+    "init_belief",
+    "no_sonar",
+    "predict",
+    "run_filter",
+    "step",
+    "update_nav",
+    "update_sonar",
 )
+
+
+def __getattr__(name: str):
+    if name in _FROM_FILTER:
+        value = getattr(_importlib.import_module("jaxslam.filter"), name)
+    elif not name.startswith("__"):
+        try:
+            value = _importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"{__name__}.{name}":
+                raise
+            raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))
+
 
 __all__ = [
     "RESULTS",

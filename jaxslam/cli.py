@@ -3,7 +3,8 @@ the commands of installed plugins (``tune`` and ``fit-noise`` from ``tuning``).
 
 Bad input ends with one line on stderr (``jaxslam: error: ...``) and exit status 2; output
 directories are written to a temporary sibling and renamed into place, so a failed run never
-leaves a half-written result.
+leaves a half-written result (see :mod:`jaxslam.outputs`: locations checked before any work,
+only a command's own earlier outputs replaced, Ctrl-C and SIGTERM end it with one line).
 """
 
 from __future__ import annotations
@@ -14,11 +15,8 @@ import dataclasses
 import hashlib
 import json
 import logging
-import os
 import re
-import shutil
 import sys
-import tempfile
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
@@ -27,6 +25,7 @@ import jax
 import numpy as np
 
 from jaxslam import config as config_mod
+from jaxslam import outputs
 from jaxslam.association import Assoc
 from jaxslam.io import LogFormatError
 
@@ -120,11 +119,7 @@ def check_target(target: Path, marker: str, what: str) -> None:
             f"{target}: exists and is not an earlier {what} (no {marker}); "
             "choose another --out or remove it"
         )
-    for parent in target.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise CliError(f"{parent}: is not a directory")
-            break
+    outputs.prepare_output(target)  # parents created and writable before the work, not after
 
 
 def _provenance() -> dict:
@@ -160,22 +155,10 @@ def check_same_config(target: Path, record: str, expected: dict, force: bool) ->
 
 
 @contextmanager
-def atomic_dir(target: Path):
+def atomic_dir(target: Path, marker: str | None = None):
     """Yield a temporary directory that replaces ``target`` only if the block succeeds."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    try:
+    with outputs.atomic_directory(target, marker=marker) as tmp:
         yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    old = None
-    if target.exists():
-        old = target.with_name(f".{target.name}.old.{os.getpid()}")
-        os.replace(target, old)
-    os.replace(tmp, target)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def _enable_x64(cfg: dict) -> None:
@@ -195,13 +178,14 @@ def cmd_simulate(args) -> None:
     from jaxslam import io, sim
 
     cfg = config_mod.load(args.config)
+    out = Path(args.out)
+    outputs.check_replaceable_dir(out, "jaxslam simulate")
+    outputs.prepare_output(out)
     jax.config.update("jax_enable_x64", True)  # logs are float64 text
     sc = config_mod.sim_config(cfg, realistic=args.realistic or cfg["sim"]["realistic"])
     mission = sim.simulate_jit(jax.random.key(args.seed), args.scenario, sc)
     log = sim.mission_to_log(mission, args.scenario, args.seed, sc)
-    out = Path(args.out)
-    check_target(out, "mission.json", "mission log")
-    io.write_log(out, log, overwrite=True)
+    io.write_log(out, log, overwrite=True, marker="jaxslam simulate")
     n_ret = len(log.sonar["t"])
     print(
         f"wrote {out}: {args.scenario}, seed {args.seed}, {len(log.imu['t'])} IMU samples, "
@@ -218,7 +202,9 @@ def cmd_convert(args) -> None:
     from jaxslam import convert, io
 
     out = Path(args.out)
-    check_target(out, "mission.json", "mission log")
+    command = f"jaxslam convert {args.dataset}"
+    outputs.check_replaceable_dir(out, command)
+    outputs.prepare_output(out)
     if args.dataset == "mrclam":
         if args.robot < 1:
             raise CliError(f"--robot must be a robot number >= 1, got {args.robot}")
@@ -233,7 +219,7 @@ def cmd_convert(args) -> None:
             dvl_yaw_deg=args.dvl_yaw,
             dvl_roll_deg=args.dvl_roll,
         )
-    io.write_log(out, log, overwrite=True)
+    io.write_log(out, log, overwrite=True, marker=command)
     parts = [f"{len(log.imu['t'])} IMU samples"]
     for field in ("compass", "dvl", "sonar", "groundtruth", "loops_gt"):
         table = getattr(log, field)
@@ -728,7 +714,7 @@ def cmd_montecarlo(args) -> None:
     if cfg["filter"]["m_max"] is not None:
         sc = sc.replace(m_max=cfg["filter"]["m_max"])
     params = config_mod.filter_params(cfg)
-    out = Path(args.out)
+    out = outputs.absolute(args.out)  # `--out .` has a name and a parent for the checkpoint
     writer = jax.process_index() == 0  # in a multi-process run, process 0 writes the results
     identity = {
         "config": cfg,
@@ -941,6 +927,21 @@ def _one_line(e: BaseException) -> str:
 
 
 def main(argv=None) -> int:
+    """The ``jaxslam`` command: its exit status (0, 2 for bad input, 128 + the signal number
+    when SIGINT or SIGTERM ended it)."""
+    outputs.safe_streams()  # paths that are not valid UTF-8 print escaped, never crash
+    with outputs.interrupt_handling():
+        try:
+            status = _main(argv)
+            outputs.check_not_interrupted()  # a signal whose exception JAX swallowed
+            return status
+        except KeyboardInterrupt as e:
+            status = outputs.exit_status(e)
+            outputs.report_interrupted(status)
+            return status
+
+
+def _main(argv=None) -> int:
     _setup_logging()
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -956,9 +957,10 @@ def main(argv=None) -> int:
         where = f"{e.filename}: " if e.filename else ""
         print(f"jaxslam: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("jaxslam: interrupted; nothing half-written was kept", file=sys.stderr)
-        return 130
+    except Exception:
+        if outputs.interrupted() is not None:  # a signal that surfaced as another error
+            raise outputs.Interrupted(outputs.interrupted()) from None
+        raise
     return 0
 
 

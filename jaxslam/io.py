@@ -26,9 +26,7 @@ import errno
 import json
 import math
 import os
-import shutil
 import stat
-import tempfile
 import warnings
 import zipfile
 from collections.abc import Collection, Mapping, Sequence
@@ -37,6 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from jaxslam.outputs import atomic_directory, write_text_atomic  # noqa: F401
 
 __all__ = [
     "FILES",
@@ -674,13 +674,16 @@ def _write_mission(path: Path, content: dict) -> None:
         f.write("\n")
 
 
-def write_log(path: str | os.PathLike, log: MissionLog, overwrite: bool = False) -> Path:
+def write_log(
+    path: str | os.PathLike, log: MissionLog, overwrite: bool = False, *, marker: str | None = None
+) -> Path:
     """Write ``log`` as a mission directory at ``path``, atomically.
 
     Everything is written into a temporary sibling directory which is then renamed into place.
     With ``overwrite=True`` an existing directory is replaced; if anything fails before the final
     swap it is left intact. Floats are written with ``repr`` (exact round trip), ids as integers.
-    Only fields that are not ``None`` get a file.
+    Only fields that are not ``None`` get a file. ``marker``: the name of the command writing
+    it, recorded in the folder (see :mod:`jaxslam.outputs`).
 
     Raises:
       FileExistsError: ``path`` exists and ``overwrite`` is False (or it is not a directory).
@@ -709,17 +712,10 @@ def write_log(path: str | os.PathLike, log: MissionLog, overwrite: bool = False)
     content: dict[str, Any] = {"name": log.name, "initial_pose": pose.tolist()}
     content.update((k, v) for k, v in dict(log.meta or {}).items() if k not in content)
 
-    parent = target.parent
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=parent))
-    try:
+    with atomic_directory(target, marker=marker) as tmp:
         _write_mission(tmp / _MISSION_FILE, content)
         for field, columns in tables.items():
             _write_csv(tmp / FILES[field][0], columns)
-        _swap_into_place(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return target
 
 
@@ -747,19 +743,6 @@ def read_npz_arrays(path: str | os.PathLike) -> dict[str, np.ndarray]:
         raise ValueError(f"unreadable archive ({' '.join(str(exc).split())})") from None
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file beside it and a rename: a reader,
-    or an interruption, sees the old file or the new one, never a half-written one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def replace_marked_block(path: str | os.PathLike, marker: str, text: str) -> bool:
     """Replace what lies between the lines ``<!-- marker -->`` and ``<!-- /marker -->`` of the
     text file ``path`` with ``text`` (atomically; used to keep generated tables in documents).
@@ -771,18 +754,3 @@ def replace_marked_block(path: str | os.PathLike, marker: str, text: str) -> boo
     head, rest = s.split(start, 1)
     write_text_atomic(path, head + start + "\n" + text + "\n" + end + rest.split(end, 1)[1])
     return True
-
-
-def _swap_into_place(tmp: Path, target: Path) -> None:
-    if not target.exists():
-        os.rename(tmp, target)
-        return
-    old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
-    os.rmdir(old)  # only reserve a unique name
-    os.rename(target, old)
-    try:
-        os.rename(tmp, target)
-    except BaseException:
-        os.rename(old, target)
-        raise
-    shutil.rmtree(old, ignore_errors=True)

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxslam import batching, loop_closure, models, sim
+from jaxslam import batching, loop_closure, models, outputs, sim
 from jaxslam import filter as filt
 from jaxslam.association import Assoc
 from jaxslam.defaults import DETECTOR as _D
@@ -498,12 +498,11 @@ def _save_checkpoint(path: Path, fingerprint: str, done: int, scalars_all, total
     scalars = {k: np.concatenate([s[k] for s in scalars_all]) for k in SCALARS}
     arrays = {f"scalar_{k}": v for k, v in scalars.items()}
     arrays.update({f"series_{k}": v for k, v in total._asdict().items()})
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
+    # a temporary named after this process: one a kill leaves behind is removed by a later run
+    with outputs.atomic_file(path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, fingerprint=np.asarray(fingerprint), done=np.asarray(done), **arrays)
         fh.flush()
         os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def _load_checkpoint(

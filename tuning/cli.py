@@ -1,9 +1,11 @@
 """``jaxslam tune`` and ``jaxslam fit-noise``: registered with the ``jaxslam`` command line
 through the ``jaxslam.commands`` entry point, so that ``jaxslam`` never imports ``tuning``.
 
-Both write their results atomically (a temporary sibling renamed into place). ``tune`` keeps
-its work in ``TUNED.json.work/`` (the filtered missions and the searcher's state after every
-round) and ``--resume`` continues from there after an interruption.
+Both write their results atomically (a temporary sibling renamed into place), check before any
+work that they may (never over their own inputs, nor over files they did not write: a
+sidecar ``.TUNED.json.jaxslam-output`` marks theirs). ``tune`` keeps its work in
+``TUNED.json.work/`` (the filtered missions and the searcher's state after every round);
+``--resume`` continues from there after an interruption, and a rerun without it is refused.
 """
 
 from __future__ import annotations
@@ -11,7 +13,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import shutil
 import sys
 import time
@@ -20,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxslam import config as config_mod
+from jaxslam import outputs
 from jaxslam.cli import CliError
 from jaxslam.io import write_text_atomic
 
@@ -104,6 +106,14 @@ def _read_json(path: Path, kind: type):
     return value
 
 
+def _check_writes(command: str, out: Path, others: list[Path], inputs: list) -> None:
+    """Before any work: refuse to write over an input of the command, or over files that
+    ``command`` did not write; create ``out``'s folder (or fail in one line)."""
+    outputs.check_not_input([out, *others], [p for p in inputs if p is not None])
+    outputs.check_replaceable_file(out, command, others)
+    outputs.prepare_output(out)
+
+
 class _Progress:
     """A progress bar on a terminal, plain lines otherwise."""
 
@@ -155,6 +165,9 @@ def cmd_tune(args) -> None:
 
     out = Path(args.out)
     _check_out(out)
+    report_path = out.with_name(out.stem + ".report.json")
+    plot_path = out.with_name(out.stem + ".png")
+    _check_writes("jaxslam tune", out, [report_path, plot_path], [args.config])
     cfg = _tune_config(args)
     if cfg["filter"]["dtype"] == "float64":
         jax.config.update("jax_enable_x64", True)
@@ -187,15 +200,19 @@ def cmd_tune(args) -> None:
     ).hexdigest()[:16]
     work = out.with_name(out.name + ".work")
     if work.exists() and not args.resume:
-        shutil.rmtree(work)
+        raise CliError(
+            f"{work}: holds the saved work of an earlier run; pass --resume to continue it, "
+            "or remove it to start afresh"
+        )
     if args.resume and work.exists():
         old = _read_json(work / "fingerprint.json", dict).get("fingerprint")
         if old != fingerprint:
             raise CliError(
-                f"{work}: was started with other settings; rerun with the same options or "
-                "without --resume"
+                f"{work}: was started with other settings; rerun with the same options, or "
+                "remove it to start afresh"
             )
         print(f"resuming from {work}", file=sys.stderr)
+        outputs.remove_stale_temporaries(work)  # those a kill left behind
     work.mkdir(parents=True, exist_ok=True)
     # What --resume reads back is checked before any work: one line naming a bad file.
     state_path = work / "state.json"
@@ -303,8 +320,7 @@ def cmd_tune(args) -> None:
             "settings": [space.as_dict(u) for u in result.history["unit"]],
         },
     }
-    report_path = out.with_name(out.stem + ".report.json")
-    plot_path = out.with_name(out.stem + ".png")
+    outputs.mark_file(out, "jaxslam tune")  # first: the files below are this command's
     _plot_search(report, plot_path)
     write_text_atomic(report_path, json.dumps(report, indent=2))
     write_text_atomic(out, config_mod.dumps(tuned))
@@ -350,10 +366,9 @@ def _plot_search(report: dict, path: Path) -> None:
     ax.legend(fontsize=8)
     fig.colorbar(sc, ax=ax, label="score")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with outputs.atomic_file(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -366,6 +381,8 @@ def cmd_fit_noise(args) -> None:
 
     out = Path(args.out)
     _check_out(out)
+    report_path = out.with_name(out.stem + ".report.json")
+    _check_writes("jaxslam fit-noise", out, [report_path], [args.config, *args.logs])
     if args.max_rounds < 1:
         raise CliError("--max-rounds must be at least 1")
     cfg = config_mod.load(args.config)
@@ -411,7 +428,7 @@ def cmd_fit_noise(args) -> None:
         "nis": fit.nis,
         "seconds": seconds,
     }
-    report_path = out.with_name(out.stem + ".report.json")
+    outputs.mark_file(out, "jaxslam fit-noise")  # first: the files below are this command's
     write_text_atomic(report_path, json.dumps(report, indent=2))
     write_text_atomic(out, config_mod.dumps(written))
     floored = [n for n, f in fit.at_floor.items() if f]

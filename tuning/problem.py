@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from jaxslam import batching, runner, sim
+from jaxslam import batching, outputs, runner, sim
 from jaxslam import config as config_mod
 from jaxslam import loop_closure as lc
 from jaxslam.filter import init_belief
@@ -177,9 +177,8 @@ def save(problem: LoopProblem, path: Path) -> None:
         event_valid=np.asarray(problem.event_valid),
         tol=np.asarray(problem.tol),
     )
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    tmp.replace(path)
+    with outputs.atomic_file(path, suffix=".npz") as tmp:  # named after this process
+        np.savez(tmp, **arrays)
 
 
 def load(path: Path) -> LoopProblem:
