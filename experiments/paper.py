@@ -561,7 +561,6 @@ def main(argv=None) -> None:
         for doc in write_readmes(json.loads(results.read_text()), out):
             print(f"[paper] wrote {doc}")
         return
-    jax.config.update("jax_enable_x64", True)
     size = SIZES[args.size]
     missions = args.missions or size["missions"]
     try:  # before any work: OUT can be written (parents created), or one line now
@@ -590,6 +589,7 @@ def main(argv=None) -> None:
         progress = earlier
         t0 -= progress["seconds"]
         print(f"[paper] resuming: {', '.join(progress['done']) or 'nothing'} done", flush=True)
+    jax.config.update("jax_enable_x64", True)
 
     def save() -> None:
         progress["seconds"] = time.perf_counter() - t0

@@ -302,8 +302,9 @@ class Interrupted(KeyboardInterrupt):
 
 
 def interrupted() -> int | None:
-    """The first signal received while interrupt handling is on (None if none)."""
-    return _received[0] if _received else None
+    """The first signal received while interrupt handling is on (None if none), whether
+    Python's handler has run yet or only the watchdog has seen it."""
+    return _received[0] if _received else _state.get("signal")
 
 
 def exit_status(exc: BaseException | None = None) -> int:
@@ -376,6 +377,7 @@ def _watch(fd: int, grace: float) -> None:
                 continue
             if deadline is not None:  # a second signal: end now
                 _force_exit(exit_status())
+            _state.setdefault("signal", signum)
             deadline = time.monotonic() + grace
 
 
@@ -400,6 +402,7 @@ def interrupt_handling(grace: float = GRACE_S):
         return
     _state["depth"] += 1
     _state["reported"] = False
+    _state.pop("signal", None)
     _received.clear()
     watcher = threading.Thread(target=_watch, args=(r, grace), daemon=True, name="jaxslam-sig")
     watcher.start()
