@@ -92,7 +92,10 @@ def read_missions(out: Path) -> np.ndarray:
     return np.genfromtxt(out / "missions.csv", delimiter=",", names=True)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+# issue 18 item 28 (SIGTERM: exit 143; temporaries a kill leaves are removed by the next run)
+@pytest.mark.parametrize(
+    "sig", [signal.SIGKILL, signal.SIGINT, signal.SIGTERM], ids=["SIGKILL", "SIGINT", "SIGTERM"]
+)
 def test_montecarlo_killed_and_resumed_equals_an_uninterrupted_run(
     tmp_path, env, montecarlo_uninterrupted, sig
 ):
@@ -100,13 +103,18 @@ def test_montecarlo_killed_and_resumed_equals_an_uninterrupted_run(
     args = [*MC, "--config", "small.json", "--out", "out"]
     checkpoint = tmp_path / ".out.checkpoint.npz"
     status, err = interrupt_when(args, env, tmp_path, checkpoint.exists, sig)
-    assert status == (-9 if sig == signal.SIGKILL else 130), (status, err)
+    assert status == (-9 if sig == signal.SIGKILL else 128 + sig), (status, err)
+    if sig != signal.SIGKILL:
+        last = err.strip().splitlines()[-1]  # after the progress lines: one line, no traceback
+        assert last.startswith("jaxslam: interrupted") and "Traceback" not in err, err
     assert not (tmp_path / "out").exists()  # nothing half-written
     with np.load(checkpoint) as z:
         assert 1 <= int(z["done"]) < MISSIONS  # interrupted part-way, progress kept
 
     again = jaxslam(args, env, tmp_path)  # without --resume: refused, checkpoint kept
     assert again.returncode == 2 and "--resume" in again.stderr and checkpoint.exists()
+    hidden = sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("."))
+    assert hidden == [checkpoint.name]  # no temporary left behind, even after SIGKILL
     other = jaxslam([*args[:-2], "--seed", "5", "--out", "out", "--resume"], env, tmp_path)
     assert other.returncode == 2 and "other settings" in other.stderr
 

@@ -60,6 +60,18 @@ def run_dir(tmp_path_factory):
     return log_dir, base / "out" / "short"
 
 
+# issue 18 item 10
+def test_item10_run_folders_follow_the_umask(run_dir):
+    import os
+    import stat
+
+    umask = os.umask(0)
+    os.umask(umask)
+    _, out = run_dir
+    for folder in (out, out.parent):  # not tempfile.mkdtemp's 0o700
+        assert stat.S_IMODE(folder.stat().st_mode) == 0o777 & ~umask, folder
+
+
 def test_run_writes_every_output_with_the_logs_own_time_stamps(run_dir):
     log_dir, out = run_dir
     for name in (

@@ -16,12 +16,13 @@ from pathlib import Path
 import jax
 import pytest
 
-from jaxslam import cli, io, outputs
+from jaxslam import cli, io
 from tests.test_io import random_log
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_MC = {"sim": {"max_duration": 20.0}, "filter": {"n_max": 16}}
 TINY_SIM = {"sim": {"max_duration": 15.0}}
+GRACE_S = 3.0  # jaxslam.outputs.GRACE_S: how long a signal may wait for Python
 # a folder that cannot be created, even by root (whom permission bits do not stop)
 NOWHERE = Path("/proc/self/jaxslam-nowhere")
 
@@ -110,18 +111,15 @@ def test_item1_an_output_that_cannot_be_created_fails_in_one_line_before_any_wor
     assert sorted(p.name for p in tmp_path.iterdir()) == ["log"]
 
 
-# issue 18 item 10
-def test_item10_simulate_and_run_folders_follow_the_umask(tmp_path, umask_022):
+# issue 18 item 10 (run's folders: tests/test_cli.py::test_item10_run_folders_follow_the_umask)
+def test_item10_simulate_folders_follow_the_umask(tmp_path, umask_022):
     cfg = tmp_path / "c.json"
-    cfg.write_text(json.dumps({**TINY_SIM, "filter": {"n_max": 16}}))
+    cfg.write_text(json.dumps(TINY_SIM))
     log = tmp_path / "a" / "log"
     assert cli.main(["simulate", "--config", str(cfg), "--out", str(log)]) == 0
-    out = tmp_path / "b" / "runs"
-    assert cli.main(["run", str(log), "--config", str(cfg), "--out", str(out)]) == 0
-    (name,) = [p for p in out.iterdir() if not p.name.startswith(".")]
-    for folder in (log, log.parent, out, name):
+    for folder in (log, log.parent):
         assert stat.S_IMODE(folder.stat().st_mode) == 0o755, folder
-    assert stat.S_IMODE((name / "report.json").stat().st_mode) == 0o644
+    assert stat.S_IMODE((log / "imu.csv").stat().st_mode) == 0o644
 
 
 # issue 18 item 21
@@ -188,6 +186,8 @@ def test_item22_fit_noise_and_tune_never_overwrite_inputs_or_foreign_files(
         mine.read_text() == '{"noise": {}}' and (tmp_path / "new.report.json").read_text() == "{}"
     )
     # what a command wrote (its sidecar marker) it may replace; another command may not
+    from jaxslam import outputs
+
     outputs.mark_file(mine, "jaxslam fit-noise")
     outputs.check_replaceable_file(mine, "jaxslam fit-noise")
     with pytest.raises(FileExistsError):
@@ -298,6 +298,8 @@ def test_item28_temporaries_of_killed_runs_are_removed_by_the_next_run(tmp_path,
     _killed_writer(out)  # the next writer removes it (and leaves its own)
     (second,) = _hidden(tmp_path)
     assert second.startswith(".log.tmp-") and second != first
+    from jaxslam import outputs
+
     mine = outputs.temp_path(out)  # a live process's temporary (this one's) is kept
     mine.mkdir()
     cfg = tmp_path / "c.json"
@@ -320,6 +322,8 @@ def test_item28_a_kill_between_the_renames_of_a_swap_keeps_the_old_output(tmp_pa
     )
     proc = subprocess.run([sys.executable, "-c", script, str(target)], env=_env(), timeout=120)
     assert proc.returncode == -signal.SIGKILL and not target.exists()
+    from jaxslam import outputs
+
     outputs.prepare_output(target)  # what every writer does first
     assert {p.name: p.read_bytes() for p in target.iterdir()} == before
     assert _hidden(tmp_path) == []
@@ -404,12 +408,12 @@ def test_item28_a_signal_ends_a_run_stuck_in_xla_or_one_that_swallows_it(tmp_pat
     t0 = time.monotonic()
     proc.send_signal(sig)
     try:
-        _, err = proc.communicate(timeout=outputs.GRACE_S + 30)
+        _, err = proc.communicate(timeout=GRACE_S + 30)
     except subprocess.TimeoutExpired:
         proc.kill()
         pytest.fail("the signal did not end the process")
     assert proc.returncode == 128 + sig, err
-    assert time.monotonic() - t0 < outputs.GRACE_S + 20
+    assert time.monotonic() - t0 < GRACE_S + 20
     assert err.strip().splitlines() == [
         f"jaxslam: interrupted ({signal.Signals(sig).name}); nothing half-written was kept"
     ]
