@@ -19,11 +19,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from jaxslam import batching, outputs, runner, sim
+from jaxslam import batching, runner, sim
 from jaxslam import config as config_mod
 from jaxslam import loop_closure as lc
 from jaxslam.filter import init_belief
 from jaxslam.io import read_npz_arrays
+from jaxslam.outputs import atomic_file
 
 
 class LoopProblem(NamedTuple):
@@ -177,7 +178,7 @@ def save(problem: LoopProblem, path: Path) -> None:
         event_valid=np.asarray(problem.event_valid),
         tol=np.asarray(problem.tol),
     )
-    with outputs.atomic_file(path, suffix=".npz") as tmp:  # named after this process
+    with atomic_file(path, suffix=".npz") as tmp:  # named after this process
         np.savez(tmp, **arrays)
 
 
