@@ -10,16 +10,13 @@ import sys
 def entry() -> int:
     from jaxslam import outputs
 
-    outputs.safe_streams()
-    with outputs.interrupt_handling():
-        try:
-            from jaxslam.cli import main
+    def run() -> int:
+        from jaxslam.cli import main
 
-            return main()
-        except KeyboardInterrupt as e:
-            status = outputs.exit_status(e)
-            outputs.report_interrupted(status)
-            return status
+        return main()
+
+    outputs.safe_streams()
+    return outputs.run_interruptible(run)
 
 
 if __name__ == "__main__":

@@ -930,15 +930,7 @@ def main(argv=None) -> int:
     """The ``jaxslam`` command: its exit status (0, 2 for bad input, 128 + the signal number
     when SIGINT or SIGTERM ended it)."""
     outputs.safe_streams()  # paths that are not valid UTF-8 print escaped, never crash
-    with outputs.interrupt_handling():
-        try:
-            status = _main(argv)
-            outputs.check_not_interrupted()  # a signal whose exception JAX swallowed
-            return status
-        except KeyboardInterrupt as e:
-            status = outputs.exit_status(e)
-            outputs.report_interrupted(status)
-            return status
+    return outputs.run_interruptible(partial(_main, argv))
 
 
 def _main(argv=None) -> int:

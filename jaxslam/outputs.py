@@ -14,9 +14,10 @@
   only what they wrote themselves (:func:`check_replaceable_dir`, :func:`check_replaceable_file`).
 - :func:`interrupt_handling` turns SIGINT and SIGTERM into :class:`Interrupted` (a
   ``KeyboardInterrupt``) at the next Python instruction; where none comes (a long XLA
-  computation, or the exception swallowed by a finaliser) a watchdog thread removes this
-  process's temporaries and ends it after :data:`GRACE_S` seconds, or at once at a second
-  signal, with exit status 128 + the signal number.
+  computation) a watchdog thread removes this process's temporaries and ends it after
+  :data:`GRACE_S` seconds, or at once at a second signal, with exit status 128 + the signal
+  number. One that a finaliser or a callback swallowed (JAX's garbage collection callback)
+  is raised again at the next Python call.
 
 Standard library only: ``jaxslam.__main__`` uses it before JAX is imported.
 """
@@ -334,6 +335,21 @@ def _handler(signum, frame):
         raise Interrupted(signum)
 
 
+def _raise_again(frame, event, arg):
+    sys.settrace(None)
+    raise Interrupted(_received[0])
+
+
+def _unraisable(hook_args) -> None:
+    """An :class:`Interrupted` that a finaliser or a callback could not raise (JAX's garbage
+    collection callback, say): no traceback, and it is raised again at the next Python call."""
+    if isinstance(hook_args.exc_value, KeyboardInterrupt) and _received:
+        if threading.current_thread() is threading.main_thread():
+            sys.settrace(_raise_again)
+        return
+    _state["unraisablehook"](hook_args)
+
+
 def _remove_live() -> None:
     for p in list(_live):
         try:
@@ -400,25 +416,51 @@ def interrupt_handling(grace: float = GRACE_S):
         os.close(w)
         yield
         return
-    _state["depth"] += 1
-    _state["reported"] = False
-    _state.pop("signal", None)
-    _received.clear()
     watcher = threading.Thread(target=_watch, args=(r, grace), daemon=True, name="jaxslam-sig")
-    watcher.start()
-    try:
+    _state["depth"] += 1
+    try:  # from here on, whatever interrupts the set-up or tear-down, the old state comes back
+        _state["reported"] = False
+        _state.pop("signal", None)
+        _received.clear()
+        _state["unraisablehook"] = sys.unraisablehook
+        sys.unraisablehook = _unraisable
         for sig in (signal.SIGINT, signal.SIGTERM):
             if signal.getsignal(sig) is not signal.SIG_IGN:
                 previous[sig] = signal.signal(sig, _handler)
+        watcher.start()  # after the handlers: a signal before this waits in the pipe
         yield
     finally:
         for sig, h in previous.items():
             signal.signal(sig, h)
+        if sys.unraisablehook is _unraisable:
+            sys.unraisablehook = _state.pop("unraisablehook")
         signal.set_wakeup_fd(old_fd)
         os.close(w)  # the watcher reads EOF and ends
-        watcher.join(timeout=1.0)
+        if watcher.is_alive():
+            watcher.join(timeout=1.0)
         os.close(r)
         _state["depth"] -= 1
+
+
+def run_interruptible(fn) -> int:
+    """``fn()``'s exit status, run with :func:`interrupt_handling`; a signal at any point,
+    the handling's own set-up included, gives one line on stderr and 128 + its number."""
+
+    def stop(e: BaseException) -> int:
+        status = exit_status(e)
+        report_interrupted(status)
+        return status
+
+    try:
+        with interrupt_handling():
+            try:
+                status = fn()
+                check_not_interrupted()  # a signal whose exception was swallowed (JAX)
+                return status
+            except KeyboardInterrupt as e:
+                return stop(e)
+    except KeyboardInterrupt as e:
+        return stop(e)
 
 
 # ---------------------------------------------------------------------------------------------

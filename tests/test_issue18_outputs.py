@@ -352,13 +352,17 @@ def _threads(pid: int) -> int:
 
 
 # issue 18 item 28
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_item28_a_signal_during_start_up_is_one_line(tmp_path, sig):
+@pytest.mark.parametrize(
+    "sig, delay",
+    [(signal.SIGINT, 0.0), (signal.SIGTERM, 0.0), (signal.SIGINT, 0.3), (signal.SIGINT, 1.5)],
+)
+def test_item28_a_signal_during_start_up_is_one_line(tmp_path, sig, delay):
     proc = _start([sys.executable, "-m", "jaxslam", "simulate", "--out", "x"], tmp_path)
     deadline = time.monotonic() + 2.0
-    # as soon as the interrupt watchdog thread runs, while JAX is still being imported
+    # from the moment the interrupt watchdog thread runs (JAX still being imported) on
     while _threads(proc.pid) < 2 and time.monotonic() < deadline:
         time.sleep(0.005)
+    time.sleep(delay)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + sig, err
