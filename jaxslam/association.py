@@ -52,7 +52,7 @@ class Assoc(IntEnum):
     FUSED = 1  # fused with an existing landmark
     NEW = 2  # started a new landmark
     REJECTED = 3  # ambiguous (between the gates), clutter or duplicate (known mode)
-    OVERFLOW = 4  # would start a landmark but the map is full (N_max)
+    MAP_FULL = 4  # would start a landmark but all N_max slots are used (the map is full)
     INVALID = 5  # non-finite or non-positive reading, skipped
 
 

@@ -17,6 +17,7 @@ import json
 import logging
 import re
 import sys
+import textwrap
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
@@ -26,8 +27,23 @@ import numpy as np
 
 from jaxslam import config as config_mod
 from jaxslam import outputs
+from jaxslam.argtypes import SEED, HelpFormatter, Parser, count, finite_float
 from jaxslam.association import Assoc
 from jaxslam.io import LogFormatError
+
+# `jaxslam run` exit status when sonar returns were lost because the map was full (all
+# filter.n_max landmark slots used): the outputs are written, but the result is incomplete.
+EXIT_MAP_FULL = 3
+
+_EPILOG_EXIT = (
+    textwrap.fill(
+        "exit status: 0 done; 2 bad input (one line on stderr, nothing written); "
+        f"{EXIT_MAP_FULL} done, all outputs written, but returns were lost because the map was "
+        "full (all filter.n_max slots used; 'map_full' in associations.csv): raise filter.n_max",
+        78,
+    )
+    + "\n\n"
+)
 
 _EPILOG_CONFIG = (
     "CONFIG is a JSON file; these are the defaults (SI units, radians; process sigmas per "
@@ -65,12 +81,14 @@ _SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
 
 
 def _add_convert(sub) -> None:
-    cv = sub.add_parser("convert", help="convert a real dataset to a mission log")
+    cv = sub.add_parser(
+        "convert", help="convert a real dataset to a mission log", formatter_class=HelpFormatter
+    )
     kinds = cv.add_subparsers(dest="dataset", required=True)
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = HelpFormatter
     m = kinds.add_parser("mrclam", help="a UTIAS MRCLAM robot", formatter_class=fmt)
     m.add_argument("dataset_dir", metavar="DATASET_DIR", help="folder of RobotN_*.dat files")
-    m.add_argument("--robot", type=int, required=True, help="robot number N")
+    m.add_argument("--robot", type=count(1), required=True, help="robot number N")
     m.add_argument("--out", required=True, help="mission log directory to write")
     m.add_argument(
         "--accel",
@@ -78,16 +96,28 @@ def _add_convert(sub) -> None:
         choices=("difference", "zero"),
         help="IMU surge acceleration: forward difference of the odometry speed, or zero",
     )
-    m.add_argument("--r-gt", type=float, default=None, help="loop truth radius [m] (auto)")
-    m.add_argument("--l-min", type=float, default=None, help="loop truth path length [m] (auto)")
+    m.add_argument(
+        "--r-gt",
+        type=finite_float(0, lo_open=True),
+        default=None,
+        help="loop truth radius [m] (auto)",
+    )
+    m.add_argument(
+        "--l-min",
+        type=finite_float(0, lo_open=True),
+        default=None,
+        help="loop truth path length [m] (auto)",
+    )
     m.set_defaults(func=cmd_convert)
     s = kinds.add_parser("stpere", help="the Sant Pere Pescador marina logs", formatter_class=fmt)
     s.add_argument("log_dir", metavar="LOG_DIR_IN", help="folder of *_DVL/_MTI/_DGPS.log")
     s.add_argument("--out", required=True, help="mission log directory to write")
     s.add_argument("--prefix", default=None, help="file prefix when the folder holds several")
-    s.add_argument("--mti-yaw-offset", type=float, default=-86.0, help="heading = yaw + this [deg]")
-    s.add_argument("--dvl-yaw", type=float, default=60.0, help="DVL mounting yaw [deg]")
-    s.add_argument("--dvl-roll", type=float, default=180.0, help="DVL mounting roll [deg]")
+    s.add_argument(
+        "--mti-yaw-offset", type=finite_float(), default=-86.0, help="heading = yaw + this [deg]"
+    )
+    s.add_argument("--dvl-yaw", type=finite_float(), default=60.0, help="DVL mounting yaw [deg]")
+    s.add_argument("--dvl-roll", type=finite_float(), default=180.0, help="DVL mounting roll [deg]")
     s.set_defaults(func=cmd_convert)
 
 
@@ -159,6 +189,18 @@ def atomic_dir(target: Path, marker: str | None = None):
     """Yield a temporary directory that replaces ``target`` only if the block succeeds."""
     with outputs.atomic_directory(target, marker=marker) as tmp:
         yield tmp
+
+
+def check_memory(need: int, what: str, hint: str) -> None:
+    """Refuse, before compiling, a run whose estimated memory ``need`` exceeds what there is."""
+    from jaxslam import memory
+
+    have = memory.available_bytes()
+    if have is not None and need > have:
+        raise CliError(
+            f"{what} needs about {memory.gigabytes(need)} (the covariance has (5 + 2 n_max)^2 "
+            f"entries), more than the {memory.gigabytes(have)} of memory available; {hint}"
+        )
 
 
 def _enable_x64(cfg: dict) -> None:
@@ -635,7 +677,7 @@ def _warnings(report: dict) -> list[str]:
     return out
 
 
-def cmd_run(args) -> None:
+def cmd_run(args) -> int:
     from jaxslam import io, runner
 
     cfg = config_mod.load(args.config)
@@ -657,6 +699,17 @@ def cmd_run(args) -> None:
         check_target(out / name, "report.json", "jaxslam run output")
         check_same_config(out / name, "report.json", {"config": cfg}, args.force)
     _enable_x64(cfg)
+    from jaxslam import memory
+
+    f = cfg["filter"]
+    shapes = [memory.log_shape(log, f["dt"], f["m_max"]) for log in logs]
+    steps, m = max(s for s, _ in shapes), max(k for _, k in shapes)
+    itemsize = 8 if f["dtype"] == "float64" else 4
+    check_memory(
+        memory.run_bytes(len(logs), steps, m, f["n_max"], itemsize),
+        f"filter.n_max = {f['n_max']} ({f['dtype']}, {len(logs)} log(s) of up to {steps} steps)",
+        "lower filter.n_max, or run fewer logs at once",
+    )
     from jaxslam.progress import Progress
 
     label = f"run ({len(logs)} logs)" if len(logs) > 1 else "run"
@@ -667,6 +720,7 @@ def cmd_run(args) -> None:
         progress.abandon()  # stop the ticker, end the bar's line
         raise
     progress.close()
+    map_full = []  # (output folder, returns lost to a full map)
     for name, result in zip(names, results, strict=True):
         with atomic_dir(out / name) as tmp:
             report = write_result(tmp, result, cfg)
@@ -681,6 +735,18 @@ def cmd_run(args) -> None:
         print(line, flush=True)
         for warning in _warnings(report):
             logger.warning("%s: %s", out / name, warning)
+        if report["counts"]["landmark_overflow"]:
+            map_full.append((out / name, report["counts"]["landmark_overflow"]))
+    for where, lost in map_full:  # after every output is in place
+        logger.warning(
+            "%s: %d sonar returns were LOST because the map was full (filter.n_max = %d; "
+            "'map_full' in associations.csv): raise filter.n_max; exit status %d",
+            where,
+            lost,
+            cfg["filter"]["n_max"],
+            EXIT_MAP_FULL,
+        )
+    return EXIT_MAP_FULL if map_full else 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -714,6 +780,13 @@ def cmd_montecarlo(args) -> None:
     if cfg["filter"]["m_max"] is not None:
         sc = sc.replace(m_max=cfg["filter"]["m_max"])
     params = config_mod.filter_params(cfg)
+    n_max = cfg["filter"]["n_max"]
+    itemsize = 8 if cfg["filter"]["dtype"] == "float64" else 4
+    check_memory(  # one mission at least must fit (--memory-gb sizes the chunks)
+        montecarlo.bytes_per_mission(args.scenario, sc, n_max, itemsize),
+        f"one mission of {args.scenario} with filter.n_max = {n_max} ({cfg['filter']['dtype']})",
+        "lower filter.n_max",
+    )
     out = outputs.absolute(args.out)  # `--out .` has a name and a parent for the checkpoint
     writer = jax.process_index() == 0  # in a multi-process run, process 0 writes the results
     identity = {
@@ -828,9 +901,7 @@ def cmd_bench(args) -> None:
 def build_parser() -> argparse.ArgumentParser:
     from jaxslam import sim
 
-    p = argparse.ArgumentParser(
-        prog="jaxslam", description="EKF-SLAM with loop-closure detection for AUVs (JAX)."
-    )
+    p = Parser(prog="jaxslam", description="EKF-SLAM with loop-closure detection for AUVs (JAX).")
     from jaxslam import __version__
 
     p.add_argument("--version", action="version", version=f"jaxslam {__version__}")
@@ -838,12 +909,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser(
         "simulate",
         help="simulate a mission and write its log",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     s.add_argument(
         "--scenario", default="one_loop", choices=sim.SCENARIOS, help="mission to simulate"
     )
-    s.add_argument("--seed", type=int, default=0, help="PRNG seed")
+    s.add_argument("--seed", type=SEED, default=0, help="PRNG seed, 0 to 2**31 - 1")
     s.add_argument("--out", required=True, help="mission log directory to write")
     s.add_argument("--realistic", action="store_true", help="compass bias and DVL scale error")
     s.add_argument("--config", default=None, help="JSON config (its 'sim' section is used)")
@@ -852,8 +923,8 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser(
         "run",
         help="run EKF-SLAM on mission logs",
-        epilog=_EPILOG_CONFIG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=_EPILOG_EXIT + _EPILOG_CONFIG,
+        formatter_class=HelpFormatter,
     )
     r.add_argument("logs", nargs="+", metavar="LOG_DIR", help="mission log directories")
     r.add_argument("--out", required=True, help="output directory (one folder per log)")
@@ -867,19 +938,29 @@ def build_parser() -> argparse.ArgumentParser:
     mc = sub.add_parser(
         "montecarlo",
         help="simulate, filter and score many missions in one batched program",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     mc.add_argument("--scenario", default="one_loop", choices=sim.SCENARIOS, help="mission")
-    mc.add_argument("--missions", type=int, default=64, help="number of missions B")
-    mc.add_argument("--seed", type=int, default=0, help="mission i uses fold_in(key(seed), i)")
+    mc.add_argument("--missions", type=count(1), default=64, help="number of missions B")
+    mc.add_argument(
+        "--seed", type=SEED, default=0, help="mission i uses fold_in(key(seed), i); 0 to 2**31 - 1"
+    )
     mc.add_argument("--realistic", action="store_true", help="compass bias and DVL scale error")
     mc.add_argument("--config", default=None, help="JSON config (noise, filter, sim sections)")
     mc.add_argument(
-        "--devices", type=int, default=None, help="shard missions over this many devices"
+        "--devices", type=count(1), default=None, help="shard missions over this many devices"
     )
-    mc.add_argument("--memory-gb", type=float, default=2.0, help="memory budget of one chunk")
     mc.add_argument(
-        "--chunk", type=int, default=None, help="missions per chunk (default: from --memory-gb)"
+        "--memory-gb",
+        type=finite_float(0, lo_open=True),
+        default=2.0,
+        help="memory budget of one chunk [GiB]",
+    )
+    mc.add_argument(
+        "--chunk",
+        type=count(1),
+        default=None,
+        help="missions per chunk (default: from --memory-gb)",
     )
     mc.add_argument("--no-compass", action="store_true", help="drop every compass reading")
     mc.add_argument(
@@ -893,8 +974,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="join a multi-process run, cluster detected by jax.distributed (SLURM, Open MPI)",
     )
     mc.add_argument("--coordinator", default=None, help="host:port of process 0 (explicit setup)")
-    mc.add_argument("--num-processes", type=int, default=None, help="processes in the run")
-    mc.add_argument("--process-id", type=int, default=None, help="this process's id")
+    mc.add_argument("--num-processes", type=count(1), default=None, help="processes in the run")
+    mc.add_argument("--process-id", type=count(0), default=None, help="this process's id")
     mc.add_argument("--out", required=True, help="output directory")
     mc.add_argument(
         "--force",
@@ -905,6 +986,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser(
         "bench",
         help="run experiments/bench.py (jaxslam against its peers; pass its options after --)",
+        formatter_class=HelpFormatter,
     )
     b.add_argument("bench_args", nargs=argparse.REMAINDER, help="e.g. -- --full --repeats 5")
     b.set_defaults(func=cmd_bench)
@@ -936,14 +1018,29 @@ def main(argv=None) -> int:
 def _main(argv=None) -> int:
     _setup_logging()
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
-        args.func(args)
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help (0), or a one-line usage error (2)
+        return e.code if isinstance(e.code, int) else int(e.code is not None)
+    try:
+        rc = args.func(args)
     except (LogFormatError, config_mod.ConfigError, CliError, FileExistsError) as e:
         print(f"jaxslam: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except MemoryError:
         print("jaxslam: error: out of memory (a smaller filter.n_max or m_max?)", file=sys.stderr)
+        return 2
+    except jax.errors.JaxRuntimeError as e:  # XLA's out of memory, on the host or a GPU
+        if outputs.interrupted() is not None:  # a signal that surfaced as a JAX error
+            raise outputs.Interrupted(outputs.interrupted()) from None
+        if "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        detail = _one_line(str(e).splitlines()[0])[:200]
+        print(
+            f"jaxslam: error: out of memory ({detail}); a smaller filter.n_max or m_max, or "
+            "montecarlo --memory-gb / --chunk?",
+            file=sys.stderr,
+        )
         return 2
     except OSError as e:  # e.g. an output folder that cannot be created
         where = f"{e.filename}: " if e.filename else ""
@@ -953,7 +1050,7 @@ def _main(argv=None) -> int:
         if outputs.interrupted() is not None:  # a signal that surfaced as another error
             raise outputs.Interrupted(outputs.interrupted()) from None
         raise
-    return 0
+    return rc or 0
 
 
 if __name__ == "__main__":

@@ -28,7 +28,10 @@ own NIS exceeds the chi-square quantile of this probability is skipped; 1 switch
 section also takes the descriptive names that ``jaxslam fit-noise`` writes
 (:data:`NOISE_ALIASES`: ``compass_std``, ``dvl_std``, ``range_std``, ``bearing_std``,
 ``position_process_std``, ``heading_process_std``, ``velocity_process_std``; a scalar sets
-both components) and an informational ``standard_errors`` object.
+both components) and an informational ``standard_errors`` object. A ``"comment"`` (a string
+or an object) is accepted and ignored at the top level and in every section, e.g.
+``{"comment": "tuned for St Pere", "noise": {"comment": {"by": "fit-noise"}, ...}}``; an
+unknown key is an error that lists the accepted names (both names of each noise setting).
 
 Limits (anything else is a :class:`ConfigError`): noise sigmas lie in [1e-9, 1e3] and
 ``initial_std`` entries are 0 or in that range (outside it squares underflow or the
@@ -36,7 +39,9 @@ covariance overflows); ``filter.dt`` is at most 3600 s; ``n_max`` <= 16384, ``m_
 ``detector.buffer`` <= 1024, other integers < 2**31; a gate probability below 1 must not round
 to 1 (or 0) in ``filter.dtype`` (in float32, 0.99999999 is 1). ``max_nodes`` and
 ``nav_gate_streak`` reach the filter as static arguments (:func:`static_settings`), the rest of
-``noise`` and ``association`` as traced floats (:func:`filter_params`).
+``noise`` and ``association`` as traced floats (:func:`filter_params`). ``jaxslam run`` and
+``montecarlo`` also refuse, before compiling, an ``n_max`` whose estimated memory exceeds the
+machine's (:mod:`jaxslam.memory`).
 """
 
 from __future__ import annotations
@@ -104,6 +109,11 @@ NOISE_ALIASES = {
 }
 
 
+# A key accepted at the top level and in every section, ignored: a string or an object (a
+# tuned config's rationale, say).
+COMMENT = "comment"
+
+
 class ConfigError(ValueError):
     """A one-line problem with a configuration file (whitespace runs, newlines included, are
     collapsed to one space, so a key or value with a newline cannot break the line)."""
@@ -116,7 +126,8 @@ _NULLABLE_INTEGERS = {"filter.m_max"}
 _MAX_INT = 2**31 - 1  # integer settings become int32 (or shapes) in the filter
 # Upper bounds of the settings that size arrays: larger values cannot be allocated (the
 # covariance has (5 + 2 n_max)**2 entries) or run for hours per step, so they are errors.
-_LIMITS = {"filter.n_max": 16384, "filter.m_max": 1024, "detector.buffer": 1024}
+MAX_N_MAX = 16384
+_LIMITS = {"filter.n_max": MAX_N_MAX, "filter.m_max": 1024, "detector.buffer": 1024}
 # Noise standard deviations and initial_std must lie in [_MIN_STD, _MAX_STD] (initial_std
 # may also be 0): outside it, squares underflow to 0 or overflow the covariance.
 _MIN_STD, _MAX_STD = 1e-9, 1e3
@@ -180,24 +191,48 @@ def merge(user: dict, where: str = "config") -> dict:
     if not isinstance(user, dict):
         raise ConfigError(f"{where}: the top level must be a JSON object")
     cfg = copy.deepcopy(DEFAULTS)
-    for section, values in user.items():
+    for section, values in _without_comment(user, where, "").items():
         if section not in cfg:
             raise ConfigError(
-                f"{where}: unknown section '{section}' (known: {', '.join(DEFAULTS)})"
+                f"{where}: unknown section '{section}' (known: {', '.join(DEFAULTS)}, {COMMENT})"
             )
         if not isinstance(values, dict):
             raise ConfigError(f"{where}: section '{section}' must be an object")
+        values = _without_comment(values, where, f"{section}.")
         if section == "noise":
             values = _noise_aliases(values, where)
         for key, value in values.items():
             if key not in cfg[section]:
-                known = ", ".join(cfg[section])
-                raise ConfigError(f"{where}: unknown key '{section}.{key}' (known: {known})")
+                raise ConfigError(
+                    f"{where}: unknown key '{section}.{key}' (known: {_known_keys(section)})"
+                )
             cfg[section][key] = _check_value(
                 where, f"{section}.{key}", value, DEFAULTS[section][key]
             )
     _validate(cfg, where)
     return cfg
+
+
+def _without_comment(values: dict, where: str, prefix: str) -> dict:
+    """``values`` without its ``comment`` (a string or an object, free text for people)."""
+    if COMMENT not in values:
+        return values
+    if not isinstance(values[COMMENT], str | dict):
+        raise ConfigError(
+            f"{where}: '{prefix}{COMMENT}' must be a string or an object, "
+            f"got {_show(values[COMMENT])}"
+        )
+    return {k: v for k, v in values.items() if k != COMMENT}
+
+
+def _known_keys(section: str) -> str:
+    """The keys a section accepts, for an error message (the noise section's descriptive
+    aliases beside the names they stand for)."""
+    if section != "noise":
+        return ", ".join([*DEFAULTS[section], COMMENT])
+    long = {v: k for k, v in NOISE_ALIASES.items()}
+    names = [f"{k} or {long[k]}" if k in long else k for k in DEFAULTS["noise"]]
+    return ", ".join([*names, "standard_errors", COMMENT])
 
 
 def _noise_aliases(values: dict, where: str) -> dict:

@@ -791,7 +791,7 @@ def _step(
     belief, new_slot, overflow, init_failed = add_landmarks(
         noise, belief, z_safe, new, inputs.sonar_id
     )
-    kind = jnp.where(overflow, Assoc.OVERFLOW, assoc.kind)
+    kind = jnp.where(overflow, Assoc.MAP_FULL, assoc.kind)
     kind = jnp.where(init_failed, Assoc.REJECTED, kind).astype(jnp.int32)
     any_init_failed = jnp.any(init_failed)
     slot = jnp.where(fuse, assoc.slot, new_slot)
@@ -802,7 +802,7 @@ def _step(
     def n_kind(k):
         return jnp.sum(kind == k).astype(jnp.int32)
 
-    n_overflow = n_kind(Assoc.OVERFLOW)
+    n_overflow = n_kind(Assoc.MAP_FULL)
     counts = c._replace(
         fused=c.fused + n_kind(Assoc.FUSED),
         new=c.new + n_kind(Assoc.NEW),

@@ -22,7 +22,7 @@ time and returns, so that it can serve as an oracle for the library's loop-closu
 * ``fig1_timeline``    a hand-built timeline reproducing the walk-through of the paper's Fig. 1
                        (points A..I), with the expected detection times.
 
-Association codes of a return (``kind``): 0 none, 1 FUSED, 2 NEW, 3 rejected, 4 overflow,
+Association codes of a return (``kind``): 0 none, 1 FUSED, 2 NEW, 3 rejected, 4 map full,
 5 invalid.  ``slot`` is the landmark slot index (>= 0) for FUSED and NEW returns, else -1.
 
 Nothing here depends on jax or on the library under test; only numpy and the standard library.
@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-NONE, FUSED, NEW, REJECTED, OVERFLOW, INVALID = 0, 1, 2, 3, 4, 5
+NONE, FUSED, NEW, REJECTED, MAP_FULL, INVALID = 0, 1, 2, 3, 4, 5
 
 
 def _rule_enabled(params, index):

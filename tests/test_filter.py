@@ -538,7 +538,7 @@ def test_landmark_capacity_overflow():
     expected = np.zeros_like(kinds, bool)
     for p in overflow:
         expected[p] = True
-    np.testing.assert_array_equal(kinds == Assoc.OVERFLOW, expected)
+    np.testing.assert_array_equal(kinds == Assoc.MAP_FULL, expected)
     assert np.all(np.asarray(out.assoc_slot)[expected] == -1)
     first = min(k for k, _ in overflow)
     status = np.asarray(out.status)

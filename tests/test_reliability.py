@@ -122,7 +122,7 @@ def test_dvl_and_compass_spikes_are_gated_and_normal_readings_are_not():
 def test_a_burst_of_100_clutter_returns_stays_within_capacity_and_is_reported():
     """100 returns in one scan, 1 of the known landmark and 99 clutter scattered far from it:
     the one is fused, the clutter fills the free landmark slots, the rest is reported as
-    overflow (count and status bit), nothing non-finite enters the belief."""
+    map_full (count and status bit), nothing non-finite enters the belief."""
     rng = np.random.default_rng(0)
     b = one_landmark_belief(n_max=16)
     clutter = np.column_stack([rng.uniform(20, 60, 99), rng.uniform(-1.0, 1.0, 99)])
@@ -132,7 +132,7 @@ def test_a_burst_of_100_clutter_returns_stays_within_capacity_and_is_reported():
         kind = np.asarray(out.assoc_kind)[:100]
         assert kind[0] == Assoc.FUSED and int(np.sum(kind == Assoc.FUSED)) == 1, method
         placed = int(np.sum(kind == Assoc.NEW))
-        overflow = int(np.sum(kind == Assoc.OVERFLOW))
+        overflow = int(np.sum(kind == Assoc.MAP_FULL))
         assert placed == 15  # every free slot
         assert overflow == int(nb.counts.landmark_overflow) > 0
         assert (

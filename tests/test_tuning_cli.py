@@ -77,7 +77,7 @@ def test_tune_refuses_resume_with_other_settings_and_bad_options(tmp_path, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "other settings" in err[0]
     assert cli.main(["tune", "--scenario", "one_loop", "--missions", "0", "--out", str(out)]) == 2
-    assert "--missions must be at least 1" in capsys.readouterr().err
+    assert "argument --missions: 0 is outside [1, " in capsys.readouterr().err  # issue 18 item 25
     assert cli.main(["tune", "--scenario", "one_loop", "--out", str(tmp_path)]) == 2
     assert not out.exists()
 

@@ -22,6 +22,7 @@ import numpy as np
 
 from jaxslam import config as config_mod
 from jaxslam import outputs
+from jaxslam.argtypes import SEED, HelpFormatter, count, finite_float
 from jaxslam.cli import CliError
 from jaxslam.io import write_text_atomic
 
@@ -38,25 +39,40 @@ def register(sub) -> None:
         description="Search dt1, dt2, dt3, dist and dist_fraction to maximize loop-detection "
         "quality over simulated missions (the filter runs once per mission); the reported "
         "score is on fresh test missions.",
+        formatter_class=HelpFormatter,
     )
     t.add_argument("--scenario", required=True, choices=sim.SCENARIOS, help="mission shape")
     t.add_argument("--realistic", action="store_true", help="compass bias and DVL scale error")
-    t.add_argument("--clutter", type=float, default=None, help="clutter returns per second")
     t.add_argument(
-        "--density", type=float, default=None, help="landmarks per 100 m of path (default 5)"
+        "--clutter", type=finite_float(0), default=None, help="clutter returns per second"
     )
-    t.add_argument("--missions", type=int, default=32, help="training missions B")
-    t.add_argument("--test-missions", type=int, default=None, help="test missions (default B)")
-    t.add_argument("--candidates", type=int, default=256, help="settings scored (budget K)")
+    t.add_argument(
+        "--density",
+        type=finite_float(0, lo_open=True),
+        default=None,
+        help="landmarks per 100 m of path (default 5)",
+    )
+    t.add_argument("--missions", type=count(1), default=32, help="training missions B")
+    t.add_argument("--test-missions", type=count(1), default=None, help="test missions (default B)")
+    t.add_argument("--candidates", type=count(1), default=256, help="settings scored (budget K)")
     t.add_argument("--method", default="lhs", choices=METHODS, help="searcher")
     t.add_argument("--objective", default="f1", choices=OBJECTIVES, help="what to maximize")
-    t.add_argument("--beta", type=float, default=1.0, help="beta of fbeta")
-    t.add_argument("--min-precision", type=float, default=0.9, help="of recall_at_precision")
+    t.add_argument("--beta", type=finite_float(0, lo_open=True), default=1.0, help="beta of fbeta")
+    t.add_argument(
+        "--min-precision", type=finite_float(0, 1), default=0.9, help="of recall_at_precision"
+    )
     t.add_argument("--anchor", default=None, choices=("first", "nearest"), help="rule-4 anchor")
-    t.add_argument("--steps", type=int, default=100, help="grad: Adam steps")
-    t.add_argument("--starts", type=int, default=8, help="grad: starting points")
-    t.add_argument("--n-max", type=int, default=None, help="landmark slots (default: scenario)")
-    t.add_argument("--seed", type=int, default=0, help="training seed (test: seed + 100000)")
+    t.add_argument("--steps", type=count(1), default=100, help="grad: Adam steps")
+    t.add_argument("--starts", type=count(1), default=8, help="grad: starting points")
+    t.add_argument(
+        "--n-max",
+        type=count(1, config_mod.MAX_N_MAX),
+        default=None,
+        help="landmark slots (default: scenario)",
+    )
+    t.add_argument(
+        "--seed", type=SEED, default=0, help="training seed, 0 to 2**31 - 1 (test: seed + 100000)"
+    )
     t.add_argument("--config", default=None, help="JSON config to start from")
     t.add_argument("--out", required=True, help="tuned config to write (TUNED.json)")
     t.add_argument("--resume", action="store_true", help="continue an interrupted search")
@@ -67,11 +83,18 @@ def register(sub) -> None:
         help="fit noise standard deviations to mission logs (maximum likelihood)",
         description="Maximum-likelihood noise standard deviations from one or more logs; "
         "writes a config that `jaxslam run --config` accepts.",
+        formatter_class=HelpFormatter,
     )
     f.add_argument("logs", nargs="+", metavar="LOG_DIR", help="mission log directories")
     f.add_argument("--out", required=True, help="config to write (NOISE.json)")
     f.add_argument("--config", default=None, help="JSON config to start from")
-    f.add_argument("--max-rounds", type=int, default=4, help="association rounds")
+    f.add_argument("--max-rounds", type=count(1), default=4, help="association rounds")
+    f.add_argument(
+        "--max-steps",
+        type=count(1),
+        default=100,
+        help="BFGS steps per round; the report says whether the fit converged within them",
+    )
     f.add_argument("--verbose", action="store_true", help="print every BFGS step")
     f.set_defaults(func=cmd_fit_noise)
 
@@ -396,6 +419,7 @@ def cmd_fit_noise(args) -> None:
         logs,
         cfg,
         max_rounds=args.max_rounds,
+        max_steps=args.max_steps,
         progress=lambda s: print(f"  {s}", file=sys.stderr),
         verbose=args.verbose,
     )
@@ -425,6 +449,8 @@ def cmd_fit_noise(args) -> None:
         "association_rounds": fit.rounds,
         "labels_converged": fit.labels_converged,
         "bfgs_steps_last_round": fit.steps,
+        # the last round's BFGS (its estimate is the one written): converged within --max-steps?
+        "bfgs": {**fit.bfgs[-1], "rounds": fit.bfgs},
         "nis": fit.nis,
         "seconds": seconds,
     }
@@ -447,6 +473,14 @@ def cmd_fit_noise(args) -> None:
         print(
             f"  at the floor, 1/{noise_mod.FLOOR_RATIO:g} of the start (the logs cannot tell "
             f"it from zero): {', '.join(floored)}",
+            file=sys.stderr,
+        )
+    last = fit.bfgs[-1]
+    if not last["converged"]:
+        print(
+            f"  warning: BFGS did not converge in the last round ({last['steps']} of "
+            f"--max-steps {last['max_steps']}: {last['result']}); the estimate may be off, "
+            "rerun with a larger --max-steps",
             file=sys.stderr,
         )
     nav = fit.nis.get("navigation", {})

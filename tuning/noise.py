@@ -257,7 +257,24 @@ def _fit_round(
         throw=False,
     )
     theta = jnp.where(free, theta_of_u(sol.value), theta0)
-    return theta, nll_theta(theta), sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+    return theta, nll_theta(theta), sol.stats["num_steps"], sol.result._value
+
+
+_RESULT_NAMES = {int(item._value): name for name, item in optx.RESULTS._name_to_item.items()}
+
+
+def bfgs_outcome(code: int, steps: int, max_steps: int) -> dict:
+    """A round's BFGS outcome from optimistix's result code: ``converged`` (the tolerances were
+    met), ``steps`` used of ``max_steps``, the result's ``result`` name and ``message``."""
+    code = int(code)
+    message = " ".join(optx.RESULTS._index_to_message[code].split())
+    return {
+        "converged": code == int(optx.RESULTS.successful._value),
+        "steps": int(steps),
+        "max_steps": int(max_steps),
+        "result": _RESULT_NAMES.get(code, str(code)),
+        "message": message or "converged",
+    }
 
 
 class NoiseFit(NamedTuple):
@@ -271,6 +288,7 @@ class NoiseFit(NamedTuple):
     rounds: int  # association rounds
     labels_converged: bool
     steps: int  # BFGS steps of the last round
+    bfgs: list[dict]  # per association round: bfgs_outcome (the last is the estimate's)
     nis: dict  # NIS check of the refitted filter per sensor group
 
 
@@ -349,6 +367,7 @@ def fit_noise(
     converged = False
     rounds = 0
     steps = 0
+    outcomes = []
     free = np.ones(len(NAMES), bool)
     args = None
     for rounds in range(1, max_rounds + 1):
@@ -360,13 +379,15 @@ def fit_noise(
             # exactly zero at the start: no reading depends on the parameter
             free = np.abs(np.asarray(grad)) > 1e-12 * (1.0 + abs(float(value)))
         scale = jnp.asarray(1.0 / max(abs(float(value)), 1.0), dtype)  # well-scaled for BFGS
-        theta, final, n_steps, ok = _fit_round(
+        theta, final, n_steps, code = _fit_round(
             theta, jnp.asarray(free), floor, scale, *args, n_max, max_steps, rtol, verbose
         )
         steps = int(n_steps)
+        outcomes.append(bfgs_outcome(code, steps, max_steps))
+        stopped = "" if outcomes[-1]["converged"] else f" (not converged: {outcomes[-1]['result']})"
         say(
             f"round {rounds}: -loglik {float(value):.3f} -> {float(final):.3f} in {steps} BFGS "
-            f"steps{'' if bool(ok) else ' (stopped at the step limit)'}"
+            f"steps{stopped}"
         )
         new_labels = canonical(associate(prep, cfg, noise_of(theta, params.noise)))
         if np.array_equal(new_labels, labels):
@@ -411,5 +432,6 @@ def fit_noise(
         rounds=rounds,
         labels_converged=converged,
         steps=steps,
+        bfgs=outcomes,
         nis=nis_check(prep, labels, cfg, noise),
     )
