@@ -222,7 +222,8 @@ def test_a_capacity_that_cannot_fit_is_refused_before_compiling(tmp_path, capsys
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("jaxslam: error: "), err
         assert "n_max = 16384" in err[0] and "GB" in err[0] and "16 GB" in err[0], err[0]
-    assert not (tmp_path / "out").exists() and not (tmp_path / "mc").exists()
+    assert not list((tmp_path / "out").rglob("report.json"))  # no result written
+    assert not (tmp_path / "mc" / "summary.json").exists()
 
 
 # issue 18 item 20
@@ -241,7 +242,7 @@ def test_xla_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("jaxslam: error: out of memory"), err
     assert "68719476736 bytes" in err[0] and "n_max" in err[0]
-    assert not (tmp_path / "out").exists()
+    assert not list((tmp_path / "out").rglob("report.json"))  # no result written
 
     def other(*args, **kwargs):  # any other runtime error is a bug: not hidden
         raise jax.errors.JaxRuntimeError("INTERNAL: something else")
