@@ -812,7 +812,12 @@ def cmd_montecarlo(args) -> None:
         )
 
     def progress(done, total, seconds):
-        print(f"  {done}/{total} missions, {seconds:.1f} s", file=sys.stderr, flush=True)
+        left = seconds * (total - done) / done if done > 0 else float("nan")
+        print(
+            f"  {done:.1f}/{total} missions, {seconds:.0f} s, about {left:.0f} s left",
+            file=sys.stderr,
+            flush=True,
+        )
 
     run = partial(
         montecarlo.run_montecarlo,
@@ -831,7 +836,13 @@ def cmd_montecarlo(args) -> None:
         jacobians=cfg["filter"]["jacobians"],
         compass=not args.no_compass,
         **config_mod.static_settings(cfg),
+        detector=config_mod.detector_params(cfg),
+        anchor=cfg["detector"]["anchor"],
+        buffer=cfg["detector"]["buffer"],
+        tol=cfg["detector"]["tol"],
     )
+    if writer:
+        print(f"{args.missions} missions of {args.scenario}: compiling ...", file=sys.stderr)
     try:
         result = run(checkpoint=checkpoint if writer else None)
     except montecarlo.CheckpointError as e:
@@ -872,7 +883,10 @@ def cmd_montecarlo(args) -> None:
         f"wrote {out}: {args.missions} missions of {args.scenario} in {result.seconds:.1f} s "
         f"(compile {result.compile_seconds:.1f} s); ATE median {ate:.3f} m "
         f"(dead reckoning {dr:.3f} m); average NEES {nees['average_over_time']:.2f} "
-        f"(95% bounds {lo:.2f}-{hi:.2f}, {100 * nees['fraction_inside']:.0f}% of steps inside)"
+        f"(95% bounds {lo:.2f}-{hi:.2f}, {100 * nees['fraction_inside']:.0f}% of steps inside); "
+        f"loops {summary['loops']['detections']} detected of {summary['loops']['events']} "
+        f"events, precision {summary['loops']['precision']:.2f}, "
+        f"recall {summary['loops']['recall']:.2f}"
     )
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import threading
 import time
 from collections.abc import Callable
 from functools import partial
@@ -59,7 +60,19 @@ SCALARS = (
     "assoc_precision",
     "assoc_recall",
     "loops_detected",
+    # the loop detector (five rules; monitor mode unless loop_gate) against the simulator's
+    # true loop events (event scoring, jaxslam.loop_closure.score_events); NaN when not scored
+    "loop_events",
+    "loop_tp",
+    "loop_fp",
+    "loop_fn",
+    "loop_precision",
+    "loop_recall",
+    "loop_f1",
 )
+LOOP_SCALARS = SCALARS[SCALARS.index("loop_events") :]
+# Progress callbacks per mission scan (one every T / this many steps).
+PROGRESS_TICKS = 50
 
 
 _INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
@@ -100,17 +113,41 @@ def _scored_scan(
     jacobians="standard",
     max_nodes=filt.MAX_NODES,
     nav_gate_streak=filt.NAV_GATE_STREAK,
+    monitor=None,
+    buffer=_D["buffer"],
+    progress_every=0,
 ):
-    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
-    if loop_gate is None:
-        carry0 = belief0
+    """The filter's scan keeping only what the statistics need.
 
-        def kernel(belief, inp):
+    ``loop_gate``: detector thresholds of gate mode (the filter fuses old landmarks only at
+    loops). ``monitor``: detector thresholds run beside the filter on each step's outputs
+    (monitor mode, as :func:`jaxslam.loop_closure.detect` does afterwards), so every mission's
+    detections are scored; its flags come back in ``out.loop_detected``. ``progress_every``
+    steps (0: never) a host callback reports the step reached (see :func:`_progress_tick`).
+    """
+    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
+    detector_buffer = buffer if anchor == "nearest" else 0
+    if loop_gate is None:
+
+        def step(belief, inp):
             return filt.step(params, belief, inp, association=association, **static)
+
+        if monitor is None:
+            carry0, kernel = belief0, step
+        else:
+            carry0 = (
+                belief0,
+                loop_closure.init_detector(belief0.n_max, detector_buffer, belief0.mean.dtype),
+            )
+
+            def kernel(carry, inp):
+                belief, out = step(carry[0], inp)
+                state, det = loop_closure.detector_step(
+                    monitor, carry[1], loop_closure.inputs_from_outputs(out), anchor=anchor
+                )
+                return (belief, state), out._replace(loop_detected=det.detected)
     else:
-        state0 = loop_closure.init_detector(
-            belief0.n_max, _D["buffer"] if anchor == "nearest" else 0, belief0.mean.dtype
-        )
+        state0 = loop_closure.init_detector(belief0.n_max, detector_buffer, belief0.mean.dtype)
         carry0 = (belief0, state0)
         kernel = partial(
             filt.gated_step,
@@ -120,16 +157,23 @@ def _scored_scan(
             anchor=anchor,
             **static,
         )
+    single = loop_gate is None and monitor is None
 
     def scored(carry, xs):
-        inp, truth = xs
-        belief = carry if loop_gate is None else carry[0]
+        inp, truth, k = xs
+        if progress_every:
+            jax.lax.cond(
+                k % progress_every == 0,
+                lambda: jax.debug.callback(_progress_tick, k, ordered=False),
+                lambda: None,
+            )
+        belief = carry if single else carry[0]
         ids = inp.sonar_id
         real = inp.sonar_valid & (ids >= 0)
         seen = belief.active[None, :] & (belief.label[None, :] == ids[:, None])
         mapped = real & jnp.any(seen, axis=1)
         carry, out = kernel(carry, inp)
-        belief = carry if loop_gate is None else carry[0]
+        belief = carry if single else carry[0]
         e = out.pose[:3] - truth[:3]
         e = e.at[2].set(models.wrap_angle(e[2]))
         c = out.pose_cov[:3, :3]
@@ -159,8 +203,9 @@ def _scored_scan(
         )
         return carry, ys
 
-    final, ys = jax.lax.scan(scored, carry0, (inputs, true_pose))
-    return (final if loop_gate is None else final[0]), ys
+    steps = jnp.arange(inputs.dt.shape[0])  # unbatched under vmap: the cond stays a branch
+    final, ys = jax.lax.scan(scored, carry0, (inputs, true_pose, steps))
+    return (final if single else final[0]), ys
 
 
 def _one_mission(
@@ -177,8 +222,12 @@ def _one_mission(
     initial_error=False,
     max_nodes=filt.MAX_NODES,
     nav_gate_streak=filt.NAV_GATE_STREAK,
+    buffer=_D["buffer"],
+    progress_every=0,
 ):
-    params, loop_gate = packed  # loop_gate: detector thresholds of gate mode, or None
+    # loop_gate: detector thresholds of gate mode, or None; monitor: thresholds of the
+    # detector run beside the filter in monitor mode (scored per mission), or None
+    params, loop_gate, monitor = packed
     mission = sim.simulate(key, scenario, sim_config)
     inputs = mission.inputs
     if not compass:
@@ -192,7 +241,17 @@ def _one_mission(
     belief0 = filt.init_belief(pose0, std, n_max, dtype)
     static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
     final, ys = _scored_scan(
-        params, belief0, inputs, mission.true_pose, association, loop_gate, anchor, **static
+        params,
+        belief0,
+        inputs,
+        mission.true_pose,
+        association,
+        loop_gate,
+        anchor,
+        monitor=monitor if loop_gate is None else None,
+        buffer=buffer,
+        progress_every=progress_every,
+        **static,
     )
     nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
@@ -225,7 +284,7 @@ def _one_mission(
         "removed": c.removed,
         "search_truncated": c.search_truncated,
         "jcbb_nodes_max": jnp.max(nodes),
-        "loops_detected": jnp.sum(loops),  # gate mode only (0 in monitor mode)
+        "loops_detected": jnp.sum(loops),
     }
     right, wrong, possible, dup = jnp.sum(pairing, axis=0)
     scalars.update(
@@ -249,7 +308,7 @@ def _one_mission(
         nis_cv[:, 1],
         dof_cv[:, 1],
     )
-    return scalars, series
+    return scalars, series, loops
 
 
 @partial(
@@ -267,6 +326,8 @@ def _one_mission(
         "initial_error",
         "max_nodes",
         "nav_gate_streak",
+        "buffer",
+        "progress_every",
     ),
 )
 def run_chunk(
@@ -288,10 +349,12 @@ def run_chunk(
     initial_error=False,
     max_nodes=filt.MAX_NODES,
     nav_gate_streak=filt.NAV_GATE_STREAK,
+    buffer=_D["buffer"],
+    progress_every=0,
 ):
     """Score the missions ``indices`` (mission i uses ``fold_in(key(seed), i)``); returns
     (per-mission scalars, Series summed over the missions with index below ``n_real``; the
-    others are padding).
+    others are padding; per-mission, per-step loop detections).
 
     The mission axis is split over ``mesh`` with ``shard_map``; each device maps its share
     (``mode``: ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) and the sums are
@@ -315,19 +378,21 @@ def run_chunk(
             initial_error=initial_error,
             max_nodes=max_nodes,
             nav_gate_streak=nav_gate_streak,
+            buffer=buffer,
+            progress_every=progress_every,
         )
-        scalars, series = batching.over_missions(one, mode)(keys)
+        scalars, series, detected = batching.over_missions(one, mode)(keys)
         w = weights.astype(series[0].dtype)
         sums = [jax.lax.psum(jnp.einsum("b,bt->t", w, s), "missions") for s in series]
         count = jnp.full_like(sums[0], jax.lax.psum(jnp.sum(w), "missions"))
-        return scalars, Series(*sums, count)
+        return scalars, Series(*sums, count), detected
 
     spec = PartitionSpec("missions")
     return jax.shard_map(
         local,
         mesh=mesh,
         in_specs=(PartitionSpec(), spec, PartitionSpec(), PartitionSpec(), PartitionSpec()),
-        out_specs=(spec, PartitionSpec()),
+        out_specs=(spec, PartitionSpec(), spec),
         check_vma=False,  # the filter's skip branches return unreplicated constants
     )(params, indices, n_real, seed, initial_std)
 
@@ -393,6 +458,11 @@ def run_montecarlo(
     checkpoint: str | Path | None = None,
     max_nodes: int = filt.MAX_NODES,
     nav_gate_streak: int = filt.NAV_GATE_STREAK,
+    detector: loop_closure.DetectorParams | None = None,
+    score_loops: bool = True,
+    tol: float = 15.0,
+    buffer: int = _D["buffer"],
+    progress_seconds: float = 2.0,
 ) -> MonteCarloResult:
     """Simulate, filter and score ``missions`` missions of ``scenario``.
 
@@ -402,6 +472,17 @@ def run_montecarlo(
     ``initial_error=True`` starts each filter from a draw of ``N(true pose, initial_std^2)``
     instead of the true pose (what a consistency test assumes of the prior). ``max_nodes``
     and ``nav_gate_streak``: the filter's static settings (see :func:`jaxslam.filter.step`).
+
+    Loop detection is scored per mission (``loop_*`` columns) against the simulator's true
+    loop events with tolerance ``tol`` [s]: the detector of gate mode, or else the five rules
+    with thresholds ``detector`` (default :func:`jaxslam.loop_closure.default_detector`) run
+    beside the filter in monitor mode with ``anchor`` (``buffer`` entries per landmark for
+    ``"nearest"``). ``score_loops=False`` skips it (NaN columns; monitor mode then runs no
+    detector).
+
+    ``progress(done, total, seconds)`` is called every ``progress_seconds`` while a chunk runs
+    (``done`` then counts the missions of the chunk by the fraction of their steps done, a
+    float) and after every chunk.
 
     ``checkpoint``: a file (``.npz``) where the results so far are saved after every chunk
     (atomically: written beside it, then renamed). If it exists when the run starts, the run
@@ -431,20 +512,28 @@ def run_montecarlo(
         mesh=mesh,
         anchor=anchor,
     )
+    steps = sim.path_of(scenario, sim_config).control.shape[0]
+    every = max(1, -(-steps // PROGRESS_TICKS)) if progress is not None else 0
     kwargs.update(jacobians=jacobians, compass=compass, initial_error=initial_error)
     kwargs.update(max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
+    kwargs.update(buffer=buffer, progress_every=every)
     std = jnp.asarray(initial_std, dtype)
     gate = None if loop_gate is None else loop_closure.cast_params(loop_gate, dtype)
+    monitor = None
+    if loop_gate is None and score_loops:
+        monitor = loop_closure.cast_params(
+            loop_closure.default_detector(dtype) if detector is None else detector, dtype
+        )
     scalars_all: list[dict] = []
     total: Series | None = None
     start = time.perf_counter()
     compile_s = 0.0
     done = 0
-    fingerprint = _fingerprint(
-        (params, gate), std, missions, seed, chunk, {k: v for k, v in kwargs.items() if k != "mesh"}
-    )
+    static = {k: v for k, v in kwargs.items() if k not in ("mesh", "progress_every")}
+    static.update(score_loops=score_loops, tol=float(tol))
+    fingerprint = _fingerprint((params, gate, monitor), std, missions, seed, chunk, static)
+    local = len(mesh.local_devices)
     if checkpoint is not None and Path(checkpoint).exists():
-        steps = len(sim.path_of(scenario, sim_config).t) - 1
         done, scalars, total = _load_checkpoint(Path(checkpoint), fingerprint, missions, steps)
         scalars_all.append(scalars)
     first = True
@@ -454,14 +543,33 @@ def run_montecarlo(
         host_idx = np.arange(done, done + padded, dtype=np.int32)
         # Each process fills only its own devices' shards (works across hosts too).
         idx = jax.make_array_from_callback((padded,), sharding, host_idx.__getitem__)
-        args = ((params, gate), idx, np.int32(done + n), np.int32(seed), std)
+        args = ((params, gate, monitor), idx, np.int32(done + n), np.int32(seed), std)
         if first:
             t0 = time.perf_counter()
             run_chunk.lower(*args, **kwargs).compile()
             compile_s = time.perf_counter() - t0
             first = False
-        scalars, series = run_chunk(*args, **kwargs)
+        scans = padded * local // d if kwargs["mode"] == "map" else local
+        listener = None
+        if progress is not None:
+            expected = scans * -(-steps // every)
+            listener = _chunk_listener(
+                progress, done, n, missions, expected, start, progress_seconds
+            )
+        with _TICK_LOCK:
+            _TICK.update(count=0, listener=listener)
+        try:
+            scalars, series, detected = run_chunk(*args, **kwargs)
+            jax.block_until_ready(series)
+        finally:
+            with _TICK_LOCK:
+                _TICK["listener"] = None
         scalars = {k: v[:n] for k, v in _gather(scalars).items()}
+        if score_loops:
+            det = _gather(detected)[:n]
+            scalars.update(_score_loops(seed, host_idx[:n], scenario, sim_config, det, tol))
+        else:
+            scalars.update({k: np.full(n, np.nan) for k in LOOP_SCALARS})
         series = Series(*(np.asarray(s.addressable_data(0), np.float64) for s in series))
         total = (
             series
@@ -479,8 +587,53 @@ def run_montecarlo(
     return MonteCarloResult(missions_out, total, path.t[1:], time.perf_counter() - start, compile_s)
 
 
+_TICK_LOCK = threading.Lock()
+_TICK: dict = {"count": 0, "listener": None}
+
+
+def _progress_tick(k) -> None:
+    """Host side of the scan's progress callback: count, and tell the run's listener."""
+    del k
+    with _TICK_LOCK:
+        _TICK["count"] += 1
+        count, listener = _TICK["count"], _TICK["listener"]
+    if listener is not None:
+        listener(count)
+
+
+def _score_loops(seed, indices, scenario, sim_config, detected, tol) -> dict[str, np.ndarray]:
+    """Per mission, the detections (T,) against the simulator's true loop events. The missions
+    are simulated again on the host from their keys (the program does not keep their returns,
+    which the loop truth needs): the same draws, so the same truth."""
+    rows = []
+    for i, det in zip(indices, detected, strict=True):
+        key = jax.random.fold_in(jax.random.key(int(seed)), int(i))
+        mission = sim.simulate_jit(key, scenario, sim_config)
+        events = sim.mission_loop_truth(mission, sim_config).events
+        sc = loop_closure.score_events(
+            jnp.asarray(det), jnp.asarray(mission.t), jnp.asarray(events), tol=tol
+        )
+        rows.append((len(events), sc.tp, sc.fp, sc.fn, sc.precision, sc.recall, sc.f1))
+    cols = np.asarray(rows, np.float64).reshape(-1, len(LOOP_SCALARS))
+    return {k: cols[:, j] for j, k in enumerate(LOOP_SCALARS)}
+
+
 class CheckpointError(ValueError):
     """A checkpoint that cannot be resumed (other settings, or not readable)."""
+
+
+def _chunk_listener(progress, done, n, missions, expected, start, every_s=2.0):
+    """Turn scan ticks into ``progress`` calls with the chunk's fractional missions, at most
+    one every ``every_s`` seconds."""
+    last = [time.perf_counter()]
+
+    def listener(count):
+        now = time.perf_counter()
+        if now - last[0] >= every_s:
+            last[0] = now
+            progress(done + n * min(count / max(expected, 1), 1.0), missions, now - start)
+
+    return listener
 
 
 def _fingerprint(traced, std, missions, seed, chunk, static) -> str:
@@ -608,12 +761,27 @@ def summarize(result: MonteCarloResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95))
     metrics = {}
     for k in SCALARS:
         v = np.asarray(m[k], float)
+        if k in LOOP_SCALARS and np.all(np.isnan(v)):
+            continue  # loops not scored
         metrics[k] = {
             "mean": float(np.mean(v)),
             "median": float(np.median(v)),
             **{f"q{round(q * 100):02d}": float(np.quantile(v, q)) for q in quantiles},
         }
     out["metrics"] = metrics
+    tp, fp, fn = (float(np.sum(m[k])) for k in ("loop_tp", "loop_fp", "loop_fn"))
+    if not np.isnan(tp + fp + fn):
+        # pooled over the missions (each mission's own rates are in missions.csv)
+        out["loops"] = {
+            "events": int(np.sum(m["loop_events"])),
+            "detections": int(np.sum(m["loops_detected"])),
+            "tp": int(tp),
+            "fp": int(fp),
+            "fn": int(fn),
+            "precision": tp / (tp + fp) if tp + fp else 1.0,
+            "recall": tp / (tp + fn) if tp + fn else 1.0,
+            "f1": 2 * tp / (2 * tp + fp + fn) if 2 * tp + fp + fn else 1.0,
+        }
     s = result.series
     anees, lo, hi = nees_bounds_series(result)
     out["nees"] = {

@@ -276,3 +276,73 @@ def test_gate_mode_with_nothing_old_equals_monitor_mode():
     for key in ("ate", "fused", "new", "pairings_wrong"):
         np.testing.assert_allclose(gated.missions[key], monitor.missions[key], err_msg=key)
     assert np.all(gated.missions["loops_detected"] == 0)
+
+
+# issue 18 item 5: the harness scores the loop detector of every mission
+LOOP_CFG = sim.SimConfig(speed=6.0, dt=0.5, landmark_spacing=40.0, l_min=60.0, r_gt=10.0)
+LOOP_DET = dict(dt1=20.0, dt2=40.0, dt3=60.0, dist=5.0, dist_fraction=0.01, anchor_spacing=5.0)
+
+
+def test_montecarlo_scores_the_loop_detector_of_every_mission_against_a_reference():
+    """Per-mission precision/recall/F1 of the five rules (monitor mode) equal an independent
+    numpy detector (tests/reference_loops.py) run on the same mission's filter outputs and
+    scored by the reference's event scoring against the simulator's loop truth."""
+    from jaxslam import loop_closure as lc
+    from tests import reference_loops as ref
+
+    det = lc.DetectorParams(**{k: jnp.asarray(v) for k, v in LOOP_DET.items()})
+    n_max, seed, tol = 48, 2, 15.0
+    ticks = []
+    res = montecarlo.run_montecarlo(
+        default_params(),
+        "one_loop",
+        3,
+        seed=seed,
+        sim_config=LOOP_CFG,
+        n_max=n_max,
+        initial_std=STD,
+        chunk=3,
+        detector=det,
+        anchor="first",
+        tol=tol,
+        progress=lambda done, total, s: ticks.append(done),
+    )
+    m = res.missions
+    assert ticks[-1] == 3
+    events_seen = detections_seen = 0
+    for i in range(3):
+        key = jax.random.fold_in(jax.random.key(seed), i)
+        mission = sim.simulate_jit(key, "one_loop", LOOP_CFG)
+        b0 = init_belief(mission.initial_pose, jnp.asarray(STD), n_max)
+        _, out = run_filter(default_params(), b0, mission.inputs)
+        o = jax.tree.map(np.asarray, out)
+        dets = ref.detect_reference(
+            o.t, o.detect_xy, o.assoc_kind, o.assoc_slot, o.assoc_first_t, o.assoc_first_xy,
+            params={**LOOP_DET, "rules": [True] * 5}, anchor="first", n_max=n_max,
+        )  # fmt: skip
+        events = sim.mission_loop_truth(mission, LOOP_CFG).events
+        want = ref.score_reference([d["t"] for d in dets], events, tol)
+        assert m["loops_detected"][i] == len(dets)
+        assert m["loop_events"][i] == len(events)
+        for k in ("tp", "fp", "fn", "precision", "recall", "f1"):
+            assert m[f"loop_{k}"][i] == pytest.approx(want[k]), (i, k)
+        events_seen += len(events)
+        detections_seen += len(dets)
+    assert events_seen > 0 and detections_seen > 0  # the case exercises the scoring
+    pooled = montecarlo.summarize(res)["loops"]
+    tp, fp, fn = (int(np.sum(m[f"loop_{k}"])) for k in ("tp", "fp", "fn"))
+    assert (pooled["tp"], pooled["fp"], pooled["fn"]) == (tp, fp, fn)
+    assert pooled["precision"] == pytest.approx(tp / max(tp + fp, 1) if tp + fp else 1.0)
+
+
+def test_montecarlo_reports_progress_inside_a_chunk():
+    """issue 18 item 7: one chunk of several missions reports fractional progress while it
+    runs (not only at its end)."""
+    seen = []
+    montecarlo.run_montecarlo(
+        default_params(), "no_loop", 2, seed=1, sim_config=CFG, n_max=8, initial_std=STD,
+        chunk=2, progress=lambda done, total, s: seen.append(done), progress_seconds=0.0,
+    )  # fmt: skip
+    inside = [d for d in seen if 0 < d < 2]
+    assert len(inside) >= 10 and inside == sorted(inside)
+    assert seen[-1] == 2
