@@ -10,6 +10,7 @@ only a command's own earlier outputs replaced, Ctrl-C and SIGTERM end it with on
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import hashlib
@@ -811,13 +812,13 @@ def cmd_montecarlo(args) -> None:
             "it, or delete it to start afresh"
         )
 
+    from jaxslam.progress import Progress
+
+    bar = Progress(args.missions, label=f"montecarlo {args.scenario}", unit="missions")
+
     def progress(done, total, seconds):
-        left = seconds * (total - done) / done if done > 0 else float("nan")
-        print(
-            f"  {done:.1f}/{total} missions, {seconds:.0f} s, about {left:.0f} s left",
-            file=sys.stderr,
-            flush=True,
-        )
+        bar.phase("simulating and filtering")
+        bar.update(done)
 
     run = partial(
         montecarlo.run_montecarlo,
@@ -841,10 +842,10 @@ def cmd_montecarlo(args) -> None:
         buffer=cfg["detector"]["buffer"],
         tol=cfg["detector"]["tol"],
     )
-    if writer:
-        print(f"{args.missions} missions of {args.scenario}: compiling ...", file=sys.stderr)
     try:
-        result = run(checkpoint=checkpoint if writer else None)
+        with bar if writer else contextlib.nullcontext():
+            bar.phase("compiling")
+            result = run(checkpoint=checkpoint if writer else None)
     except montecarlo.CheckpointError as e:
         raise CliError(str(e)) from None
     if not writer:
