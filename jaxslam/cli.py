@@ -16,6 +16,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import re
 import sys
 import textwrap
@@ -430,6 +431,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
         "m_max": int(o.assoc_kind.shape[1]),
         "grid": {"t0": info.t0, "outside_imu": info.outside_imu, **_imu_gap(log.imu["t"])},
     }
+    report["consistency"] = nis_consistency(o)
     truth_xy = None
     # Truth rows with a non-finite value cannot be scored: they are left out and counted.
     gt, lm_truth, nonfinite_truth = _finite_truth(log)
@@ -619,6 +621,40 @@ def _finite_truth(log):
     return out[0], out[1], counts
 
 
+# A sensor whose innovations average more than this factor (or less than its inverse) of what
+# the noise model predicts, per degree of freedom, gets a warning: its sigma is off by sqrt.
+NIS_WARN_FACTOR = 2.0
+_NIS_SETTINGS = {
+    "compass": "noise.compass_std (r_heading) or heading_process_std",
+    "dvl": "noise.dvl_std (r_vel) or velocity_process_std",
+    "sonar": "noise.range_std / bearing_std",
+}
+
+
+def nis_consistency(o) -> dict:
+    """Per sensor, the innovations' NIS per degree of freedom over the run, with the 95 %
+    chi-square interval a consistent filter would give: far outside it, the noise settings do
+    not describe the sensor (too small above, too large below)."""
+    from jaxslam.montecarlo import chi2_ppf
+
+    out = {}
+    for name, nis, dof in (
+        ("compass", o.nis_compass, o.dof_compass),
+        ("dvl", o.nis_dvl, o.dof_dvl),
+        ("sonar", o.nis_sonar, o.dof_sonar),
+    ):
+        d = float(np.sum(dof))
+        if d == 0:
+            continue
+        total = float(np.sum(np.where(np.asarray(dof) > 0, nis, 0.0)))
+        out[name] = {
+            "nis_per_dof": total / d,
+            "dof": int(d),
+            "bounds_95": [chi2_ppf(0.025, d) / d, chi2_ppf(0.975, d) / d],
+        }
+    return out
+
+
 def _warnings(report: dict) -> list[str]:
     c = report["counts"]
     out = []
@@ -639,6 +675,16 @@ def _warnings(report: dict) -> list[str]:
             f"{c['nav_rejected']} compass/DVL readings were rejected as outliers "
             "(association.nav_gate_prob; 1 switches the gate off)"
         )
+    for sensor, v in report.get("consistency", {}).items():
+        r = v["nis_per_dof"]
+        if not (1 / NIS_WARN_FACTOR <= r <= NIS_WARN_FACTOR):
+            lo, hi = v["bounds_95"]
+            word = "larger" if r > 1 else "smaller"
+            out.append(
+                f"{sensor}: innovations {math.sqrt(r):.2g}x {word} than the noise model predicts "
+                f"(NIS per dof {r:.3g}, 95% bounds {lo:.3g}-{hi:.3g} over {v['dof']} dof): "
+                f"adjust {_NIS_SETTINGS[sensor]}, or fit them with jaxslam fit-noise"
+            )
     bad = sum(report["rejected_readings"]["nonfinite_in_log"].values()) + c["invalid"]
     if bad:
         out.append(f"{bad} non-finite or invalid readings were skipped")

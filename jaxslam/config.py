@@ -11,7 +11,7 @@ values live in :mod:`jaxslam.defaults`, which the library's defaults read too:
                 "r_vel": [0.02, 0.02]},
       "association": {"method": "icnn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
                       "max_nodes": 1000, "tentative_window": 15.0,
-                      "nav_gate_prob": 0.999999, "nav_gate_streak": 5},
+                      "nav_gate_prob": 1.0, "nav_gate_streak": 5},
       "detector": {"dt1": 60.0, "dt2": 120.0, "dt3": 300.0, "dist": 0.0,
                    "dist_fraction": 0.005, "anchor": "nearest", "anchor_spacing": 5.0,
                    "buffer": 8, "tol": 15.0},

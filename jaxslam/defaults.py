@@ -37,7 +37,7 @@ ASSOCIATION = {
     "new_landmark_prob": 0.9999,
     "max_nodes": 1000,
     "tentative_window": 15.0,  # [s]; 0: off (the paper)
-    "nav_gate_prob": 1.0 - 1e-6,
+    "nav_gate_prob": 1.0,  # the compass/DVL outlier gate: off (1 - 1e-6 to switch it on)
     "nav_gate_streak": 5,
 }
 

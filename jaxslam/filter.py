@@ -127,8 +127,11 @@ class FilterParams(NamedTuple):
     # rejection); 0 keeps every landmark (the paper). Defaults: jaxslam.defaults.
     tentative_window: Float[Array, ""] = _A["tentative_window"]
     # Compass and DVL outlier gate: a sensor's reading is skipped (and counted) when its
-    # marginal NIS exceeds chi2_dof(nav_gate_prob); 1.0 switches the gate off. The default
-    # rejects 1 good reading in 10^6 and any spike beyond ~4.9 sigma of the predicted spread.
+    # marginal NIS exceeds chi2_dof(nav_gate_prob); 1.0 (the default) switches the gate off.
+    # 1 - 1e-6 rejects 1 good reading in 10^6 and any spike beyond ~4.9 sigma of the predicted
+    # spread, but only where the noise model is consistent: on real logs whose sensors are
+    # noisier than their sigmas say (the St Pere DVL: NIS 15 per dof) it rejects good readings
+    # and the track drifts, so it is off unless asked for.
     # After ``nav_gate_streak`` (a static argument of run_filter / step) consecutive readings
     # of a sensor fail the gate, its readings are taken whatever their NIS until one passes
     # again: a run of "outliers" means the estimate, not the sensor, has moved (e.g. a speed

@@ -94,7 +94,7 @@ def test_dvl_and_compass_spikes_are_gated_and_normal_readings_are_not():
     """Each sensor's own NIS against chi2(1 - 1e-6): the reference values from
     statistics.NormalDist (1 dof) and the exponential law (2 dof)."""
     b = one_landmark_belief()
-    params = F.default_params()
+    params = F.default_params()._replace(nav_gate_prob=jnp.asarray(1.0 - 1e-6))
     p = np.asarray(b.cov)
     s_phi = p[2, 2] + float(params.noise.r_heading) ** 2
     s_v = p[3:5, 3:5] + np.diag(np.asarray(params.noise.r_vel) ** 2)
