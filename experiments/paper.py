@@ -120,6 +120,7 @@ def run_log(log: Path, run: Path, out: Path, figure: str, *options) -> dict:
 def mrclam(out: Path) -> dict | None:
     data = SHARED / "mrclam7"
     if not data.is_dir():
+        print(f"[paper] mrclam: skipped, {data} not found (the shared MRCLAM data)", flush=True)
         return None
     log = out / "work" / "mrclam_log"
     run = out / "work" / "mrclam_run"
@@ -540,6 +541,20 @@ def _tuned_rows() -> list[dict]:
     ]
 
 
+SINGLE_STEPS = ("fig2", "fig3", "uncertainty", "fig5", "mrclam")
+
+
+def single_steps(out: Path, seed: int) -> dict:
+    """The steps of one mission each, by their key in paper.json."""
+    return {
+        "fig2": lambda: single("no_loop", seed, False, out, "fig2_no_loop"),
+        "fig3": lambda: single("one_loop", seed, False, out, "fig3_one_loop"),
+        "uncertainty": lambda: uncertainty("one_loop", seed, out),
+        "fig5": lambda: single("three_loops", seed, True, out, "fig5_three_loops"),
+        "mrclam": lambda: mrclam(out),
+    }
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--size", choices=tuple(SIZES), default="demo")
@@ -552,8 +567,32 @@ def main(argv=None) -> None:
         help="no runs: write OUT/paper.json's results into README.md and experiments/README.md "
         "(a full-size run into the default OUT does this when it finishes)",
     )
+    ap.add_argument(
+        "--redo",
+        nargs="+",
+        choices=SINGLE_STEPS,
+        default=None,
+        help="recompute only these single-mission steps of OUT/paper.json (e.g. after a "
+        "default changed), keep its other results, and write the READMEs as --readme does",
+    )
     args = ap.parse_args(argv)
     out = Path(args.out or DEFAULT_OUT)
+    if args.redo:
+        results = out / "paper.json"
+        if not results.is_file():
+            sys.exit(f"paper: {results}: no results to redo steps of (run without --redo)")
+        jax.config.update("jax_enable_x64", True)
+        res = json.loads(results.read_text())
+        for key in args.redo:
+            t = time.perf_counter()
+            res[key] = single_steps(out, args.seed)[key]()
+            print(f"[paper] {key}: {time.perf_counter() - t:.0f} s", flush=True)
+        write_text_atomic(results, json.dumps(res, indent=1))
+        report(res, out)
+        if out.resolve() == DEFAULT_OUT.resolve() and res.get("size") == "full":
+            for doc in write_readmes(res, out):
+                print(f"[paper] wrote {doc}")
+        return
     if args.readme:
         results = out / "paper.json"
         if not results.is_file():
@@ -609,13 +648,7 @@ def main(argv=None) -> None:
         # the same missions' draws with either sensors (seed + 1000)
         return monte_carlo(scenario, missions, realistic, args.seed + 1000, state=state, save=keep)
 
-    steps = [
-        ("fig2", lambda: single("no_loop", args.seed, False, out, "fig2_no_loop")),
-        ("fig3", lambda: single("one_loop", args.seed, False, out, "fig3_one_loop")),
-        ("uncertainty", lambda: uncertainty("one_loop", args.seed, out)),
-        ("fig5", lambda: single("three_loops", args.seed, True, out, "fig5_three_loops")),
-        ("mrclam", lambda: mrclam(out)),
-    ]
+    steps = list(single_steps(out, args.seed).items())
     steps += [(mc_key(sc, False), partial(mc, sc)) for sc in size["scenarios"]]
     steps += [(mc_key(sc, True), partial(mc, sc, True)) for sc in size["realistic"]]
     for key, fn in steps:

@@ -438,7 +438,15 @@ def main(argv=None) -> None:
     ap.add_argument("--fit-seconds", type=float, default=200.0, help="MRCLAM fit excerpt")
     ap.add_argument("--refit", action="store_true", help="fit the noise again")
     ap.add_argument("--only", choices=("mrclam", "stpere"), default=None)
+    ap.add_argument(
+        "--readme",
+        action="store_true",
+        help="no runs: write real_data.json's tables into README.md (a full run does this)",
+    )
     args = ap.parse_args(argv)
+    if args.readme:
+        write_tables(json.loads((RESULTS / "real_data.json").read_text()))
+        return
     work = Path(args.work)
     for part in ("mrclam", "stpere"):
         (work / part).mkdir(parents=True, exist_ok=True)
@@ -457,9 +465,17 @@ def main(argv=None) -> None:
     if args.only in (None, "stpere"):
         res = save("stpere", stpere(work / "stpere", args.refit))
     if "mrclam" in res and "stpere" in res:
-        md = table(res)
-        (RESULTS / "real_data.md").write_text(md + "\n")
-        print(md)
+        print(write_tables(res))
+
+
+def write_tables(res: dict) -> str:
+    """The tables into real_data.md and between the README's ``<!-- real_data -->`` markers,
+    so that no table there predates the code that made it."""
+    md = table(res)
+    io.write_text_atomic(RESULTS / "real_data.md", md + "\n")
+    if io.replace_marked_block(ROOT / "README.md", "real_data", md):
+        print(f"[real_data] wrote {ROOT / 'README.md'}", flush=True)
+    return md
 
 
 if __name__ == "__main__":
