@@ -725,7 +725,7 @@ def _warnings(report: dict) -> list[str]:
 
 
 def cmd_run(args) -> int:
-    from jaxslam import io, runner
+    from jaxslam import io
 
     cfg = config_mod.load(args.config)
     logs = [io.read_log(p) for p in args.logs]
@@ -742,6 +742,26 @@ def cmd_run(args) -> int:
                     f"{Path(p) / 'sonar.csv'}: association 'known' needs a landmark_id column"
                 )
     out = Path(args.out)
+    with _removed_if_left_empty(out):
+        return _run_into(args, cfg, logs, names, out)
+
+
+@contextmanager
+def _removed_if_left_empty(folder: Path):
+    """An output folder this command creates is removed again if the command fails before
+    writing anything into it: an error leaves no trace."""
+    existed = folder.exists()
+    try:
+        yield
+    except BaseException:
+        if not existed and folder.is_dir() and not any(folder.iterdir()):
+            folder.rmdir()
+        raise
+
+
+def _run_into(args, cfg: dict, logs: list, names: list[str], out: Path) -> int:
+    from jaxslam import runner
+
     for name in names:  # before the (possibly long) run, not after
         check_target(out / name, "report.json", "jaxslam run output")
         check_same_config(out / name, "report.json", {"config": cfg}, args.force)

@@ -126,6 +126,16 @@ def run(capsys, log_dir: Path, out: Path, config: Path):
     return rc, cap.out, cap.err
 
 
+def completed(rc: int, out_dir: Path) -> bool:
+    """The run finished and wrote its outputs: exit 0, or exit 3 when (and only when) returns
+    were lost to a full map (the tiny filter has 4 landmark slots; issue 18 item 11)."""
+    if rc == cli.EXIT_MAP_FULL:
+        report = strict_json((out_dir / "report.json").read_text())
+        assert report["counts"]["landmark_overflow"] > 0
+        return True
+    return rc == 0
+
+
 def assert_one_line_error(rc, err, *fragments):
     assert rc == 2, err
     lines = err.strip().splitlines()
@@ -154,7 +164,7 @@ def check_config(capsys, base: Path, cfg_path: Path, text_or_bytes) -> None:
     before = snapshot(out)
     names = sorted(p.name for p in base.iterdir())
     rc, _, err = run(capsys, base / "log", out, cfg_path)
-    if rc == 0:
+    if rc in (0, cli.EXIT_MAP_FULL) and completed(rc, out / "tiny"):
         assert err.strip() == "" or "Traceback" not in err
         assert_good_output(out / "tiny")
     else:
@@ -293,7 +303,7 @@ def valid_configs(draw):
 def test_valid_configs_run_with_finite_outputs(base, capsys, cfg):
     (base / "v.json").write_text(json.dumps(cfg))
     rc, _, err = run(capsys, base / "log", base / "out", base / "v.json")
-    assert rc == 0, err
+    assert completed(rc, base / "out" / "tiny"), err
     assert_good_output(base / "out" / "tiny")
 
 
@@ -360,7 +370,7 @@ def run_log(capsys, base: Path, name: str, log: MissionLog, expect_rc: int = 0):
     out = base / f"out_{name}"
     rc, stdout, err = run(capsys, base / name, out, base / "cfg.json")
     if expect_rc == 0:
-        assert rc == 0, err
+        assert completed(rc, out / "tiny"), err
         # the warnings: on stderr, stdout has the results only (issue 18 item 9)
         return assert_good_output(out / "tiny"), err, out / "tiny"
     assert_one_line_error(rc, err)
@@ -423,16 +433,21 @@ def test_readings_long_before_the_imu_are_skipped_and_counted(base, capsys):
     near = np.array([T0 - 0.05])  # within one step: applied at step 1
     pre = np.concatenate([early, near])
     k = len(pre)
+    # the stale readings are absurd (9 m/s, 2 rad); the one within a step is a sane copy of
+    # the first real reading (it is applied, and no outlier gate is on by default)
+    e = len(early)
     changed = copy_log(
         log,
         compass={
             "t": np.concatenate([pre, log.compass["t"]]),
-            "heading": np.concatenate([np.full(k, 2.0), log.compass["heading"]]),
+            "heading": np.concatenate(
+                [np.full(e, 2.0), log.compass["heading"][:1], log.compass["heading"]]
+            ),
         },
         dvl={
             "t": np.concatenate([pre, log.dvl["t"]]),
-            "vx": np.concatenate([np.full(k, 9.0), log.dvl["vx"]]),
-            "vy": np.concatenate([np.zeros(k), log.dvl["vy"]]),
+            "vx": np.concatenate([np.full(e, 9.0), log.dvl["vx"][:1], log.dvl["vx"]]),
+            "vy": np.concatenate([np.zeros(e), log.dvl["vy"][:1], log.dvl["vy"]]),
         },
         sonar={
             "t": np.concatenate([pre, log.sonar["t"]]),
@@ -453,11 +468,22 @@ def test_readings_long_before_the_imu_are_skipped_and_counted(base, capsys):
     assert f"sonar: {k} readings before the first IMU sample ({len(early)} of them" in stdout
     status = [r.split(",")[-1] for r in (out / "associations.csv").read_text().splitlines()[1:]]
     assert status.count("before_imu") == len(early) and len(status) == len(changed.sonar["t"])
+
     # Dead reckoning is unaffected by the stale 9 m/s DVL readings and heading 2 rad.
     # (against a run of its own: base / "out" is rewritten by the random-config tests)
-    base_report, _, _ = run_log(capsys, base, "plain", tiny_log())
+    # The same log with only the reading within a step: equal to rounding.
+    def near_only(table):
+        return {k: np.delete(v, np.arange(e)) for k, v in table.items()}
+
+    plain = copy_log(
+        log,
+        compass=near_only(changed.compass),
+        dvl=near_only(changed.dvl),
+        sonar=near_only(changed.sonar),
+    )
+    base_report, _, _ = run_log(capsys, base, "plain", plain)
     assert report["dead_reckoning"]["ate_rmse"] == pytest.approx(
-        base_report["dead_reckoning"]["ate_rmse"], rel=0.05
+        base_report["dead_reckoning"]["ate_rmse"], rel=1e-9
     )
 
 

@@ -11,7 +11,8 @@ import pytest
 from jaxslam import cli, config, io, runner
 from tests.test_hostile import tiny_log
 
-SMALL = {"filter": {"n_max": 4, "m_max": 2}}  # as tests/test_hostile.py: compiled once
+# room for the 30 s log's landmarks: a full map would end the run with exit 3 (item 11)
+SMALL = {"filter": {"n_max": 32, "m_max": 2}}
 
 
 @pytest.fixture(scope="module")
@@ -136,9 +137,7 @@ def test_issue18_warnings_go_to_stderr_and_stdout_has_only_results(first_run, lo
 def test_issue18_version_option_prints_the_version(capsys):
     import jaxslam
 
-    with pytest.raises(SystemExit) as e:
-        cli.main(["--version"])
-    assert e.value.code == 0
+    assert cli.main(["--version"]) == 0
     assert capsys.readouterr().out.strip() == f"jaxslam {jaxslam.__version__}"
 
 

@@ -60,6 +60,8 @@ def _library_defaults() -> dict[tuple[str, str], list]:
         "anchor_spacing": ("detector", "anchor_spacing"),
         "tol": ("detector", "tol"),
         "jacobians": ("filter", "jacobians"),
+        "max_nodes": ("association", "max_nodes"),  # static keywords (issue 18 item 2)
+        "nav_gate_streak": ("association", "nav_gate_streak"),
     }
     for fn in functions:
         for k, v in _keyword_defaults(fn).items():

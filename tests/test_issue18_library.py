@@ -121,8 +121,9 @@ def test_item19_probability_that_rounds_to_zero_and_legal_edges():
         cfg = config_mod.merge(_probs(dtype, nav_gate_prob=1))
         assert cfg["association"]["nav_gate_prob"] == 1.0
     params = config_mod.filter_params(config_mod.merge(_probs("float32")))
-    for key in ("gate_prob", "new_landmark_prob", "nav_gate_prob"):
+    for key in ("gate_prob", "new_landmark_prob"):
         assert 0 < float(getattr(params, key)) < 1
+    assert 0 < float(params.nav_gate_prob) <= 1  # 1: the gate off, the default
 
 
 # ---------------------------------------------------------------------------------------------
