@@ -55,6 +55,7 @@ from jaxslam import config as config_mod  # noqa: E402
 from jaxslam import filter as filt  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
 from jaxslam.io import replace_marked_block, write_text_atomic  # noqa: E402
+from jaxslam.progress import Progress  # noqa: E402
 from tuning.problem import auto_n_max  # noqa: E402
 
 SIZES = {
@@ -310,7 +311,6 @@ def monte_carlo(
             state["counts"][v] = [int(a + b) for a, b in total]
             state["detections"][v] += int(sum(detections[v]))
         state["next"] = int(idx[-1] + 1)
-        print(f"[paper] monte_carlo {scenario}: {state['next']}/{missions} missions", flush=True)
         if save is not None:
             save(state)
     return {
@@ -544,12 +544,24 @@ def _tuned_rows() -> list[dict]:
 SINGLE_STEPS = ("fig2", "fig3", "uncertainty", "fig5", "mrclam")
 
 
+def with_progress(label: str, fn):
+    """``fn()`` under a progress line (a bar on a terminal; plain lines every few seconds
+    otherwise, also while a compile or a long filter call blocks)."""
+    with Progress(1, label=f"[paper] {label}", unit="mission") as bar:
+        bar.phase("simulating and filtering")
+        result = fn()
+        bar.update(1)
+    return result
+
+
 def single_steps(out: Path, seed: int) -> dict:
     """The steps of one mission each, by their key in paper.json."""
     return {
         "fig2": lambda: single("no_loop", seed, False, out, "fig2_no_loop"),
         "fig3": lambda: single("one_loop", seed, False, out, "fig3_one_loop"),
-        "uncertainty": lambda: uncertainty("one_loop", seed, out),
+        "uncertainty": lambda: with_progress(
+            "uncertainty", lambda: uncertainty("one_loop", seed, out)
+        ),
         "fig5": lambda: single("three_loops", seed, True, out, "fig5_three_loops"),
         "mrclam": lambda: mrclam(out),
     }
@@ -640,13 +652,19 @@ def main(argv=None) -> None:
     def mc(scenario: str, realistic: bool = False) -> dict:
         key = mc_key(scenario, realistic)
 
+        bar = Progress(missions, label=f"[paper] {key}", unit="missions")
+
         def keep(state):
             progress["partial"][key] = state
             save()
+            bar.update(state["next"])
 
         state = progress["partial"].get(key)
-        # the same missions' draws with either sensors (seed + 1000)
-        return monte_carlo(scenario, missions, realistic, args.seed + 1000, state=state, save=keep)
+        with bar:
+            bar.phase("simulating and filtering")
+            # the same missions' draws with either sensors (seed + 1000)
+            seed = args.seed + 1000
+            return monte_carlo(scenario, missions, realistic, seed, state=state, save=keep)
 
     steps = list(single_steps(out, args.seed).items())
     steps += [(mc_key(sc, False), partial(mc, sc)) for sc in size["scenarios"]]
