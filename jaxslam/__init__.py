@@ -63,30 +63,5 @@ def __dir__():
     return sorted(set(globals()) | set(__all__))
 
 
-__all__ = [
-    "RESULTS",
-    "Belief",
-    "Counters",
-    "FilterParams",
-    "NoiseParams",
-    "StepInputs",
-    "StepOutputs",
-    "association",
-    "default_noise",
-    "default_params",
-    "gated_step",
-    "grid",
-    "init_belief",
-    "io",
-    "loop_closure",
-    "metrics",
-    "models",
-    "no_sonar",
-    "predict",
-    "run_filter",
-    "sim",
-    "step",
-    "update_nav",
-    "update_sonar",
-]
+__all__ = [*_FROM_FILTER, *_SUBMODULES]
 __version__ = "0.1.0"
