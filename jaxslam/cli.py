@@ -635,7 +635,7 @@ def nis_consistency(o) -> dict:
     """Per sensor, the innovations' NIS per degree of freedom over the run, with the 95 %
     chi-square interval a consistent filter would give: far outside it, the noise settings do
     not describe the sensor (too small above, too large below)."""
-    from jaxslam.montecarlo import chi2_ppf
+    from jaxslam.montecarlo import nis_per_dof
 
     out = {}
     for name, nis, dof in (
@@ -647,11 +647,8 @@ def nis_consistency(o) -> dict:
         if d == 0:
             continue
         total = float(np.sum(np.where(np.asarray(dof) > 0, nis, 0.0)))
-        out[name] = {
-            "nis_per_dof": total / d,
-            "dof": int(d),
-            "bounds_95": [chi2_ppf(0.025, d) / d, chi2_ppf(0.975, d) / d],
-        }
+        per_dof, bounds = nis_per_dof(total, d)
+        out[name] = {"nis_per_dof": per_dof, "dof": int(d), "bounds_95": bounds}
     return out
 
 

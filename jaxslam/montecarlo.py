@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxslam import batching, loop_closure, models, outputs, sim
+from jaxslam import batching, loop_closure, memory, models, outputs, sim
 from jaxslam import filter as filt
 from jaxslam.association import Assoc
 from jaxslam.defaults import DETECTOR as _D
@@ -401,9 +401,8 @@ def bytes_per_mission(scenario: str, config: sim.SimConfig, n_max: int, itemsize
     """A conservative estimate of the working memory of one mission in a chunk."""
     steps = sim.path_of(scenario, config).control
     t = steps.shape[0]
-    n = 5 + 2 * n_max
     landmarks = sim.n_landmarks(scenario, config)
-    filter_state = 8 * n * n  # covariance, its update and the select copies under vmap
+    filter_state = memory.filter_bytes(n_max, 1)  # covariance, its update, the select copies
     inputs = t * (3 * config.m_max + 12)  # simulated inputs of the whole mission
     sim_block = sim._STEP_BLOCK * (landmarks + config.clutter_slots) * 16
     outputs = t * 12
@@ -797,17 +796,22 @@ def summarize(result: MonteCarloResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95))
         ("nis_compass", s.nis_compass, s.dof_compass),
         ("nis_dvl", s.nis_dvl, s.dof_dvl),
     ):
-        has = dof > 0
-        total_dof = float(np.sum(dof))
+        per_dof, bounds = nis_per_dof(float(np.sum(nis)), float(np.sum(dof)))
         out[name] = {
-            "per_dof_overall": float(np.sum(nis) / max(total_dof, 1.0)),
-            "bounds_95_overall": [
-                chi2_ppf(0.025, total_dof) / total_dof if total_dof else None,
-                chi2_ppf(0.975, total_dof) / total_dof if total_dof else None,
-            ],
-            "steps_with_updates": int(np.sum(has)),
+            "per_dof_overall": per_dof,
+            "bounds_95_overall": bounds,
+            "steps_with_updates": int(np.sum(dof > 0)),
         }
     return out
+
+
+def nis_per_dof(total_nis: float, total_dof: float) -> tuple[float, list]:
+    """NIS summed over a run per degree of freedom, and the 95 % chi-square interval of that
+    ratio for a consistent filter (``[None, None]`` without any dof)."""
+    per_dof = total_nis / max(total_dof, 1.0)
+    if not total_dof:
+        return per_dof, [None, None]
+    return per_dof, [chi2_ppf(0.025, total_dof) / total_dof, chi2_ppf(0.975, total_dof) / total_dof]
 
 
 def nees_bounds_series(result: MonteCarloResult) -> tuple[np.ndarray, float, float]:

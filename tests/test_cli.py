@@ -72,17 +72,21 @@ def test_item10_run_folders_follow_the_umask(run_dir):
         assert stat.S_IMODE(folder.stat().st_mode) == 0o777 & ~umask, folder
 
 
+# the files `jaxslam run` writes for every log
+OUTPUTS = (
+    "trajectory.tum",
+    "trajectory_cov.csv",
+    "map.csv",
+    "loops.csv",
+    "associations.csv",
+    "report.json",
+    "figure.png",
+)
+
+
 def test_run_writes_every_output_with_the_logs_own_time_stamps(run_dir):
     log_dir, out = run_dir
-    for name in (
-        "trajectory.tum",
-        "trajectory_cov.csv",
-        "map.csv",
-        "loops.csv",
-        "associations.csv",
-        "report.json",
-        "figure.png",
-    ):
+    for name in OUTPUTS:
         assert (out / name).stat().st_size > 0, name
     log = io.read_log(log_dir)
     tum = np.loadtxt(out / "trajectory.tum")

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from jaxslam import cli, io, sim
+from tests.test_cli import OUTPUTS
 
 
 def _subparsers(parser: argparse.ArgumentParser, prefix=()):
@@ -161,17 +162,6 @@ def test_unknown_noise_key_error_lists_the_long_names_too():
     assert "comment" in message and "\n" not in message
     with pytest.raises(config_mod.ConfigError, match="comment"):
         config_mod.merge({"filtr": {}})
-
-
-OUTPUTS = (
-    "trajectory.tum",
-    "trajectory_cov.csv",
-    "map.csv",
-    "loops.csv",
-    "associations.csv",
-    "report.json",
-    "figure.png",
-)
 
 
 # issue 18 item 11

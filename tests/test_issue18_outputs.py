@@ -18,6 +18,7 @@ import pytest
 
 from jaxslam import cli, io
 from tests.test_io import random_log
+from tests.test_paper import _paper
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_MC = {"sim": {"max_duration": 20.0}, "filter": {"n_max": 16}}
@@ -241,16 +242,6 @@ def test_item27_tune_refuses_to_discard_saved_work(tmp_path, monkeypatch, capsys
     rc = cli.main(["tune", "--scenario", "one_loop", "--out", str(tmp_path / "tuned.json")])
     _one_line_error(capsys, rc, "tuned.json.work", "--resume")
     assert (work / "state.json").read_text() == '{"round": 7}'
-
-
-def _paper():
-    import importlib.util
-
-    sys.path.insert(0, str(ROOT / "experiments"))
-    spec = importlib.util.spec_from_file_location("paper", ROOT / "experiments" / "paper.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 # issue 18 item 27
