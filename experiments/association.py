@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 
 from jaxslam import montecarlo, sim  # noqa: E402
 from jaxslam.association import associate, gate  # noqa: E402
-from jaxslam.filter import default_params  # noqa: E402
+from jaxslam.ekf import default_params  # noqa: E402
 
 METHODS = ("nn", "icnn", "jcbb")
 CLUTTER_PER_STEP = (0.0, 0.03, 0.1)

@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from experiments.peers import batched_reference, dense_ekf_slam, dynamax_ekf  # noqa: E402
 from jaxslam import batching  # noqa: E402
-from jaxslam.filter import StepInputs, default_params, init_belief, run_filter  # noqa: E402
+from jaxslam.ekf import StepInputs, default_params, init_belief, run_filter  # noqa: E402
 from tests.reference_ekf import run_reference  # noqa: E402
 
 M = 4

@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from jaxslam import montecarlo, outputs, sim  # noqa: E402
-from jaxslam.filter import default_params  # noqa: E402
+from jaxslam.ekf import default_params  # noqa: E402
 from jaxslam.io import replace_marked_block, write_text_atomic  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results"

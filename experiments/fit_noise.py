@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from jaxslam import config as config_mod  # noqa: E402
-from jaxslam import sim  # noqa: E402
+from jaxslam import pipeline, sim  # noqa: E402
 from tuning import noise as noise_mod  # noqa: E402
 from tuning.problem import auto_n_max  # noqa: E402
 
@@ -65,7 +65,7 @@ def main(argv=None) -> None:
     jax.config.update("jax_enable_x64", True)
     sc = sim.SimConfig(max_duration=args.duration, landmark_spacing=args.landmark_spacing)
     logs = [
-        sim.mission_to_log(
+        pipeline.mission_to_log(
             sim.simulate_jit(jax.random.key(args.seed + i), args.scenario, sc),
             args.scenario,
             args.seed + i,

@@ -5,7 +5,7 @@
 
 In ``monitor`` mode (the default) the filter fuses every association and loops are reported
 from its outputs; in ``gate`` mode a re-observation of a landmark first seen more than dt2 ago
-is fused only at a detected loop and for dt3 seconds after it (jaxslam.filter.gated_step).
+is fused only at a detected loop and for dt3 seconds after it (jaxslam.ekf.gated_step).
 Monte-Carlo missions (jaxslam.montecarlo, ICNN, tentative landmarks) at two clutter rates:
 ATE, final error, wrong pairings, association precision, loops detected, NEES.
 
@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from jaxslam import loop_closure, montecarlo, sim  # noqa: E402
-from jaxslam.filter import default_params  # noqa: E402
+from jaxslam.ekf import default_params  # noqa: E402
 
 
 def run(missions: int, seed: int, scenarios: tuple[str, ...]) -> list[dict]:

@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from jaxslam import batching, sim  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
-from jaxslam.filter import default_params, init_belief, run_filter  # noqa: E402
+from jaxslam.ekf import default_params, init_belief, run_filter  # noqa: E402
 
 SCENARIOS = ("one_loop", "three_loops", "lawnmower", "figure_eight")
 FRACTIONS = np.array([0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05])

@@ -4,7 +4,7 @@ oracle, per scenario, nominal and realistic sensors.
     python experiments/loops.py                    # 100 missions per scenario and sensor set
     python experiments/loops.py --missions 10      # a quick look
 
-For every mission: simulate (jaxslam.sim), filter once (jaxslam.filter, ICNN association,
+For every mission: simulate (jaxslam.sim), filter once (jaxslam.ekf, ICNN association,
 tentative landmarks), then score every detector variant on the filter's per-step outputs
 (the filter is not re-run per variant) against the simulator's true loop events
 (event-based, tol 15 s):
@@ -36,8 +36,8 @@ sys.path.insert(0, str(ROOT))
 
 from jaxslam import batching, outputs, runner, sim  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
-from jaxslam.association import Assoc  # noqa: E402
-from jaxslam.filter import default_params, init_belief  # noqa: E402
+from jaxslam.contracts import Assoc  # noqa: E402
+from jaxslam.ekf import default_params, init_belief  # noqa: E402
 from jaxslam.io import write_text_atomic  # noqa: E402
 from tuning.problem import auto_n_max  # noqa: E402
 

@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from jaxslam import filter as filt  # noqa: E402
+from jaxslam import ekf  # noqa: E402
 from jaxslam.io import write_text_atomic  # noqa: E402
 
 RESULTS = ROOT / "experiments" / "results"
@@ -47,7 +47,7 @@ def landmark_field(seed: int) -> np.ndarray:
 
 def chunk_inputs(
     k0: int, steps: int, landmarks: np.ndarray, rng
-) -> tuple[filt.StepInputs, np.ndarray]:
+) -> tuple[ekf.StepInputs, np.ndarray]:
     """Steps ``k0 .. k0 + steps - 1`` of the circling mission: (inputs, true [x, y, phi])."""
     k = np.arange(k0, k0 + steps) + 1  # pose after step k
     phi = YAW_RATE * DT * k
@@ -77,7 +77,7 @@ def chunk_inputs(
     r = np.take_along_axis(rng_true, order, axis=1) + SIGMA["r"] * rng.standard_normal((steps, M))
     b = np.take_along_axis(bearing_true, order, axis=1)
     b = np.angle(np.exp(1j * (b + SIGMA["b"] * rng.standard_normal((steps, M)))))
-    inputs = filt.StepInputs(
+    inputs = ekf.StepInputs(
         dt=np.full(steps, DT),
         control=control,
         compass=compass,
@@ -109,12 +109,12 @@ def covariance_health(belief) -> dict:
 def run(steps: int, chunk: int, seed: int) -> dict:
     landmarks = landmark_field(seed)
     rng = np.random.default_rng(seed + 1)
-    params = filt.default_params(jnp.float64)._replace(tentative_window=jnp.asarray(0.0))
+    params = ekf.default_params(jnp.float64)._replace(tentative_window=jnp.asarray(0.0))
     std0 = np.array([0.1, 0.1, 0.01, 0.05, 0.05])
     pose0 = np.array([0.0, 0.0, 0.0, SPEED, 0.0])
     beliefs = {
-        "float64": filt.init_belief(pose0, std0, N_LANDMARKS, jnp.float64),
-        "float32": filt.init_belief(pose0, std0, N_LANDMARKS, jnp.float32),
+        "float64": ekf.init_belief(pose0, std0, N_LANDMARKS, jnp.float64),
+        "float32": ekf.init_belief(pose0, std0, N_LANDMARKS, jnp.float32),
     }
     rows = []
     seconds = {"float64": 0.0, "float32": 0.0}
@@ -125,7 +125,7 @@ def run(steps: int, chunk: int, seed: int) -> dict:
         poses, covs, finite = {}, {}, {}
         for name, b in beliefs.items():
             t0 = time.perf_counter()
-            final, out = filt.run_filter(params, b, inputs, association="known")
+            final, out = ekf.run_filter(params, b, inputs, association="known")
             jax.block_until_ready(out)
             seconds[name] += time.perf_counter() - t0
             beliefs[name] = final

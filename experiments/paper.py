@@ -50,9 +50,8 @@ sys.path.insert(0, str(ROOT / "experiments"))
 from loops import THRESHOLDS, rates, score_variants  # noqa: E402
 from real_data import jaxslam  # noqa: E402
 
-from jaxslam import batching, outputs, runner, sim  # noqa: E402
+from jaxslam import batching, ekf, outputs, runner, sim  # noqa: E402
 from jaxslam import config as config_mod  # noqa: E402
-from jaxslam import filter as filt  # noqa: E402
 from jaxslam import loop_closure as lc  # noqa: E402
 from jaxslam.io import replace_marked_block, write_text_atomic  # noqa: E402
 from jaxslam.progress import Progress  # noqa: E402
@@ -144,19 +143,19 @@ def uncertainty(scenario: str, seed: int, out: Path) -> dict:
     sc = sim.SimConfig()
     mission = sim.simulate_jit(jax.random.key(seed), scenario, sc)
     n_max = auto_n_max(scenario, sc)
-    b0 = filt.init_belief(mission.initial_pose, jnp.asarray(INITIAL_STD), n_max)
+    b0 = ekf.init_belief(mission.initial_pose, jnp.asarray(INITIAL_STD), n_max)
 
     @jax.jit
     def run(b0, inputs):
         def body(b, inp):
-            b, o = filt.step(
+            b, o = ekf.step(
                 params,
                 b,
                 inp,
                 association=cfg["association"]["method"],
                 **config_mod.static_settings(cfg),
             )
-            d = jnp.diagonal(b.cov)[filt.models.POSE_DIM :].reshape(-1, 2).sum(-1)
+            d = jnp.diagonal(b.cov)[ekf.models.POSE_DIM :].reshape(-1, 2).sum(-1)
             return b, (o, jnp.where(b.active, d, jnp.nan))
 
         return jax.lax.scan(body, b0, inputs)
@@ -264,7 +263,7 @@ def monte_carlo(
     settings = detector_settings(cfg)
 
     def ignore_old(b, inp):
-        return filt.run_filter(
+        return ekf.run_filter(
             params, b, inp, association="icnn", loop_gate=gate, **config_mod.static_settings(cfg)
         )
 
@@ -281,11 +280,11 @@ def monte_carlo(
         idx = np.arange(first, min(missions, first + chunk))
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
         batch = sim.simulate_batch(keys, scenario, sc)
-        b0 = jax.vmap(lambda p: filt.init_belief(p, std, n_max))(batch.initial_pose)
+        b0 = jax.vmap(lambda p: ekf.init_belief(p, std, n_max))(batch.initial_pose)
         t0 = time.perf_counter()
         _, out = runner.run_batch(params, b0, batch.inputs, "icnn", mode)
-        dr0 = jax.vmap(lambda p: filt.init_belief(p, std, 1))(batch.initial_pose)
-        _, dr = runner.run_batch(params, dr0, filt.no_sonar(batch.inputs), "icnn", "vmap")
+        dr0 = jax.vmap(lambda p: ekf.init_belief(p, std, 1))(batch.initial_pose)
+        _, dr = runner.run_batch(params, dr0, ekf.no_sonar(batch.inputs), "icnn", "vmap")
         _, ign = ignore_old_batch(b0, batch.inputs)
         state["seconds"] += time.perf_counter() - t0
         truth = np.asarray(batch.true_pose)[..., :2]

@@ -45,7 +45,7 @@ _FROM_FILTER = (
 
 def __getattr__(name: str):
     if name in _FROM_FILTER:
-        value = getattr(_importlib.import_module("jaxslam.filter"), name)
+        value = getattr(_importlib.import_module("jaxslam.ekf"), name)
     elif not name.startswith("__"):
         try:
             value = _importlib.import_module(f"{__name__}.{name}")

@@ -32,7 +32,6 @@ rejected (so clutter near the map does not spawn duplicates).
 
 from __future__ import annotations
 
-from enum import IntEnum
 from typing import NamedTuple
 
 import jax
@@ -40,20 +39,10 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxslam import models
+from jaxslam.contracts import Assoc
 
 METHODS = ("nn", "icnn", "jcbb", "known")
 MAX_CANDIDATES = 8  # nearest compatible landmarks a return considers in JCBB
-
-
-class Assoc(IntEnum):
-    """What happened to a sonar return slot in one step."""
-
-    NONE = 0  # empty slot (no return)
-    FUSED = 1  # fused with an existing landmark
-    NEW = 2  # started a new landmark
-    REJECTED = 3  # ambiguous (between the gates), clutter or duplicate (known mode)
-    MAP_FULL = 4  # would start a landmark but all N_max slots are used (the map is full)
-    INVALID = 5  # non-finite or non-positive reading, skipped
 
 
 class Gating(NamedTuple):

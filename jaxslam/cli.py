@@ -30,7 +30,7 @@ import numpy as np
 from jaxslam import config as config_mod
 from jaxslam import outputs
 from jaxslam.argtypes import SEED, HelpFormatter, Parser, count, finite_float
-from jaxslam.association import Assoc
+from jaxslam.contracts import Assoc
 from jaxslam.io import LogFormatError
 
 # `jaxslam run` exit status when sonar returns were lost because the map was full (all
@@ -219,7 +219,7 @@ def _enable_x64(cfg: dict) -> None:
 def cmd_simulate(args) -> None:
     import jax
 
-    from jaxslam import io, sim
+    from jaxslam import io, pipeline, sim
 
     cfg = config_mod.load(args.config)
     out = Path(args.out)
@@ -228,7 +228,7 @@ def cmd_simulate(args) -> None:
     jax.config.update("jax_enable_x64", True)  # logs are float64 text
     sc = config_mod.sim_config(cfg, realistic=args.realistic or cfg["sim"]["realistic"])
     mission = sim.simulate_jit(jax.random.key(args.seed), args.scenario, sc)
-    log = sim.mission_to_log(mission, args.scenario, args.seed, sc)
+    log = pipeline.mission_to_log(mission, args.scenario, args.seed, sc)
     io.write_log(out, log, overwrite=True, marker="jaxslam simulate")
     n_ret = len(log.sonar["t"])
     print(
@@ -312,7 +312,7 @@ def write_result(out_dir: Path, result, cfg: dict) -> dict:
     log, info, o, fin = result.log, result.info, result.outputs, result.final
     t = np.concatenate([[info.t0], info.t])
     from jaxslam import grid
-    from jaxslam.filter import is_tentative
+    from jaxslam.ekf import is_tentative
     from jaxslam.runner import initial_state
 
     pose0, std0 = initial_state(log, cfg)

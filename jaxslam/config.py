@@ -59,7 +59,7 @@ import numpy as np
 
 from jaxslam import defaults as _defaults
 from jaxslam.association import METHODS
-from jaxslam.filter import JACOBIANS, FilterParams, NoiseParams
+from jaxslam.ekf import JACOBIANS, FilterParams, NoiseParams
 from jaxslam.loop_closure import ANCHORS, DetectorParams
 from jaxslam.sim import SimConfig
 
@@ -388,7 +388,7 @@ def filter_params(cfg: dict, dtype=None) -> FilterParams:
 
 def static_settings(cfg: dict) -> dict[str, int]:
     """The filter's static (integer) settings from a merged config, as keyword arguments of
-    :func:`jaxslam.filter.run_filter`, ``step`` and ``gated_step``: ``max_nodes`` and
+    :func:`jaxslam.ekf.run_filter`, ``step`` and ``gated_step``: ``max_nodes`` and
     ``nav_gate_streak`` (the ``association`` section). :func:`filter_params` holds the traced,
     floating ones."""
     a = cfg["association"]

@@ -33,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from jaxslam.filter import StepInputs
+from jaxslam.contracts import StepInputs, step_inputs
 from jaxslam.io import LogFormatError, MissionLog
 
 _TOL = 1e-6  # fraction of dt within which a stamp counts as lying on a grid line
@@ -202,9 +202,9 @@ def grid_log(
         dropped = nonfinite_rows = early_rows = np.zeros(0, np.int64)
     nonfinite["sonar"] = int(nonfinite_rows.size)
 
-    inputs = StepInputs(
-        dt=np.full(n, dt),
-        control=control,
+    inputs = step_inputs(
+        np.full(n, dt),
+        control,
         compass=compass[:, 0],
         compass_count=compass_count.astype(np.int32),
         dvl=dvl,
@@ -247,9 +247,9 @@ def pad_inputs(inputs: StepInputs, steps: int, m: int | None = None) -> StepInpu
         widths += [(0, 0)] * (a.ndim - len(widths))
         return np.pad(a, widths, constant_values=value)
 
-    return StepInputs(
-        dt=pad(inputs.dt),
-        control=pad(inputs.control),
+    return step_inputs(
+        pad(inputs.dt),
+        pad(inputs.control),
         compass=pad(inputs.compass),
         compass_count=pad(inputs.compass_count),
         dvl=pad(inputs.dvl),

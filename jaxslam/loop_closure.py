@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from jaxslam.association import Assoc
+from jaxslam.contracts import Assoc
 from jaxslam.defaults import DETECTOR as _D
 
 ANCHORS = ("first", "nearest")
@@ -86,7 +86,7 @@ class DetectorInputs(NamedTuple):
 
 
 def inputs_from_outputs(out) -> DetectorInputs:
-    """Detector inputs from :class:`jaxslam.filter.StepOutputs` (any leading axes)."""
+    """Detector inputs from :class:`jaxslam.ekf.StepOutputs` (any leading axes)."""
     return DetectorInputs(
         t=out.t,
         xy=out.detect_xy,

@@ -24,9 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxslam import batching, loop_closure, memory, models, outputs, sim
-from jaxslam import filter as filt
-from jaxslam.association import Assoc
+from jaxslam import batching, ekf, loop_closure, memory, models, outputs, sim
+from jaxslam.contracts import Assoc
 from jaxslam.defaults import DETECTOR as _D
 from jaxslam.io import read_npz_arrays
 
@@ -111,8 +110,8 @@ def _scored_scan(
     loop_gate=None,
     anchor=_D["anchor"],
     jacobians="standard",
-    max_nodes=filt.MAX_NODES,
-    nav_gate_streak=filt.NAV_GATE_STREAK,
+    max_nodes=ekf.MAX_NODES,
+    nav_gate_streak=ekf.NAV_GATE_STREAK,
     monitor=None,
     buffer=_D["buffer"],
     progress_every=0,
@@ -130,7 +129,7 @@ def _scored_scan(
     if loop_gate is None:
 
         def step(belief, inp):
-            return filt.step(params, belief, inp, association=association, **static)
+            return ekf.step(params, belief, inp, association=association, **static)
 
         if monitor is None:
             carry0, kernel = belief0, step
@@ -150,7 +149,7 @@ def _scored_scan(
         state0 = loop_closure.init_detector(belief0.n_max, detector_buffer, belief0.mean.dtype)
         carry0 = (belief0, state0)
         kernel = partial(
-            filt.gated_step,
+            ekf.gated_step,
             params,
             loop_gate,
             association=association,
@@ -220,8 +219,8 @@ def _one_mission(
     jacobians="standard",
     compass=True,
     initial_error=False,
-    max_nodes=filt.MAX_NODES,
-    nav_gate_streak=filt.NAV_GATE_STREAK,
+    max_nodes=ekf.MAX_NODES,
+    nav_gate_streak=ekf.NAV_GATE_STREAK,
     buffer=_D["buffer"],
     progress_every=0,
 ):
@@ -238,7 +237,7 @@ def _one_mission(
     if initial_error:  # the filter starts from a draw of N(truth, diag(std^2))
         noise = jax.random.normal(jax.random.fold_in(key, 0x1E), (5,), dtype)
         pose0 = pose0 + std * noise
-    belief0 = filt.init_belief(pose0, std, n_max, dtype)
+    belief0 = ekf.init_belief(pose0, std, n_max, dtype)
     static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
     final, ys = _scored_scan(
         params,
@@ -255,9 +254,9 @@ def _one_mission(
     )
     nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
-    dr0 = filt.init_belief(pose0, std, 1, dtype)
+    dr0 = ekf.init_belief(pose0, std, 1, dtype)
     _, dr = _scored_scan(
-        params, dr0, filt.no_sonar(inputs), mission.true_pose, association, **static
+        params, dr0, ekf.no_sonar(inputs), mission.true_pose, association, **static
     )
     dr_sq = dr[5]
     c = final.counts
@@ -347,8 +346,8 @@ def run_chunk(
     jacobians="standard",
     compass=True,
     initial_error=False,
-    max_nodes=filt.MAX_NODES,
-    nav_gate_streak=filt.NAV_GATE_STREAK,
+    max_nodes=ekf.MAX_NODES,
+    nav_gate_streak=ekf.NAV_GATE_STREAK,
     buffer=_D["buffer"],
     progress_every=0,
 ):
@@ -435,7 +434,7 @@ def mission_mesh(devices: int | None = None) -> Mesh:
 
 
 def run_montecarlo(
-    params: filt.FilterParams,
+    params: ekf.FilterParams,
     scenario: str,
     missions: int,
     *,
@@ -455,8 +454,8 @@ def run_montecarlo(
     compass: bool = True,
     initial_error: bool = False,
     checkpoint: str | Path | None = None,
-    max_nodes: int = filt.MAX_NODES,
-    nav_gate_streak: int = filt.NAV_GATE_STREAK,
+    max_nodes: int = ekf.MAX_NODES,
+    nav_gate_streak: int = ekf.NAV_GATE_STREAK,
     detector: loop_closure.DetectorParams | None = None,
     score_loops: bool = True,
     tol: float = 15.0,
@@ -466,11 +465,11 @@ def run_montecarlo(
     """Simulate, filter and score ``missions`` missions of ``scenario``.
 
     ``loop_gate`` runs the filter with the loop detector in gate mode
-    (:func:`jaxslam.filter.gated_step`, with ``anchor``). ``jacobians`` as in
-    :func:`jaxslam.filter.step`; ``compass=False`` drops every compass reading;
+    (:func:`jaxslam.ekf.gated_step`, with ``anchor``). ``jacobians`` as in
+    :func:`jaxslam.ekf.step`; ``compass=False`` drops every compass reading;
     ``initial_error=True`` starts each filter from a draw of ``N(true pose, initial_std^2)``
     instead of the true pose (what a consistency test assumes of the prior). ``max_nodes``
-    and ``nav_gate_streak``: the filter's static settings (see :func:`jaxslam.filter.step`).
+    and ``nav_gate_streak``: the filter's static settings (see :func:`jaxslam.ekf.step`).
 
     Loop detection is scored per mission (``loop_*`` columns) against the simulator's true
     loop events with tolerance ``tol`` [s]: the detector of gate mode, or else the five rules

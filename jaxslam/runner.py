@@ -13,7 +13,7 @@ import numpy as np
 
 from jaxslam import batching, grid
 from jaxslam import config as config_mod
-from jaxslam.filter import (
+from jaxslam.ekf import (
     MAX_NODES,
     NAV_GATE_STREAK,
     Belief,

@@ -24,8 +24,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from jaxslam import models
-from jaxslam.filter import StepInputs
-from jaxslam.io import MissionLog
+from jaxslam.contracts import StepInputs, step_inputs
 
 # Segments: ("straight", length_m) or ("turn", angle_deg (ccw positive), radius_m).
 _SCENARIOS: dict[str, tuple] = {
@@ -200,7 +199,7 @@ class SimConfig:
         return dataclasses.replace(self, **kw)
 
 
-class Path(NamedTuple):
+class TruePath(NamedTuple):
     """A deterministic true path on the grid (numpy)."""
 
     t: np.ndarray  # (T+1,)
@@ -209,7 +208,7 @@ class Path(NamedTuple):
     path_length: np.ndarray  # (T+1,) cumulative distance travelled
 
 
-def path_of(name: str, config: SimConfig) -> Path:
+def path_of(name: str, config: SimConfig) -> TruePath:
     """The true path of ``name`` under ``config`` (cut to ``config.max_duration``)."""
     return scenario_path(name, config.dt, config.speed, config.start_speed, config.max_duration)
 
@@ -221,7 +220,7 @@ def scenario_path(
     speed: float = 1.5,
     start_speed: float = 0.5,
     max_duration: float | None = None,
-) -> Path:
+) -> TruePath:
     """Integrate eq. (2) (noise-free) along the scenario's segments."""
     if name not in _SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
@@ -249,7 +248,7 @@ def scenario_path(
         pose[k + 1] = [x + sx * c - sy * s, y + sx * s + sy * c, phi + w * dt, vx + ax * dt, vy]
     pose[:, 2] = (pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
     steps = np.linalg.norm(np.diff(pose[:, :2], axis=0), axis=1)
-    return Path(
+    return TruePath(
         t=np.arange(len(pose)) * dt,
         pose=pose,
         control=control,
@@ -381,9 +380,9 @@ def simulate(key: Array, scenario: str, config: SimConfig = SimConfig()) -> SimM
         id_all = jnp.concatenate([jnp.arange(n_lm), jnp.full(n_clutter, -1)]).astype(jnp.int32)
         order = jnp.argsort(~ok_all, stable=True)[:m]
         n_ok = jnp.sum(ok_all)
-        return StepInputs(
-            dt=jnp.asarray(dt, dtype),
-            control=imu,
+        return step_inputs(
+            jnp.asarray(dt, dtype),
+            imu,
             compass=heading,
             compass_count=has_compass.astype(jnp.int32),
             dvl=dvl,
@@ -489,72 +488,4 @@ def mission_loop_truth(mission: SimMission, config: SimConfig = SimConfig()) -> 
         config.r_gt,
         config.l_min,
         config.loop_gap,
-    )
-
-
-# ---------------------------------------------------------------------------------------------
-# Mission logs
-
-
-def mission_to_log(
-    mission: SimMission, scenario: str, seed: int, config: SimConfig = SimConfig()
-) -> MissionLog:
-    """A simulated mission as a mission log (sensor files plus truth), on the same grid."""
-    inp = jax.tree.map(np.asarray, mission.inputs)
-    t = np.asarray(mission.t, np.float64)
-    t_imu = t - config.dt
-    pose0 = np.asarray(mission.initial_pose, np.float64)
-    truth = np.concatenate([pose0[None], np.asarray(mission.true_pose, np.float64)])
-    t_truth = np.concatenate([[0.0], t])
-    c = inp.compass_count > 0
-    d = inp.dvl_count > 0
-    k, j = np.nonzero(inp.sonar_valid)
-    lt = mission_loop_truth(mission, config)
-    lms = np.asarray(mission.landmarks, np.float64)
-    meta = {
-        "name": f"{scenario}_seed{seed}" + ("_realistic" if config.realistic else ""),
-        "initial_pose": pose0[:3].tolist(),
-        "initial_velocity": pose0[3:5].tolist(),
-        "initial_pose_std": [0.1, 0.1, math.radians(1.0)],
-        "source": "jaxslam simulate",
-        "scenario": scenario,
-        "seed": seed,
-        "sensors": {
-            "sonar_fov_deg": config.sonar_fov_deg,
-            "sonar_min_range": config.sonar_min_range,
-            "sonar_max_range": config.sonar_max_range,
-            "compass_rate": config.compass_rate,
-            "dvl_rate": config.dvl_rate,
-            "imu_rate": 1.0 / config.dt,
-        },
-        "simulator": dataclasses.asdict(config),
-    }
-    return MissionLog(
-        name=meta["name"],
-        meta=meta,
-        initial_pose=pose0[:3],
-        imu={
-            "t": t_imu,
-            "ax": inp.control[:, 0].astype(np.float64),
-            "ay": inp.control[:, 1].astype(np.float64),
-            "wz": inp.control[:, 2].astype(np.float64),
-        },
-        compass={"t": t[c], "heading": inp.compass[c].astype(np.float64)},
-        dvl={"t": t[d], "vx": inp.dvl[d, 0].astype(np.float64), "vy": inp.dvl[d, 1]},
-        sonar={
-            "t": t[k],
-            "range": inp.sonar[k, j, 0].astype(np.float64),
-            "bearing": inp.sonar[k, j, 1].astype(np.float64),
-            "landmark_id": inp.sonar_id[k, j].astype(np.int64),
-        },
-        groundtruth={
-            "t": t_truth,
-            "x": truth[:, 0],
-            "y": truth[:, 1],
-            "heading": truth[:, 2],
-            "vx": truth[:, 3],
-            "vy": truth[:, 4],
-        },
-        landmarks={"id": np.arange(lms.shape[0], dtype=np.int64), "x": lms[:, 0], "y": lms[:, 1]},
-        loops_gt={"start": lt.events[:, 0], "end": lt.events[:, 1]},
     )

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam.filter import StepInputs
+from jaxslam.ekf import StepInputs
 
 
 def random_mission(seed=0, steps=60, m=3, n_landmarks=8, dt=0.2, clutter=0.1, nav_every=2):

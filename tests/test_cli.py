@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import cli, io, sim
+from jaxslam import cli, io, pipeline, sim
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -19,7 +19,7 @@ def short_log(path: Path, seconds=120.0) -> Path:
     """A simulated one_loop log cut to its first ``seconds`` (keeps the tests quick)."""
     cfg = sim.SimConfig()
     m = sim.simulate_jit(jax.random.key(7), "one_loop", cfg)
-    log = sim.mission_to_log(m, "one_loop", 7, cfg)
+    log = pipeline.mission_to_log(m, "one_loop", 7, cfg)
 
     def cut(table):
         keep = table["t"] <= seconds
@@ -319,7 +319,7 @@ def test_run_detects_the_loop_of_a_one_loop_log_in_the_logs_own_time(tmp_path):
     log time, inside the true event, with a consistent anchor; report.json scores it."""
     cfg = sim.SimConfig()
     m = sim.simulate_jit(jax.random.key(1), "one_loop", cfg)
-    log = sim.mission_to_log(m, "one_loop", 1, cfg)
+    log = pipeline.mission_to_log(m, "one_loop", 1, cfg)
     shift = 5000.0
 
     log = derived_log(

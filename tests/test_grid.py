@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import grid, io, sim
+from jaxslam import grid, io, pipeline, sim
 from jaxslam.models import wrap_angle
 
 
@@ -100,7 +100,7 @@ def test_padding_to_common_length_is_a_no_op_step():
 def test_simulated_log_round_trip_grids_back_to_the_simulator_inputs(tmp_path):
     cfg = sim.SimConfig()
     m = sim.simulate_jit(jax.random.key(3), "no_loop", cfg)
-    log = sim.mission_to_log(m, "no_loop", 3, cfg)
+    log = pipeline.mission_to_log(m, "no_loop", 3, cfg)
     io.write_log(tmp_path / "log", log)
     inp, info = grid.grid_log(io.read_log(tmp_path / "log"), dt=cfg.dt, m_max=cfg.m_max)
     ref = jax.tree.map(np.asarray, m.inputs)

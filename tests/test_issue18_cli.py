@@ -29,7 +29,7 @@ def test_issue18_segmented_run_equals_one_scan(log_dir):
     import jax.numpy as jnp
 
     from jaxslam import grid
-    from jaxslam.filter import init_belief
+    from jaxslam.ekf import init_belief
 
     jax.config.update("jax_enable_x64", True)
     cfg = config.merge(SMALL)

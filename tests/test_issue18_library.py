@@ -14,7 +14,7 @@ import pytest
 
 import jaxslam
 from jaxslam import config as config_mod
-from jaxslam import filter as F
+from jaxslam import ekf as F
 from jaxslam import sim
 from tests import missions
 

@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import cli, io, sim
+from jaxslam import cli, io, pipeline, sim
 from tests.test_cli import OUTPUTS
 
 
@@ -26,7 +26,7 @@ def _subparsers(parser: argparse.ArgumentParser, prefix=()):
 def _tiny_log(path, seconds: float, seed: int = 0):
     """A simulated one_loop log cut to its first ``seconds`` (a few steps: fast tests)."""
     sc = sim.SimConfig(max_duration=seconds)
-    log = sim.mission_to_log(
+    log = pipeline.mission_to_log(
         sim.simulate_jit(jax.random.key(seed), "one_loop", sc), "one_loop", seed, sc
     )
     io.write_log(path, log)

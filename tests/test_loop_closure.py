@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jaxslam import loop_closure as L
-from jaxslam.association import Assoc
+from jaxslam.contracts import Assoc
 from tests import reference_loops as ref
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxslam import cli, metrics, montecarlo, sim
-from jaxslam.filter import default_params, init_belief, no_sonar, run_filter
+from jaxslam.ekf import default_params, init_belief, no_sonar, run_filter
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = sim.SimConfig(max_duration=60.0)
@@ -146,7 +146,7 @@ SHARDED = """
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 from jaxslam import montecarlo, sim
-from jaxslam.filter import default_params
+from jaxslam.ekf import default_params
 assert len(jax.devices()) == 2, jax.devices()
 cfg = sim.SimConfig(max_duration=30.0)
 kw = dict(seed=3, sim_config=cfg, n_max=16, chunk=4)
@@ -214,7 +214,7 @@ from jaxslam import montecarlo
 montecarlo.init_distributed(f"127.0.0.1:{port}", 2, pid)
 jax.config.update("jax_enable_x64", True)
 from jaxslam import sim
-from jaxslam.filter import default_params
+from jaxslam.ekf import default_params
 assert jax.process_count() == 2 and len(jax.devices()) == 2, jax.devices()
 r = montecarlo.run_montecarlo(default_params(), "no_loop", 5, seed=3, n_max=16, chunk=4,
                               sim_config=sim.SimConfig(max_duration=30.0), devices=None)

@@ -11,8 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import filter as filt
-from jaxslam import sim
+from jaxslam import ekf, sim
 from tuning.problem import auto_n_max
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,13 +58,13 @@ def test_monte_carlo_chunked_and_resumed_equal_one_batch_and_single_runs():
         key = jax.random.fold_in(jax.random.key(KW["seed"]), i)
         mission = sim.simulate_jit(key, KW["scenario"], sc)
         truth = np.asarray(mission.true_pose)[:, :2]
-        b0 = filt.init_belief(mission.initial_pose, std, n_max)
-        _, out = filt.run_filter(params, b0, mission.inputs, association="icnn")
+        b0 = ekf.init_belief(mission.initial_pose, std, n_max)
+        _, out = ekf.run_filter(params, b0, mission.inputs, association="icnn")
         err = np.linalg.norm(np.asarray(out.pose)[:, :2] - truth, axis=1)
         ate.append(np.sqrt(np.mean(err**2)))
         final.append(err[-1])
-        dr0 = filt.init_belief(mission.initial_pose, std, 1)
-        _, dr = filt.run_filter(params, dr0, filt.no_sonar(mission.inputs), association="icnn")
+        dr0 = ekf.init_belief(mission.initial_pose, std, 1)
+        _, dr = ekf.run_filter(params, dr0, ekf.no_sonar(mission.inputs), association="icnn")
         dr_err = np.linalg.norm(np.asarray(dr.pose)[:, :2] - truth, axis=1)
         dr_ate.append(np.sqrt(np.mean(dr_err**2)))
     np.testing.assert_allclose(whole["slam"]["ate"], np.mean(ate), rtol=1e-9)

@@ -5,7 +5,7 @@ import pytest
 
 from experiments.bench import bench_mission, stack
 from experiments.peers import batched_reference
-from jaxslam.filter import default_params
+from jaxslam.ekf import default_params
 from tests.reference_ekf import run_reference
 
 

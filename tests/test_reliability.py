@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxslam import filter as F
-from jaxslam.association import Assoc
-from jaxslam.filter import RESULTS
+from jaxslam import ekf as F
+from jaxslam.contracts import Assoc
+from jaxslam.ekf import RESULTS
 
 ROOT = Path(__file__).resolve().parents[1]
 R_RANGE, R_BEARING = 0.5, math.radians(1.0)

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import cli, sim
+from jaxslam import cli, pipeline, sim
 from jaxslam import config as config_mod
 from jaxslam import io as io_mod
 from tuning import noise as noise_mod
@@ -84,7 +84,7 @@ def test_tune_refuses_resume_with_other_settings_and_bad_options(tmp_path, capsy
 
 def _log(seed: int, duration: float, sonar: bool = True) -> io_mod.MissionLog:
     sc = sim.SimConfig(max_duration=duration)
-    log = sim.mission_to_log(
+    log = pipeline.mission_to_log(
         sim.simulate_jit(jax.random.key(seed), "one_loop", sc), "one_loop", seed, sc
     )
     if not sonar:

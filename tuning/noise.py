@@ -35,8 +35,8 @@ import optimistix as optx
 
 from jaxslam import config as config_mod
 from jaxslam import grid
-from jaxslam.association import Assoc
-from jaxslam.filter import NoiseParams, StepInputs, init_belief, run_filter, step
+from jaxslam.contracts import Assoc
+from jaxslam.ekf import NoiseParams, StepInputs, init_belief, run_filter, step
 from jaxslam.io import MissionLog
 from jaxslam.runner import initial_state
 

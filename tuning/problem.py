@@ -22,7 +22,7 @@ from jaxtyping import Array, Bool, Float
 from jaxslam import batching, runner, sim
 from jaxslam import config as config_mod
 from jaxslam import loop_closure as lc
-from jaxslam.filter import init_belief
+from jaxslam.ekf import init_belief
 from jaxslam.io import read_npz_arrays
 from jaxslam.outputs import atomic_file
 

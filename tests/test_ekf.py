@@ -1,4 +1,4 @@
-"""Tests for jaxslam.filter against the independent numpy reference and textbook identities.
+"""Tests for jaxslam.ekf against the independent numpy reference and textbook identities.
 
 Most tests share the padded shapes T=60 steps, M=3 returns, N_max=10 landmark slots so the
 compiled kernels are reused across tests.
@@ -14,10 +14,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxslam import filter as F
+from jaxslam import ekf as F
 from jaxslam import models
-from jaxslam.association import Assoc
-from jaxslam.filter import RESULTS
+from jaxslam.contracts import Assoc
+from jaxslam.ekf import RESULTS
 from tests import missions
 from tests import reference_ekf as ref
 

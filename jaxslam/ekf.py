@@ -17,7 +17,6 @@ Typical use::
 
 from __future__ import annotations
 
-from enum import IntFlag
 from functools import partial
 from typing import NamedTuple
 
@@ -28,7 +27,15 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxslam import loop_closure, models
-from jaxslam.association import Assoc, associate, chi2_2dof, gate
+from jaxslam.association import associate, chi2_2dof, gate
+from jaxslam.contracts import (
+    RESULT_MEANINGS,
+    RESULTS,
+    Assoc,
+    FilterError,
+    StepInputs,
+    StepOutputs,
+)
 from jaxslam.defaults import ASSOCIATION as _A
 from jaxslam.defaults import DETECTOR as _D
 from jaxslam.defaults import FILTER as _F
@@ -41,53 +48,6 @@ from jaxslam.defaults import NOISE as _N
 JACOBIANS = ("standard", "fej")
 
 
-class RESULTS(IntFlag):
-    """Status bits of a belief (sticky over a run): 0 means nothing went wrong.
-
-    - ``UPDATE_FAILED``: an innovation covariance was not positive definite or a gain not
-      finite; that update was skipped.
-    - ``LANDMARK_OVERFLOW``: a return would have started a landmark but all N_max slots were
-      used (a larger ``n_max``).
-    - ``RETURN_OVERFLOW``: a step had more returns than M_max (counted by the gridder; a larger
-      ``m_max``).
-    - ``INVALID_PARAMS``: ``gate_prob`` or ``new_landmark_prob`` outside (0, 1), or
-      ``nav_gate_prob`` outside (0, 1] (NaN included). Only traced parameters can get this
-      far: concrete ones are refused with a ValueError by :func:`run_filter` and :func:`step`.
-
-    :meth:`describe` names the bits of a status; ``run_filter(..., throw=True)`` raises a
-    :class:`FilterError` with that text.
-    """
-
-    SUCCESSFUL = 0
-    UPDATE_FAILED = 1  # innovation covariance not positive definite / non-finite gain: skipped
-    LANDMARK_OVERFLOW = 2  # a return would have started a landmark but all N_max slots are used
-    RETURN_OVERFLOW = 4  # a step had more returns than M_max (counted by the gridder)
-    INVALID_PARAMS = 8  # a gate probability of traced params outside its range
-
-    @classmethod
-    def describe(cls, status) -> str:
-        """The set bits of ``status`` by name and meaning, e.g. ``"RETURN_OVERFLOW (a step had
-        more returns than M_max ...)"``; ``"SUCCESSFUL"`` for 0."""
-        status = int(status)
-        parts = [f"{bit.name} ({_RESULT_MEANINGS[bit]})" for bit in cls if bit and status & bit]
-        unknown = status & ~sum(int(b) for b in cls)
-        if unknown:
-            parts.append(f"unknown bits {unknown:#x}")
-        return "; ".join(parts) or "SUCCESSFUL"
-
-
-_RESULT_MEANINGS = {
-    RESULTS.UPDATE_FAILED: "an innovation covariance was not positive definite or a gain not "
-    "finite: that update was skipped",
-    RESULTS.LANDMARK_OVERFLOW: "a return would have started a landmark but all n_max slots were "
-    "used: a larger n_max",
-    RESULTS.RETURN_OVERFLOW: "a step had more returns than m_max: returns were dropped; a larger "
-    "m_max",
-    RESULTS.INVALID_PARAMS: "gate_prob or new_landmark_prob outside (0, 1), or nav_gate_prob "
-    "outside (0, 1]",
-}
-
-
 STATIC_ARGNAMES = (
     "association",
     "anchor",
@@ -96,10 +56,6 @@ STATIC_ARGNAMES = (
     "max_nodes",
     "nav_gate_streak",
 )  # static arguments of the jitted run (the rest are traced)
-
-
-class FilterError(RuntimeError):
-    """Raised by ``run_filter(..., throw=True)`` when the final status is not SUCCESSFUL."""
 
 
 class NoiseParams(NamedTuple):
@@ -188,52 +144,6 @@ class Belief(NamedTuple):
     @property
     def landmarks(self) -> Float[Array, "N 2"]:
         return self.mean[..., models.POSE_DIM :].reshape(*self.mean.shape[:-1], self.n_max, 2)
-
-
-class StepInputs(NamedTuple):
-    """One grid step (a leading time axis when passed to :func:`run_filter`).
-
-    The step covers ``(t - dt, t]``: predict with ``control`` over ``dt``, then apply every
-    reading stamped in the interval. Several readings of one nav sensor in a step are averaged
-    by the gridder and their count is given, so the filter uses variance ``r**2 / count``.
-    Padding steps have ``dt = 0`` and no readings: they leave the belief unchanged.
-    """
-
-    dt: Float[Array, ""]
-    control: Float[Array, " 3"]
-    compass: Float[Array, ""]
-    compass_count: Int[Array, ""]
-    dvl: Float[Array, " 2"]
-    dvl_count: Int[Array, ""]
-    sonar: Float[Array, "M 2"]  # [range, bearing]
-    sonar_valid: Bool[Array, " M"]
-    sonar_id: Int[Array, " M"]  # true identity, used only by association="known"; -1 unknown
-    sonar_overflow: Int[Array, ""]  # returns of this step that did not fit into M slots
-
-
-class StepOutputs(NamedTuple):
-    t: Float[Array, ""]
-    pose: Float[Array, " 5"]
-    pose_cov: Float[Array, "5 5"]
-    assoc_slot: Int[Array, " M"]  # landmark slot fused with or started, else -1
-    assoc_uid: Int[Array, " M"]  # ... and that landmark's unique number (Belief.uid), else -1
-    assoc_kind: Int[Array, " M"]  # Assoc codes
-    assoc_nodes: Int[Array, ""]  # JCBB hypotheses evaluated this step
-    assoc_first_t: Float[Array, " M"]  # first-observation time of each return's slot
-    assoc_first_xy: Float[Array, "M 2"]  # ... and the estimated vehicle position then
-    detect_xy: Float[Array, " 2"]  # estimated position before the sonar update (loop detector)
-    loop_detected: Bool[Array, ""]  # a loop was detected (gate mode only; else False)
-    nis_nav: Float[Array, ""]
-    dof_nav: Int[Array, ""]
-    nis_sonar: Float[Array, ""]
-    dof_sonar: Int[Array, ""]
-    nis_compass: Float[Array, ""]  # marginal NIS of the compass reading fused (0 if none)
-    nis_dvl: Float[Array, ""]  # ... of the DVL reading (dof_dvl components)
-    dof_compass: Int[Array, ""]
-    dof_dvl: Int[Array, ""]
-    loglik: Float[Array, ""]  # innovation log-likelihood of this step's updates
-    n_landmarks: Int[Array, ""]
-    status: Int[Array, ""]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1183,7 +1093,7 @@ def run_filter(
         if status is None:  # run_filter is itself traced: a runtime check
             message = (
                 "jaxslam: filter status is not SUCCESSFUL (bits: "
-                + "; ".join(f"{b.name}={int(b)}: {m}" for b, m in _RESULT_MEANINGS.items())
+                + "; ".join(f"{b.name}={int(b)}: {m}" for b, m in RESULT_MEANINGS.items())
                 + ")"
             )
             final = eqx.error_if(final, final.status != 0, message)

@@ -1,0 +1,198 @@
+"""The contracts between the layers: what the filter takes and gives, and its status codes.
+
+Every layer imports these from here: the simulator and the gridder build :class:`StepInputs`
+(with :func:`step_inputs`) without importing the filter; the filter, the loop detector, the
+Monte-Carlo driver and the writers read :class:`StepOutputs`, :class:`Assoc` and
+:class:`RESULTS`. This module depends on nothing in the package.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum, IntFlag
+from typing import NamedTuple
+
+import jax
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+# ---------------------------------------------------------------------------------------------
+# Status codes
+
+
+class Assoc(IntEnum):
+    """What happened to a sonar return slot in one step."""
+
+    NONE = 0  # empty slot (no return)
+    FUSED = 1  # fused with an existing landmark
+    NEW = 2  # started a new landmark
+    REJECTED = 3  # ambiguous (between the gates), clutter or duplicate (known mode)
+    MAP_FULL = 4  # would start a landmark but all N_max slots are used (the map is full)
+    INVALID = 5  # non-finite or non-positive reading, skipped
+
+
+class RESULTS(IntFlag):
+    """Status bits of a belief (sticky over a run): 0 means nothing went wrong.
+
+    - ``UPDATE_FAILED``: an innovation covariance was not positive definite or a gain not
+      finite; that update was skipped.
+    - ``LANDMARK_OVERFLOW``: a return would have started a landmark but all N_max slots were
+      used (a larger ``n_max``).
+    - ``RETURN_OVERFLOW``: a step had more returns than M_max (counted by the gridder; a larger
+      ``m_max``).
+    - ``INVALID_PARAMS``: ``gate_prob`` or ``new_landmark_prob`` outside (0, 1), or
+      ``nav_gate_prob`` outside (0, 1] (NaN included). Only traced parameters can get this
+      far: concrete ones are refused with a ValueError by :func:`run_filter` and :func:`step`.
+
+    :meth:`describe` names the bits of a status; ``run_filter(..., throw=True)`` raises a
+    :class:`FilterError` with that text.
+    """
+
+    SUCCESSFUL = 0
+    UPDATE_FAILED = 1  # innovation covariance not positive definite / non-finite gain: skipped
+    LANDMARK_OVERFLOW = 2  # a return would have started a landmark but all N_max slots are used
+    RETURN_OVERFLOW = 4  # a step had more returns than M_max (counted by the gridder)
+    INVALID_PARAMS = 8  # a gate probability of traced params outside its range
+
+    @classmethod
+    def describe(cls, status) -> str:
+        """The set bits of ``status`` by name and meaning, e.g. ``"RETURN_OVERFLOW (a step had
+        more returns than M_max ...)"``; ``"SUCCESSFUL"`` for 0."""
+        status = int(status)
+        parts = [f"{bit.name} ({RESULT_MEANINGS[bit]})" for bit in cls if bit and status & bit]
+        unknown = status & ~sum(int(b) for b in cls)
+        if unknown:
+            parts.append(f"unknown bits {unknown:#x}")
+        return "; ".join(parts) or "SUCCESSFUL"
+
+
+RESULT_MEANINGS = {
+    RESULTS.UPDATE_FAILED: "an innovation covariance was not positive definite or a gain not "
+    "finite: that update was skipped",
+    RESULTS.LANDMARK_OVERFLOW: "a return would have started a landmark but all n_max slots were "
+    "used: a larger n_max",
+    RESULTS.RETURN_OVERFLOW: "a step had more returns than m_max: returns were dropped; a larger "
+    "m_max",
+    RESULTS.INVALID_PARAMS: "gate_prob or new_landmark_prob outside (0, 1), or nav_gate_prob "
+    "outside (0, 1]",
+}
+
+
+class FilterError(RuntimeError):
+    """Raised by ``run_filter(..., throw=True)`` when the final status is not SUCCESSFUL."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The filter's inputs and outputs
+
+
+class StepInputs(NamedTuple):
+    """One grid step (a leading time axis when passed to :func:`run_filter`).
+
+    The step covers ``(t - dt, t]``: predict with ``control`` over ``dt``, then apply every
+    reading stamped in the interval. Several readings of one nav sensor in a step are averaged
+    by the gridder and their count is given, so the filter uses variance ``r**2 / count``.
+    Padding steps have ``dt = 0`` and no readings: they leave the belief unchanged.
+    """
+
+    dt: Float[Array, ""]
+    control: Float[Array, " 3"]
+    compass: Float[Array, ""]
+    compass_count: Int[Array, ""]
+    dvl: Float[Array, " 2"]
+    dvl_count: Int[Array, ""]
+    sonar: Float[Array, "M 2"]  # [range, bearing]
+    sonar_valid: Bool[Array, " M"]
+    sonar_id: Int[Array, " M"]  # true identity, used only by association="known"; -1 unknown
+    sonar_overflow: Int[Array, ""]  # returns of this step that did not fit into M slots
+
+
+class StepOutputs(NamedTuple):
+    """What the filter gives per step (a leading time axis from :func:`jaxslam.ekf.run_filter`)."""
+
+    t: Float[Array, ""]
+    pose: Float[Array, " 5"]
+    pose_cov: Float[Array, "5 5"]
+    assoc_slot: Int[Array, " M"]  # landmark slot fused with or started, else -1
+    assoc_uid: Int[Array, " M"]  # ... and that landmark's unique number (Belief.uid), else -1
+    assoc_kind: Int[Array, " M"]  # Assoc codes
+    assoc_nodes: Int[Array, ""]  # JCBB hypotheses evaluated this step
+    assoc_first_t: Float[Array, " M"]  # first-observation time of each return's slot
+    assoc_first_xy: Float[Array, "M 2"]  # ... and the estimated vehicle position then
+    detect_xy: Float[Array, " 2"]  # estimated position before the sonar update (loop detector)
+    loop_detected: Bool[Array, ""]  # a loop was detected (gate mode only; else False)
+    nis_nav: Float[Array, ""]
+    dof_nav: Int[Array, ""]
+    nis_sonar: Float[Array, ""]
+    dof_sonar: Int[Array, ""]
+    nis_compass: Float[Array, ""]  # marginal NIS of the compass reading fused (0 if none)
+    nis_dvl: Float[Array, ""]  # ... of the DVL reading (dof_dvl components)
+    dof_compass: Int[Array, ""]
+    dof_dvl: Int[Array, ""]
+    loglik: Float[Array, ""]  # innovation log-likelihood of this step's updates
+    n_landmarks: Int[Array, ""]
+    status: Int[Array, ""]
+
+
+def step_inputs(
+    dt,
+    control,
+    *,
+    compass=None,
+    compass_count=None,
+    dvl=None,
+    dvl_count=None,
+    sonar=None,
+    sonar_valid=None,
+    sonar_id=None,
+    sonar_overflow=None,
+    dtype=None,
+) -> StepInputs:
+    """The one constructor of :class:`StepInputs`, for one step or a leading time axis.
+
+    ``dt`` sets the leading shape (``()`` for one step, ``(T,)`` for a mission). Missing
+    readings default to none: a missing ``compass``/``dvl`` has count 0; a given one has count
+    1 unless ``compass_count``/``dvl_count`` say otherwise. ``sonar`` (``(..., M, 2)`` range,
+    bearing) defaults to no slots (``M = 0``); its ``sonar_valid`` to every slot, ``sonar_id``
+    to -1 (unknown) and ``sonar_overflow`` to 0. Floats are cast to ``dtype`` (default: that of
+    ``dt`` if floating, else float64 for numpy and JAX's default for JAX inputs), counts and
+    ids to int32, masks to bool. Numpy in, numpy out (the gridder works on the host); any JAX
+    array (or tracer) among the inputs gives JAX arrays.
+    """
+    given = (dt, control, compass, compass_count, dvl, dvl_count, sonar, sonar_valid, sonar_id)
+    xp = jax.numpy if any(isinstance(a, jax.Array) for a in given) else np
+    dt = xp.asarray(dt)
+    if dtype is None:
+        if xp.issubdtype(dt.dtype, xp.floating):
+            dtype = dt.dtype
+        else:
+            dtype = xp.asarray(1.0).dtype
+    lead = dt.shape
+
+    def floats(a, shape):
+        return xp.zeros(shape, dtype) if a is None else xp.asarray(a).astype(dtype)
+
+    def ints(a, default):
+        if a is None:
+            return xp.full(lead, default, np.int32)
+        return xp.asarray(a).astype(np.int32)
+
+    sonar = floats(sonar, (*lead, 0, 2))
+    m = sonar.shape[-2]
+    return StepInputs(
+        dt=dt.astype(dtype),
+        control=floats(control, (*lead, 3)),
+        compass=floats(compass, lead),
+        compass_count=ints(compass_count, 0 if compass is None else 1),
+        dvl=floats(dvl, (*lead, 2)),
+        dvl_count=ints(dvl_count, 0 if dvl is None else 1),
+        sonar=sonar,
+        sonar_valid=(
+            xp.ones((*lead, m), bool) if sonar_valid is None else xp.asarray(sonar_valid, bool)
+        ),
+        sonar_id=(
+            xp.full((*lead, m), -1, np.int32)
+            if sonar_id is None
+            else xp.asarray(sonar_id).astype(np.int32)
+        ),
+        sonar_overflow=ints(sonar_overflow, 0),
+    )
