@@ -8,12 +8,17 @@ Monte-Carlo driver and the writers read :class:`StepOutputs`, :class:`Assoc` and
 
 from __future__ import annotations
 
+import dataclasses
 from enum import IntEnum, IntFlag
 from typing import NamedTuple
 
 import jax
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
+
+from jaxslam.defaults import ASSOCIATION as _A
+from jaxslam.defaults import DETECTOR as _D
+from jaxslam.defaults import FILTER as _F
 
 # ---------------------------------------------------------------------------------------------
 # Status codes
@@ -79,6 +84,62 @@ RESULT_MEANINGS = {
 
 class FilterError(RuntimeError):
     """Raised by ``run_filter(..., throw=True)`` when the final status is not SUCCESSFUL."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The options that change the compiled program
+
+ASSOCIATION_METHODS = ("nn", "icnn", "jcbb", "known")
+JACOBIANS = ("standard", "fej")
+ANCHORS = ("first", "nearest")
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterOptions:
+    """Every setting that changes the filter's compiled program, in one frozen, hashable
+    object: the filter's single static argument (a new value compiles anew; traced thresholds
+    and noise levels live in :class:`jaxslam.ekf.FilterParams`).
+
+    - ``association``: ``"nn"``, ``"icnn"``, ``"jcbb"`` or ``"known"`` (true ids);
+    - ``jacobians``: ``"standard"`` (EKF) or ``"fej"`` (first-estimates Jacobians);
+    - ``max_nodes``: JCBB hypotheses evaluated per step at most;
+    - ``nav_gate_streak``: consecutive compass/DVL outlier-gate rejections of a sensor after
+      which its readings are taken until one passes;
+    - ``loop_gate``: the loop detector in ``gate`` mode (old landmarks fused only at a detected
+      loop; its thresholds are traced ``DetectorParams``); ``False``: monitor mode;
+    - ``anchor``, ``buffer``: the detector's rule-4 anchor (``"first"``: the paper;
+      ``"nearest"``) and the number of anchor positions kept per landmark.
+    """
+
+    association: str = _A["method"]
+    jacobians: str = _F["jacobians"]
+    max_nodes: int = _A["max_nodes"]
+    nav_gate_streak: int = _A["nav_gate_streak"]
+    loop_gate: bool = False
+    anchor: str = _D["anchor"]
+    buffer: int = _D["buffer"]
+
+    def __post_init__(self):
+        for name, allowed in (
+            ("association", ASSOCIATION_METHODS),
+            ("jacobians", JACOBIANS),
+            ("anchor", ANCHORS),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name, low in (("max_nodes", 1), ("nav_gate_streak", 0), ("buffer", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer):
+                raise TypeError(f"{name} must be a Python int (a static setting), got {v!r}")
+            if v < low:
+                raise ValueError(f"{name} must be at least {low}, got {v}")
+            object.__setattr__(self, name, int(v))
+        if not isinstance(self.loop_gate, bool):
+            raise TypeError(f"loop_gate must be True or False, got {self.loop_gate!r}")
+
+    def replace(self, **changes) -> FilterOptions:
+        """A copy with ``changes`` (checked like the constructor)."""
+        return dataclasses.replace(self, **changes)
 
 
 # ---------------------------------------------------------------------------------------------
