@@ -8,6 +8,7 @@ import sys
 
 
 def entry() -> int:
+    """The ``jaxslam`` command: :func:`jaxslam.cli.main` with signals handled."""
     from jaxslam import outputs
 
     def run() -> int:

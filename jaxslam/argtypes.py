@@ -71,6 +71,7 @@ class Parser(argparse.ArgumentParser):
     exit status 2; its sub-command parsers are of the same class."""
 
     def error(self, message):
+        """Exit 2 with the message on one line, pointing to ``--help``."""
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see {self.prog} --help)\n")
 
 

@@ -57,6 +57,8 @@ class Gating(NamedTuple):
 
 
 class Association(NamedTuple):
+    """The association of one step's returns (one entry per return slot)."""
+
     slot: Int[Array, " M"]  # landmark slot fused with (FUSED), else -1
     kind: Int[Array, " M"]  # an :class:`Assoc` code
     d2: Float[Array, " M"]  # squared Mahalanobis distance to the chosen / nearest landmark

@@ -42,6 +42,8 @@ AUTO_M_MAX = 64  # most return slots per step that m_max=None chooses
 
 
 class GridInfo(NamedTuple):
+    """Where each log row went on the grid, and what was skipped (for reports)."""
+
     t0: float
     t: np.ndarray  # (T,) float64 end time of each step, in the log's own clock
     sonar_row: np.ndarray  # (T, M) row of sonar.csv in each slot, -1 empty

@@ -64,6 +64,7 @@ class DetectorParams(NamedTuple):
 
 
 def default_detector(dtype=None) -> DetectorParams:
+    """The default thresholds (:data:`jaxslam.defaults.DETECTOR`), all rules on."""
     f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
     # Chosen on simulated missions of all five scenarios (experiments/loops.py): dt3 must
     # outlast a loop's re-observation phase, or one loop is reported several times.
@@ -98,6 +99,8 @@ def inputs_from_outputs(out) -> DetectorInputs:
 
 
 class DetectorState(NamedTuple):
+    """The detector's carry between steps (last loop, distance travelled, anchors)."""
+
     last_loop_t: Float[Array, ""]  # -inf before the first detection
     travelled: Float[Array, ""]
     prev_xy: Float[Array, " 2"]
@@ -109,6 +112,8 @@ class DetectorState(NamedTuple):
 
 
 class Detection(NamedTuple):
+    """What the detector found at one step (``detected`` False: the other fields unused)."""
+
     detected: Bool[Array, ""]
     t: Float[Array, ""]
     xy: Float[Array, " 2"]
@@ -283,6 +288,9 @@ def _soft_anchor(params, on, age, dev, threshold, temperature):
 
 
 def smooth_step(params, temperature, state: _SmoothState, inp: DetectorInputs, *, anchor):
+    """One step of the smooth detector: each rule a sigmoid of its margin at ``temperature``
+    (differentiable in the thresholds); returns the new state and the step's detection
+    intensity in [0, 1]. The path length and anchors advance as in the hard detector."""
     on = jnp.asarray(params.rules, bool)
     hard = state.hard
     threshold = params.dist + params.dist_fraction * hard.travelled
@@ -340,6 +348,8 @@ def detect_smooth(
 
 
 class Score(NamedTuple):
+    """Event-level scores of detected against true loops."""
+
     tp: Int[Array, ""]
     fp: Int[Array, ""]
     fn: Int[Array, ""]

@@ -84,4 +84,5 @@ def log_shape(log, dt: float | None, m_max: int | None) -> tuple[int, int]:
 
 
 def gigabytes(n: float) -> str:
+    """``n`` bytes as a short GB figure for messages."""
     return f"{n / 1e9:.3g} GB"

@@ -173,6 +173,7 @@ def check_replaceable_dir(target: str | os.PathLike, command: str) -> None:
 
 
 def sidecar(path: Path) -> Path:
+    """The hidden marker file beside ``path`` that names the command which wrote it."""
     return path.with_name(f".{path.name}{MARKER}")
 
 
@@ -309,6 +310,7 @@ def interrupted() -> int | None:
 
 
 def exit_status(exc: BaseException | None = None) -> int:
+    """The exit status of a run stopped by a signal: 128 + the signal number."""
     sig = interrupted()
     if sig is None:
         sig = getattr(exc, "signum", signal.SIGINT)

@@ -174,6 +174,7 @@ class Progress:
         return (now - self._t0) * (self.total - self.done) / worked
 
     def text(self, now: float | None = None) -> str:
+        """The progress line: phase, percent, done/total, rate and time left."""
         now = self.clock() if now is None else now
         frac = self.done / self.total if self.total else 1.0
         unit = f" {self.unit}" if self.unit else ""

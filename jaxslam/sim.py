@@ -196,6 +196,7 @@ class SimConfig:
             raise ValueError(f"'max_duration' must be positive, got {self.max_duration!r}")
 
     def replace(self, **kw) -> SimConfig:
+        """A copy with the fields in ``kw`` changed."""
         return dataclasses.replace(self, **kw)
 
 
@@ -269,6 +270,7 @@ class SimMission(NamedTuple):
 
 
 def n_landmarks(name: str, config: SimConfig) -> int:
+    """The number of landmarks of scenario ``name``: one per ``landmark_spacing`` of path."""
     path = path_of(name, config)
     return max(1, int(round(path.path_length[-1] / config.landmark_spacing)))
 
@@ -426,6 +428,8 @@ def simulate_batch(keys: Array, scenario: str, config: SimConfig = SimConfig()) 
 
 
 class LoopTruth(NamedTuple):
+    """The true loop events of a mission and which returns re-observe a landmark."""
+
     events: np.ndarray  # (E, 2) start, end time of each true loop event
     is_loop_return: np.ndarray  # (K,) bool per return
 

@@ -161,5 +161,6 @@ def convert_mrclam(
 
 
 def safe_folder(root: Path) -> str:
+    """A folder name made of the dataset folder's name (letters, digits, ``-_.`` only)."""
     name = "".join(c if c.isalnum() or c in "-_." else "_" for c in root.resolve().name)
     return name.strip("._") or "dataset"

@@ -22,6 +22,8 @@ GAP_PATH_PER_ARENA = 1.0 / 12.0
 
 
 class RevisitTruth(NamedTuple):
+    """Loop events found in a ground-truth track, and the thresholds that found them."""
+
     events: np.ndarray  # (E, 2) start, end [s]
     settings: dict  # the thresholds used, for mission.json
 
