@@ -91,12 +91,17 @@ def _end_step(t, t0, dt):
     return np.maximum(k, 1).astype(np.int64)
 
 
-def grid_log(
-    log: MissionLog, dt: float | None = None, m_max: int | None = None, steps: int | None = None
-) -> tuple[StepInputs, GridInfo]:
-    """Grid ``log``. ``m_max=None`` uses the largest number of returns in any step;
-    ``steps`` pads (zero ``dt``, no readings) to a common length for batching."""
-    dt = float(dt) if dt else median_dt(log)
+class _Grid(NamedTuple):
+    """The grid of one log: first IMU time, step, number of steps, readings-before limit."""
+
+    t0: float
+    dt: float
+    n: int
+    early_limit: float  # readings before this are skipped
+
+
+def _make_grid(log: MissionLog, dt: float) -> _Grid:
+    """The grid's steps: from the first IMU sample to the last reading of any sensor."""
     imu_t = log.imu["t"]
     t0 = float(imu_t[0])
     last = [("imu.csv", float(imu_t[-1]) + dt)]  # the last IMU sample controls one more step
@@ -118,18 +123,16 @@ def grid_log(
             "are all files on one clock and in seconds? (or set a larger filter.dt)",
         )
     n = int(_end_step(np.asarray(t_last), t0, dt))
-    early_limit = t0 - dt * (1 + _TOL)  # readings before this are skipped
-    if steps is not None:
-        if steps < n:
-            raise ValueError(f"{log.name}: needs {n} steps, more than the requested {steps}")
-    total = n if steps is None else steps
-    nonfinite = {}
+    return _Grid(t0, dt, n, t0 - dt * (1 + _TOL))
 
-    # IMU: mean of the samples in [t_{k-1}, t_k) -> step k; hold through empty steps.
+
+def _grid_imu(log: MissionLog, g: _Grid) -> tuple[np.ndarray, int]:
+    """IMU: mean of the samples in [t_{k-1}, t_k) -> step k; held through empty steps.
+    Returns the (n, 3) controls and the number of non-finite samples skipped."""
+    n = g.n
     u = np.stack([log.imu["ax"], log.imu["ay"], log.imu["wz"]], axis=1)
     ok = np.all(np.isfinite(u), axis=1)
-    nonfinite["imu"] = int(np.sum(~ok))
-    k_imu = np.floor((imu_t[ok] - t0) / dt + _TOL).astype(np.int64) + 1
+    k_imu = np.floor((log.imu["t"][ok] - g.t0) / g.dt + _TOL).astype(np.int64) + 1
     sums = np.zeros((n + 1, 3))
     np.add.at(sums, np.clip(k_imu, 1, n), u[ok])
     cnt = np.bincount(np.clip(k_imu, 1, n), minlength=n + 1).astype(float)
@@ -137,72 +140,120 @@ def grid_log(
     have = cnt > 0
     control[have] = sums[have] / cnt[have, None]
     last_idx = np.maximum.accumulate(np.where(have, np.arange(n + 1), 0))
-    control = control[last_idx][1:]
+    return control[last_idx][1:], int(np.sum(~ok))
 
-    def combine(table, cols, circular=()):
-        values = np.zeros((n + 1, len(cols)))
-        count = np.zeros(n + 1, np.int64)
-        if table is None or table["t"].size == 0:
-            return values[1:], count[1:], 0
-        v = np.stack([table[c] for c in cols], axis=1)
-        early = table["t"] < early_limit
-        finite = np.all(np.isfinite(v), axis=1)
-        good = finite & ~early
-        k = _end_step(table["t"][good], t0, dt)
-        count = np.bincount(k, minlength=n + 1)
-        for j, c in enumerate(cols):
-            if c in circular:
-                s = np.bincount(k, np.sin(v[good, j]), minlength=n + 1)
-                co = np.bincount(k, np.cos(v[good, j]), minlength=n + 1)
-                values[:, j] = np.arctan2(s, co)
-            else:
-                tot = np.bincount(k, v[good, j], minlength=n + 1)
-                values[:, j] = tot / np.maximum(count, 1)
-        return values[1:], count[1:], int(np.sum(~finite & ~early))
 
-    compass, compass_count, nonfinite["compass"] = combine(
-        log.compass, ("heading",), circular=("heading",)
-    )
-    dvl, dvl_count, nonfinite["dvl"] = combine(log.dvl, ("vx", "vy"))
+def _combine(table, cols, g: _Grid, circular=()):
+    """A nav sensor's readings averaged per step (circular mean for angles): values (n, k),
+    counts (n,) and the number of non-finite readings skipped."""
+    n = g.n
+    values = np.zeros((n + 1, len(cols)))
+    count = np.zeros(n + 1, np.int64)
+    if table is None or table["t"].size == 0:
+        return values[1:], count[1:], 0
+    v = np.stack([table[c] for c in cols], axis=1)
+    early = table["t"] < g.early_limit
+    finite = np.all(np.isfinite(v), axis=1)
+    good = finite & ~early
+    k = _end_step(table["t"][good], g.t0, g.dt)
+    count = np.bincount(k, minlength=n + 1)
+    for j, c in enumerate(cols):
+        if c in circular:
+            s = np.bincount(k, np.sin(v[good, j]), minlength=n + 1)
+            co = np.bincount(k, np.cos(v[good, j]), minlength=n + 1)
+            values[:, j] = np.arctan2(s, co)
+        else:
+            tot = np.bincount(k, v[good, j], minlength=n + 1)
+            values[:, j] = tot / np.maximum(count, 1)
+    return values[1:], count[1:], int(np.sum(~finite & ~early))
 
-    # Sonar: slot = rank of the return within its step, in file order.
-    landmark_ids = np.zeros(0, np.int64)
-    if log.sonar is not None and log.sonar["t"].size:
-        s = log.sonar
-        z = np.stack([s["range"], s["bearing"]], axis=1)
-        early = s["t"] < early_limit
-        finite = np.all(np.isfinite(z), axis=1)
-        good = finite & ~early
-        rows = np.flatnonzero(good)
-        k = _end_step(s["t"][rows], t0, dt)
-        first = np.searchsorted(k, k, side="left")
-        rank = np.arange(k.size) - first
-        per_step = np.bincount(k, minlength=n + 1)
-        m = int(m_max) if m_max else min(AUTO_M_MAX, max(1, int(per_step.max(initial=0))))
-        fits = rank < m
-        sonar = np.zeros((n, m, 2))
-        sonar_row = np.full((n, m), -1, np.int64)
-        sonar[k[fits] - 1, rank[fits]] = z[rows[fits]]
-        sonar_row[k[fits] - 1, rank[fits]] = rows[fits]
-        ids = s.get("landmark_id")
-        sonar_id = np.full((n, m), -1, np.int64)
-        if ids is not None:
-            ids = np.asarray(ids, np.int64)
-            landmark_ids = np.unique(ids[ids >= 0])
-            dense = np.where(ids >= 0, np.searchsorted(landmark_ids, ids), -1)
-            sonar_id[k[fits] - 1, rank[fits]] = dense[rows[fits]]
-        overflow = np.maximum(per_step[1:] - m, 0)
-        dropped = rows[~fits]
-        nonfinite_rows = np.flatnonzero(~finite & ~early)
-        early_rows = np.flatnonzero(early)
-    else:
+
+class _Sonar(NamedTuple):
+    sonar: np.ndarray  # (n, m, 2)
+    row: np.ndarray  # (n, m) row of sonar.csv, -1 empty
+    landmark_id: np.ndarray  # (n, m) dense landmark index, -1 unknown
+    overflow: np.ndarray  # (n,) returns that did not fit
+    dropped: np.ndarray  # rows that did not fit
+    nonfinite_rows: np.ndarray
+    early_rows: np.ndarray
+    landmark_ids: np.ndarray  # the log's ids of the dense indices
+
+
+def _grid_sonar(log: MissionLog, g: _Grid, m_max: int | None) -> _Sonar:
+    """Sonar: slot = rank of the return within its step, in file order."""
+    n = g.n
+    empty = np.zeros(0, np.int64)
+    if log.sonar is None or not log.sonar["t"].size:
         m = int(m_max) if m_max else 1
-        sonar = np.zeros((n, m, 2))
-        sonar_row = np.full((n, m), -1, np.int64)
-        sonar_id = np.full((n, m), -1, np.int64)
-        overflow = np.zeros(n, np.int64)
-        dropped = nonfinite_rows = early_rows = np.zeros(0, np.int64)
-    nonfinite["sonar"] = int(nonfinite_rows.size)
+        none = np.full((n, m), -1, np.int64)
+        return _Sonar(np.zeros((n, m, 2)), none, none.copy(), np.zeros(n, np.int64), *[empty] * 4)
+    s = log.sonar
+    z = np.stack([s["range"], s["bearing"]], axis=1)
+    early = s["t"] < g.early_limit
+    finite = np.all(np.isfinite(z), axis=1)
+    rows = np.flatnonzero(finite & ~early)
+    k = _end_step(s["t"][rows], g.t0, g.dt)
+    rank = np.arange(k.size) - np.searchsorted(k, k, side="left")
+    per_step = np.bincount(k, minlength=n + 1)
+    m = int(m_max) if m_max else min(AUTO_M_MAX, max(1, int(per_step.max(initial=0))))
+    fits = rank < m
+    sonar = np.zeros((n, m, 2))
+    sonar_row = np.full((n, m), -1, np.int64)
+    sonar[k[fits] - 1, rank[fits]] = z[rows[fits]]
+    sonar_row[k[fits] - 1, rank[fits]] = rows[fits]
+    ids = s.get("landmark_id")
+    sonar_id = np.full((n, m), -1, np.int64)
+    landmark_ids = empty
+    if ids is not None:
+        ids = np.asarray(ids, np.int64)
+        landmark_ids = np.unique(ids[ids >= 0])
+        dense = np.where(ids >= 0, np.searchsorted(landmark_ids, ids), -1)
+        sonar_id[k[fits] - 1, rank[fits]] = dense[rows[fits]]
+    return _Sonar(
+        sonar,
+        sonar_row,
+        sonar_id,
+        np.maximum(per_step[1:] - m, 0),
+        rows[~fits],
+        np.flatnonzero(~finite & ~early),
+        np.flatnonzero(early),
+        landmark_ids,
+    )
+
+
+def _outside(log: MissionLog, g: _Grid) -> dict:
+    """Readings before the first or after the last IMU sample, per sensor."""
+    outside = {}
+    t_end = float(log.imu["t"][-1]) + g.dt
+    for name, table in (("compass", log.compass), ("dvl", log.dvl), ("sonar", log.sonar)):
+        if table is not None and table["t"].size:
+            before = int(np.sum(table["t"] < g.t0))
+            after = int(np.sum(table["t"] > t_end))
+            skipped = int(np.sum(table["t"] < g.early_limit))
+            if before or after:
+                outside[name] = {"before": before, "after": after, "skipped": skipped}
+    return outside
+
+
+def grid_log(
+    log: MissionLog, dt: float | None = None, m_max: int | None = None, steps: int | None = None
+) -> tuple[StepInputs, GridInfo]:
+    """Grid ``log``. ``m_max=None`` uses the largest number of returns in any step;
+    ``steps`` pads (zero ``dt``, no readings) to a common length for batching."""
+    dt = float(dt) if dt else median_dt(log)
+    g = _make_grid(log, dt)
+    n = g.n
+    if steps is not None and steps < n:
+        raise ValueError(f"{log.name}: needs {n} steps, more than the requested {steps}")
+    total = n if steps is None else steps
+    nonfinite = {}
+    control, nonfinite["imu"] = _grid_imu(log, g)
+    compass, compass_count, nonfinite["compass"] = _combine(
+        log.compass, ("heading",), g, circular=("heading",)
+    )
+    dvl, dvl_count, nonfinite["dvl"] = _combine(log.dvl, ("vx", "vy"), g)
+    so = _grid_sonar(log, g, m_max)
+    nonfinite["sonar"] = int(so.nonfinite_rows.size)
 
     inputs = step_inputs(
         np.full(n, dt),
@@ -211,27 +262,27 @@ def grid_log(
         compass_count=compass_count.astype(np.int32),
         dvl=dvl,
         dvl_count=dvl_count.astype(np.int32),
-        sonar=sonar,
-        sonar_valid=sonar_row >= 0,
-        sonar_id=sonar_id.astype(np.int32),
-        sonar_overflow=overflow.astype(np.int32),
+        sonar=so.sonar,
+        sonar_valid=so.row >= 0,
+        sonar_id=so.landmark_id.astype(np.int32),
+        sonar_overflow=so.overflow.astype(np.int32),
     )
-    t = t0 + dt * np.arange(1, n + 1)
+    sonar_row = so.row
+    t = g.t0 + dt * np.arange(1, n + 1)
     if total > n:
         inputs = pad_inputs(inputs, total)
-        sonar_row = np.concatenate([sonar_row, np.full((total - n, m), -1, np.int64)])
+        sonar_row = np.concatenate([sonar_row, np.full((total - n, so.row.shape[1]), -1)])
         t = np.concatenate([t, np.full(total - n, t[-1])])
-    outside = {}
-    t_end = float(imu_t[-1]) + dt
-    for name, table in (("compass", log.compass), ("dvl", log.dvl), ("sonar", log.sonar)):
-        if table is not None and table["t"].size:
-            before = int(np.sum(table["t"] < t0))
-            after = int(np.sum(table["t"] > t_end))
-            skipped = int(np.sum(table["t"] < early_limit))
-            if before or after:
-                outside[name] = {"before": before, "after": after, "skipped": skipped}
     info = GridInfo(
-        t0, t, sonar_row, dropped, nonfinite_rows, nonfinite, outside, early_rows, landmark_ids
+        g.t0,
+        t,
+        sonar_row,
+        so.dropped,
+        so.nonfinite_rows,
+        nonfinite,
+        _outside(log, g),
+        so.early_rows,
+        so.landmark_ids,
     )
     return inputs, info
 

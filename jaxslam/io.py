@@ -145,16 +145,14 @@ def _not_regular(path: Path) -> str | None:
         raise
     if stat.S_ISREG(st.st_mode):
         return None
-    if stat.S_ISDIR(st.st_mode):
-        kind = "a directory"
-    elif stat.S_ISFIFO(st.st_mode):
-        kind = "a FIFO (named pipe)"
-    elif stat.S_ISSOCK(st.st_mode):
-        kind = "a socket"
-    elif stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode):
-        kind = "a device"
-    else:  # pragma: no cover - no other kinds on POSIX
-        kind = "not a plain file"
+    kinds = (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO (named pipe)"),
+        (stat.S_ISSOCK, "a socket"),
+        (stat.S_ISCHR, "a device"),
+        (stat.S_ISBLK, "a device"),
+    )
+    kind = next((k for test, k in kinds if test(st.st_mode)), "not a plain file")
     return f"is not a regular file ({kind})"
 
 
@@ -393,33 +391,42 @@ def read_csv_table(
     for j, name in enumerate(names):
         col = np.ascontiguousarray(data[:, j])
         if name == time_column:
-            bad = ~np.isfinite(col)
-            if bad.any():
-                i = int(np.argmax(bad))
-                raise LogFormatError(
-                    path, f"column '{name}': time must be finite, got {float(col[i])!r}", row_of(i)
-                )
-            back = np.diff(col) < 0
-            if back.any():
-                i = int(np.argmax(back)) + 1
-                now, prev = float(col[i]), float(col[i - 1])
-                raise LogFormatError(
-                    path,
-                    f"column '{name}': time goes backwards: {now!r} after {prev!r}"
-                    f" (row {row_of(i - 1)})",
-                    row_of(i),
-                )
+            _check_time(path, name, col, row_of)
         if name in int_columns:
-            with np.errstate(invalid="ignore"):
-                ok = np.isfinite(col) & (col == np.round(col)) & (np.abs(col) <= _MAX_EXACT_INT)
-            if not ok.all():
-                i = int(np.argmin(ok))
-                raise LogFormatError(
-                    path, f"column '{name}': expected an integer, got {float(col[i])!r}", row_of(i)
-                )
-            col = col.astype(np.int64)
+            col = _int_column(path, name, col, row_of)
         out[name] = col
     return out
+
+
+def _check_time(path: Path, name: str, col: np.ndarray, row_of) -> None:
+    """A time column must be finite and non-decreasing (error naming the row otherwise)."""
+    bad = ~np.isfinite(col)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise LogFormatError(
+            path, f"column '{name}': time must be finite, got {float(col[i])!r}", row_of(i)
+        )
+    back = np.diff(col) < 0
+    if back.any():
+        i = int(np.argmax(back)) + 1
+        now, prev = float(col[i]), float(col[i - 1])
+        raise LogFormatError(
+            path,
+            f"column '{name}': time goes backwards: {now!r} after {prev!r} (row {row_of(i - 1)})",
+            row_of(i),
+        )
+
+
+def _int_column(path: Path, name: str, col: np.ndarray, row_of) -> np.ndarray:
+    """An integer column (|v| <= 2**53) as int64 (error naming the row otherwise)."""
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(col) & (col == np.round(col)) & (np.abs(col) <= _MAX_EXACT_INT)
+    if not ok.all():
+        i = int(np.argmin(ok))
+        raise LogFormatError(
+            path, f"column '{name}': expected an integer, got {float(col[i])!r}", row_of(i)
+        )
+    return col.astype(np.int64)
 
 
 # --------------------------------------------------------------------------------------------
@@ -457,7 +464,8 @@ def _number_list(
     return np.array(nums, dtype=np.float64)
 
 
-def _read_mission(path: Path) -> dict:
+def _read_json_object(path: Path) -> Any:
+    """The JSON content of ``path`` (UTF-8, optional BOM; size-limited), errors in one line."""
     size = os.stat(path).st_size
     if size > _MAX_MISSION_BYTES:
         raise LogFormatError(
@@ -481,6 +489,12 @@ def _read_mission(path: Path) -> dict:
         raise LogFormatError(path, "invalid JSON: nested too deeply") from None
     except ValueError as exc:  # e.g. integer literal with too many digits
         raise LogFormatError(path, f"invalid JSON: {exc}") from None
+    return meta
+
+
+def _read_mission(path: Path) -> dict:
+    """``mission.json``: a JSON object with a name and an initial pose (checked)."""
+    meta = _read_json_object(path)
     if not isinstance(meta, dict):
         raise LogFormatError(path, f"must contain a JSON object, got {type(meta).__name__}")
     if "name" not in meta:
@@ -526,6 +540,25 @@ def read_log(path: str | os.PathLike) -> MissionLog:
         raise LogFormatError(mission_path, "required file is missing" if why == "missing" else why)
     meta = _read_mission(mission_path)
 
+    tables = _read_tables(root)
+    _check_truth_tables(root, tables)
+    return MissionLog(
+        name=meta["name"],
+        meta=meta,
+        initial_pose=np.array(meta["initial_pose"], dtype=np.float64),
+        imu=tables["imu"],  # type: ignore[arg-type]
+        compass=tables["compass"],
+        dvl=tables["dvl"],
+        sonar=tables["sonar"],
+        groundtruth=tables["groundtruth"],
+        landmarks=tables["landmarks"],
+        loops_gt=tables["loops_gt"],
+        path=root,
+    )
+
+
+def _read_tables(root: Path) -> dict[str, dict[str, np.ndarray] | None]:
+    """Every CSV table of the mission directory (None for an absent optional file)."""
     tables: dict[str, dict[str, np.ndarray] | None] = {}
     for field, (fname, required, optional) in FILES.items():
         fpath = root / fname
@@ -542,7 +575,11 @@ def read_log(path: str | os.PathLike) -> MissionLog:
             tables[field] = read_csv_table(
                 fpath, required, optional, min_rows=1 if field == "imu" else 0
             )
+    return tables
 
+
+def _check_truth_tables(root: Path, tables: dict) -> None:
+    """Checks across rows of the truth files: paired velocities, loop intervals, unique ids."""
     gt = tables["groundtruth"]
     if gt is not None and ("vx" in gt) != ("vy" in gt):
         have, lack = ("vx", "vy") if "vx" in gt else ("vy", "vx")
@@ -569,20 +606,6 @@ def read_log(path: str | os.PathLike) -> MissionLog:
             lpath = root / FILES["landmarks"][0]
             rows = _data_rows(lpath, i + 1)
             raise LogFormatError(lpath, f"duplicate landmark id {int(lm['id'][i])}", int(rows[i]))
-
-    return MissionLog(
-        name=meta["name"],
-        meta=meta,
-        initial_pose=np.array(meta["initial_pose"], dtype=np.float64),
-        imu=tables["imu"],  # type: ignore[arg-type]
-        compass=tables["compass"],
-        dvl=tables["dvl"],
-        sonar=tables["sonar"],
-        groundtruth=gt,
-        landmarks=lm,
-        loops_gt=loops,
-        path=root,
-    )
 
 
 def _data_rows(path: str | os.PathLike, n: int) -> np.ndarray:
@@ -623,23 +646,26 @@ def _prepare_table(field: str, table: Mapping[str, Any]) -> dict[str, np.ndarray
         arr = np.asarray(table[name])
         if arr.ndim != 1:
             raise ValueError(f"{field}['{name}']: expected a 1-D array, got shape {arr.shape}")
-        if name in _INT_COLUMNS:
-            if arr.dtype.kind in "iub":
-                arr = arr.astype(np.int64)
-            else:
-                f = arr.astype(np.float64)
-                if not (np.isfinite(f) & (f == np.round(f))).all():
-                    raise ValueError(f"{field}['{name}']: values must be integers")
-                arr = f.astype(np.int64)
-            if (np.abs(arr) > _MAX_EXACT_INT).any():
-                raise ValueError(f"{field}['{name}']: |value| must be <= 2**53")
-        else:
-            arr = arr.astype(np.float64)
+        arr = _int_for_writing(field, name, arr) if name in _INT_COLUMNS else arr.astype(float)
         if length is not None and len(arr) != length:
             raise ValueError(f"{field}: columns have different lengths")
         length = len(arr)
         out[name] = arr
     return out
+
+
+def _int_for_writing(field: str, name: str, arr: np.ndarray) -> np.ndarray:
+    """An id column for writing: integral values as int64, |v| <= 2**53 (ValueError)."""
+    if arr.dtype.kind in "iub":
+        arr = arr.astype(np.int64)
+    else:
+        f = arr.astype(np.float64)
+        if not (np.isfinite(f) & (f == np.round(f))).all():
+            raise ValueError(f"{field}['{name}']: values must be integers")
+        arr = f.astype(np.int64)
+    if (np.abs(arr) > _MAX_EXACT_INT).any():
+        raise ValueError(f"{field}['{name}']: |value| must be <= 2**53")
+    return arr
 
 
 def _write_csv(path: Path, columns: Mapping[str, np.ndarray]) -> None:
