@@ -120,7 +120,8 @@ def test_search_best_is_argmax_of_scored_and_beats_default(synthetic, method):
     *_, prob = synthetic
     space = SearchSpace()
     ev = search_mod.Evaluator(prob, space, Objective(), BASE)
-    res = search_mod.search(ev, method, candidates=96, steps=20, starts=4, seed=2)
+    settings = search_mod.SearchSettings(candidates=96, steps=20, starts=4, seed=2)
+    res = search_mod.search(ev, method, settings)
     default = float(ev.scores(space.unit_of(BASE)[None, :])[0][0])
     h = res.history
     assert res.score == pytest.approx(h["score"].max()) and res.score >= default
@@ -137,8 +138,10 @@ def test_search_best_is_argmax_of_scored_and_beats_default(synthetic, method):
 def test_interrupted_search_resumes_to_the_same_result(synthetic, method):
     *_, prob = synthetic
     space = SearchSpace()
-    kwargs = dict(candidates=160, steps=20, starts=3, seed=5, eval_every=5, population=40)
-    full = search_mod.search(search_mod.Evaluator(prob, space, Objective(), BASE), method, **kwargs)
+    settings = search_mod.SearchSettings(
+        candidates=160, steps=20, starts=3, seed=5, eval_every=5, population=40
+    )
+    full = search_mod.search(search_mod.Evaluator(prob, space, Objective(), BASE), method, settings)
     saved = []
 
     class Stop(Exception):
@@ -155,11 +158,11 @@ def test_interrupted_search_resumes_to_the_same_result(synthetic, method):
         search_mod.search(
             search_mod.Evaluator(prob, space, Objective(), BASE),
             method,
+            settings,
             checkpoint=checkpoint,
-            **kwargs,
         )
     resumed = search_mod.search(
-        search_mod.Evaluator(prob, space, Objective(), BASE), method, state=saved[-1], **kwargs
+        search_mod.Evaluator(prob, space, Objective(), BASE), method, settings, state=saved[-1]
     )
     np.testing.assert_allclose(resumed.history["score"], full.history["score"])
     np.testing.assert_allclose(resumed.best_unit, full.best_unit, rtol=1e-9)
@@ -167,8 +170,8 @@ def test_interrupted_search_resumes_to_the_same_result(synthetic, method):
         search_mod.search(
             search_mod.Evaluator(prob, space, Objective(), BASE),
             "random",
+            settings,
             state=saved[-1],
-            **kwargs,
         )
 
 

@@ -275,10 +275,9 @@ def cmd_tune(args) -> None:
     result = search_mod.search(
         evaluator,
         args.method,
-        candidates=args.candidates,
-        seed=args.seed,
-        starts=args.starts,
-        steps=args.steps,
+        search_mod.SearchSettings(
+            candidates=args.candidates, seed=args.seed, starts=args.starts, steps=args.steps
+        ),
         state=state,
         checkpoint=lambda s: write_text_atomic(state_path, json.dumps(s)),
         progress=_Progress(f"{args.method} search rounds"),

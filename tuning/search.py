@@ -16,6 +16,7 @@ best found is never worse than it on the training missions.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -234,32 +235,63 @@ def _record(state, unit, scores, counts):
     state["rounds"] += [state["round"]] * len(scores)
 
 
+@dataclasses.dataclass(frozen=True)
+class SearchSettings:
+    """How much a searcher may spend, and its own knobs.
+
+    ``candidates``: hard evaluations for ``random``/``lhs``/``grid``/``cem`` (``population``
+    per ``cem`` round); ``grad`` runs ``steps`` Adam steps (``learning_rate``) from ``starts``
+    starts, annealing the smooth detector from ``temperatures[0]`` to ``[1]`` and scoring
+    the hard detector every ``eval_every`` steps. ``seed`` seeds every searcher.
+    """
+
+    candidates: int = 256
+    seed: int = 0
+    starts: int = 8
+    steps: int = 100
+    learning_rate: float = 0.1
+    temperatures: tuple[float, float] = (1.0, 0.05)
+    eval_every: int = 10
+    population: int = 32
+
+
+class _Round:
+    """Book-keeping at the end of each round: time, checkpoint, progress."""
+
+    def __init__(self, state, checkpoint, progress):
+        self.state, self.checkpoint, self.progress = state, checkpoint, progress
+        self.t_start = time.perf_counter() - state["seconds"]
+
+    def finish(self, total_rounds):
+        state = self.state
+        state["round"] += 1
+        state["seconds"] = time.perf_counter() - self.t_start
+        state["evaluations"] = len(state["score"])
+        if self.checkpoint is not None:
+            self.checkpoint(state)
+        if self.progress is not None:
+            self.progress(state["round"], total_rounds, state["seconds"])
+
+
 def search(
     evaluator: Evaluator,
     method: str = "lhs",
+    settings: SearchSettings | None = None,
     *,
-    candidates: int = 256,
-    seed: int = 0,
-    starts: int = 8,
-    steps: int = 100,
-    learning_rate: float = 0.1,
-    temperatures: tuple[float, float] = (1.0, 0.05),
-    eval_every: int = 10,
-    population: int = 32,
     state: dict | None = None,
     checkpoint: Callable[[dict], None] | None = None,
     progress: Callable[[int, int, float], None] | None = None,
 ) -> SearchResult:
     """Run (or resume, from ``state``) one searcher and return its best setting.
 
-    ``candidates`` is the budget of hard evaluations for ``random``/``lhs``/``grid``/``cem``;
-    ``grad`` runs ``steps`` Adam steps from ``starts`` starts instead.
+    ``settings`` (:class:`SearchSettings`) sets the budget; ``checkpoint(state)`` is called
+    after every round with a JSON-able state that ``state=`` resumes from; ``progress(round,
+    rounds, seconds)`` reports each round.
     """
     if method not in METHODS:
         raise ValueError(f"unknown search method {method!r}; expected one of {METHODS}")
-    space = evaluator.space
-    base_unit = space.unit_of(evaluator.base)
-    key = jax.random.key(seed)
+    settings = SearchSettings() if settings is None else settings
+    seed = settings.seed
     if state is None:
         state = _new_state(method, seed)
     elif state.get("method") != method or state.get("seed") != seed:
@@ -267,98 +299,114 @@ def search(
             f"cannot resume: the checkpoint is of method {state.get('method')!r}, seed "
             f"{state.get('seed')!r}, not {method!r}, {seed!r}"
         )
-    t_start = time.perf_counter() - state["seconds"]
-
-    def finish_round(total_rounds):
-        state["round"] += 1
-        state["seconds"] = time.perf_counter() - t_start
-        state["evaluations"] = len(state["score"])
-        if checkpoint is not None:
-            checkpoint(state)
-        if progress is not None:
-            progress(state["round"], total_rounds, state["seconds"])
-
-    if method in ("random", "lhs", "grid"):
-        if method == "grid":
-            cand = space_mod.grid_points(candidates, space.dim)
-        elif method == "lhs":
-            cand = space_mod.latin_hypercube(key, max(candidates - 1, 1), space.dim)
-        else:
-            cand = space_mod.random_points(key, max(candidates - 1, 1), space.dim)
-        cand = np.concatenate([base_unit[None, :], cand])
-        size = max(evaluator.chunk, 64)
-        total = math.ceil(cand.shape[0] / size)
-        while state["round"] < total:
-            part = cand[state["round"] * size : (state["round"] + 1) * size]
-            s, c = evaluator.scores(part)
-            _record(state, part, s, c)
-            finish_round(total)
-    elif method == "cem":
-        pop = max(4, population)
-        total = max(1, math.ceil(candidates / pop))
-        n_elite = max(2, pop // 5)
-        if "mean" not in state:
-            state["mean"] = base_unit.tolist()
-            state["std"] = [0.3] * space.dim
-        while state["round"] < total:
-            k = jax.random.fold_in(key, state["round"])
-            mean, std = np.asarray(state["mean"]), np.asarray(state["std"])
-            pts = mean + std * np.asarray(jax.random.normal(k, (pop, space.dim), jnp.float64))
-            pts = np.clip(pts, 0.0, 1.0)
-            if state["round"] == 0:
-                pts[0] = base_unit
-            s, c = evaluator.scores(pts)
-            _record(state, pts, s, c)
-            elite = pts[np.argsort(-s, kind="stable")[:n_elite]]
-            state["mean"] = (0.3 * mean + 0.7 * elite.mean(0)).tolist()
-            state["std"] = np.maximum(0.3 * std + 0.7 * elite.std(0), 0.02).tolist()
-            finish_round(total)
-    else:  # grad
-        opt = optax.adam(learning_rate)
-        eps = 1e-3
-        if "logits" not in state:
-            starts_unit = np.concatenate(
-                [
-                    base_unit[None, :],
-                    space_mod.latin_hypercube(key, max(starts - 1, 1), space.dim),
-                ]
-            )[:starts]
-            u = np.clip(starts_unit, eps, 1 - eps)
-            state["logits"] = np.log(u / (1 - u)).tolist()
-            state["step"] = 0
-            state["opt"] = None
-        logits = jnp.asarray(state["logits"])
-        opt_state = opt.init(logits)
-        if state["opt"] is not None:
-            leaves, tree = jax.tree.flatten(opt_state)
-            opt_state = jax.tree.unflatten(
-                tree,
-                [jnp.asarray(a, leaf.dtype) for a, leaf in zip(state["opt"], leaves, strict=True)],
-            )
-        total = math.ceil(steps / eval_every)
-        t0, t1 = temperatures
-        if state["step"] == 0:
-            s, c = evaluator.scores(np.asarray(jax.nn.sigmoid(logits)))
-            _record(state, np.asarray(jax.nn.sigmoid(logits)), s, c)
-        while state["step"] < steps:
-            for _ in range(min(eval_every, steps - state["step"])):
-                frac = state["step"] / max(steps - 1, 1)
-                temp = t0 * (t1 / t0) ** frac
-                _, g = evaluator.smooth(np.asarray(logits), temp)
-                state["gradient_evaluations"] += logits.shape[0]
-                # ascent: optax minimizes, so feed the negated gradient
-                updates, opt_state = opt.update(-jnp.asarray(g), opt_state, logits)
-                logits = optax.apply_updates(logits, updates)
-                logits = jnp.where(jnp.isfinite(logits), logits, 0.0)
-                state["step"] += 1
-            unit = np.asarray(jax.nn.sigmoid(logits))
-            s, c = evaluator.scores(unit)
-            _record(state, unit, s, c)
-            state["logits"] = np.asarray(logits).tolist()
-            state["opt"] = [np.asarray(a).tolist() for a in jax.tree.leaves(opt_state)]
-            finish_round(total)
+    rounds = _Round(state, checkpoint, progress)
+    runner = {"random": _sampled, "lhs": _sampled, "grid": _sampled, "cem": _cem, "grad": _grad}
+    runner[method](evaluator, method, settings, state, rounds)
     state["done"] = True
-    return result_of(state, space)
+    return result_of(state, evaluator.space)
+
+
+def _sampled(evaluator, method, settings, state, rounds):
+    """``random``, ``lhs``, ``grid``: a fixed set of points (the default first), in chunks."""
+    space, candidates = evaluator.space, settings.candidates
+    key = jax.random.key(settings.seed)
+    if method == "grid":
+        cand = space_mod.grid_points(candidates, space.dim)
+    elif method == "lhs":
+        cand = space_mod.latin_hypercube(key, max(candidates - 1, 1), space.dim)
+    else:
+        cand = space_mod.random_points(key, max(candidates - 1, 1), space.dim)
+    cand = np.concatenate([space.unit_of(evaluator.base)[None, :], cand])
+    size = max(evaluator.chunk, 64)
+    total = math.ceil(cand.shape[0] / size)
+    while state["round"] < total:
+        part = cand[state["round"] * size : (state["round"] + 1) * size]
+        s, c = evaluator.scores(part)
+        _record(state, part, s, c)
+        rounds.finish(total)
+
+
+def _cem(evaluator, method, settings, state, rounds):
+    """Cross-entropy method: a Gaussian in the unit cube, refitted to the best fifth."""
+    space = evaluator.space
+    base_unit = space.unit_of(evaluator.base)
+    key = jax.random.key(settings.seed)
+    pop = max(4, settings.population)
+    total = max(1, math.ceil(settings.candidates / pop))
+    n_elite = max(2, pop // 5)
+    if "mean" not in state:
+        state["mean"] = base_unit.tolist()
+        state["std"] = [0.3] * space.dim
+    while state["round"] < total:
+        k = jax.random.fold_in(key, state["round"])
+        mean, std = np.asarray(state["mean"]), np.asarray(state["std"])
+        pts = mean + std * np.asarray(jax.random.normal(k, (pop, space.dim), jnp.float64))
+        pts = np.clip(pts, 0.0, 1.0)
+        if state["round"] == 0:
+            pts[0] = base_unit
+        s, c = evaluator.scores(pts)
+        _record(state, pts, s, c)
+        elite = pts[np.argsort(-s, kind="stable")[:n_elite]]
+        state["mean"] = (0.3 * mean + 0.7 * elite.mean(0)).tolist()
+        state["std"] = np.maximum(0.3 * std + 0.7 * elite.std(0), 0.02).tolist()
+        rounds.finish(total)
+
+
+def _grad_start(evaluator, settings, state, opt):
+    """The logits and optimiser state to start (or resume) gradient ascent from."""
+    space = evaluator.space
+    if "logits" not in state:
+        starts, eps = settings.starts, 1e-3
+        starts_unit = np.concatenate(
+            [
+                space.unit_of(evaluator.base)[None, :],
+                space_mod.latin_hypercube(
+                    jax.random.key(settings.seed), max(starts - 1, 1), space.dim
+                ),
+            ]
+        )[:starts]
+        u = np.clip(starts_unit, eps, 1 - eps)
+        state["logits"] = np.log(u / (1 - u)).tolist()
+        state["step"] = 0
+        state["opt"] = None
+    logits = jnp.asarray(state["logits"])
+    opt_state = opt.init(logits)
+    if state["opt"] is not None:
+        leaves, tree = jax.tree.flatten(opt_state)
+        opt_state = jax.tree.unflatten(
+            tree,
+            [jnp.asarray(a, leaf.dtype) for a, leaf in zip(state["opt"], leaves, strict=True)],
+        )
+    return logits, opt_state
+
+
+def _grad(evaluator, method, settings, state, rounds):
+    """Adam ascent on the smooth objective (annealed temperature) from several starts."""
+    opt = optax.adam(settings.learning_rate)
+    logits, opt_state = _grad_start(evaluator, settings, state, opt)
+    steps, eval_every = settings.steps, settings.eval_every
+    total = math.ceil(steps / eval_every)
+    t0, t1 = settings.temperatures
+    if state["step"] == 0:
+        s, c = evaluator.scores(np.asarray(jax.nn.sigmoid(logits)))
+        _record(state, np.asarray(jax.nn.sigmoid(logits)), s, c)
+    while state["step"] < steps:
+        for _ in range(min(eval_every, steps - state["step"])):
+            frac = state["step"] / max(steps - 1, 1)
+            temp = t0 * (t1 / t0) ** frac
+            _, g = evaluator.smooth(np.asarray(logits), temp)
+            state["gradient_evaluations"] += logits.shape[0]
+            # ascent: optax minimizes, so feed the negated gradient
+            updates, opt_state = opt.update(-jnp.asarray(g), opt_state, logits)
+            logits = optax.apply_updates(logits, updates)
+            logits = jnp.where(jnp.isfinite(logits), logits, 0.0)
+            state["step"] += 1
+        unit = np.asarray(jax.nn.sigmoid(logits))
+        s, c = evaluator.scores(unit)
+        _record(state, unit, s, c)
+        state["logits"] = np.asarray(logits).tolist()
+        state["opt"] = [np.asarray(a).tolist() for a in jax.tree.leaves(opt_state)]
+        rounds.finish(total)
 
 
 def result_of(state: dict, space: SearchSpace) -> SearchResult:
