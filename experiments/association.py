@@ -22,24 +22,21 @@ Writes experiments/results/association.json, association.png and prints markdown
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
-import sys
 import time
 from functools import partial
 from pathlib import Path
 
+import common
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from jaxslam import montecarlo, sim  # noqa: E402
-from jaxslam.association import associate, gate  # noqa: E402
-from jaxslam.ekf import default_params  # noqa: E402
+from jaxslam import montecarlo, sim
+from jaxslam.argtypes import count, finite_float
+from jaxslam.association import associate, gate
+from jaxslam.ekf import default_params
 
 METHODS = ("nn", "icnn", "jcbb")
 CLUTTER_PER_STEP = (0.0, 0.03, 0.1)
@@ -194,39 +191,40 @@ def cost(repeats: int) -> list[dict]:
 
 
 def tables(results: dict) -> str:
-    out = [
-        "| sonar | clutter / step | tentative [s] | method | precision | recall | wrong / mission "
-        "| duplicates | landmarks | ATE [m] | JCBB nodes (max) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in results["quality"]:
-        out.append(
-            f"| {r['sonar']} | {r['clutter_per_step']} | {r['tentative_window_s']:.0f} | "
-            f"{r['method']} | {r['assoc_precision']:.4f} | {r['assoc_recall']:.4f} | "
-            f"{r['pairings_wrong']:.1f} | {r['duplicates']:.1f} | {r['landmarks']:.1f} | "
-            f"{r['ate']:.3f} | {r['jcbb_nodes_max']:.0f} |"
-        )
-    out += [
-        "",
-        "| regime | N | step | sequential [us / problem] | vmap [us / problem] | "
-        "JCBB nodes mean / max |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in results["cost"]:
+    quality = (
+        f"{r['sonar']} | {r['clutter_per_step']} | {r['tentative_window_s']:.0f} | "
+        f"{r['method']} | {r['assoc_precision']:.4f} | {r['assoc_recall']:.4f} | "
+        f"{r['pairings_wrong']:.1f} | {r['duplicates']:.1f} | {r['landmarks']:.1f} | "
+        f"{r['ate']:.3f} | {r['jcbb_nodes_max']:.0f}"
+        for r in results["quality"]
+    )
+
+    def cost(r: dict) -> str:
         nodes = f"{r['nodes_mean']:.1f} / {r['nodes_max']}" if r["method"] == "jcbb" else "-"
-        out.append(
-            f"| {r['regime']} | {r['N']} | {r['method']} | {r['sequential_us_per_problem']:.1f} | "
-            f"{r['vmap_us_per_problem']:.1f} | {nodes} |"
+        return (
+            f"{r['regime']} | {r['N']} | {r['method']} | {r['sequential_us_per_problem']:.1f} | "
+            f"{r['vmap_us_per_problem']:.1f} | {nodes}"
         )
-    return "\n".join(out)
+
+    quality_header = (
+        "sonar | clutter / step | tentative [s] | method | precision | recall | wrong / mission "
+        "| duplicates | landmarks | ATE [m] | JCBB nodes (max)"
+    )
+    cost_header = (
+        "regime | N | step | sequential [us / problem] | vmap [us / problem] | "
+        "JCBB nodes mean / max"
+    )
+    return "\n".join(
+        [
+            *common.md_table(quality_header, quality),
+            "",
+            *common.md_table(cost_header, map(cost, results["cost"])),
+        ]
+    )
 
 
 def figure(results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = common.pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
     for ax, sonar in zip(axes, SONARS, strict=True):
         for method, marker, color in zip(METHODS, "os^", ("C0", "C1", "C2"), strict=True):
@@ -253,29 +251,32 @@ def figure(results: dict, path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("association precision")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=120)
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--missions", type=int, default=50, help="per setting, scanning sonar")
-    ap.add_argument("--fast-missions", type=int, default=20, help="per setting, fast sonar")
+    ap = common.parser(__doc__)
+    ap.add_argument("--missions", type=count(1), default=50, help="per setting, scanning sonar")
+    ap.add_argument("--fast-missions", type=count(1), default=20, help="per setting, fast sonar")
     ap.add_argument(
         "--fast-clutter", default="0.0,0.03,0.1", help="clutter rates (per step), fast sonar"
     )
     ap.add_argument(
         "--resume", help="JSON list of rows of an interrupted run (its JSON lines): kept as is"
     )
-    ap.add_argument("--duration", type=float, default=300.0, help="seconds of each mission")
-    ap.add_argument("--n-max", type=int, default=96)
-    ap.add_argument("--repeats", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--skip-quality", action="store_true")
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument(
+        "--duration",
+        type=finite_float(0, lo_open=True),
+        default=300.0,
+        help="seconds of each mission",
+    )
+    ap.add_argument("--n-max", type=count(1), default=96, help="landmark slots")
+    ap.add_argument("--repeats", type=count(1), default=20, help="timed repeats (median)")
+    common.add_seed(ap)
+    ap.add_argument("--skip-quality", action="store_true", help="only part 2, the cost")
+    common.add_out(ap)
     args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+    common.enable_x64()
     results = {
         "scenario": "one_loop",
         "duration_s": args.duration,
@@ -294,12 +295,11 @@ def main(argv=None) -> None:
         "cost": cost(args.repeats),
     }
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "association.json").write_text(json.dumps(results, indent=2))
+    path = common.write_json(out / "association.json", results, indent=2)
     if results["quality"]:
         figure(results, out / "association.png")
     print(tables(results))
-    print(f"wrote {out / 'association.json'}")
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

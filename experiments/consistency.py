@@ -21,26 +21,22 @@ the upper bound for the rest of the mission (none if it never settles there).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
-import sys
 import time
 from functools import partial
 from pathlib import Path
 
-import jax
+import common
 import jax.numpy as jnp
 import numpy as np
+from common import RESULTS, ROOT
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from jaxslam import montecarlo, sim
+from jaxslam.argtypes import count, finite_float
+from jaxslam.ekf import default_params
+from jaxslam.io import replace_marked_block
 
-from jaxslam import montecarlo, outputs, sim  # noqa: E402
-from jaxslam.ekf import default_params  # noqa: E402
-from jaxslam.io import replace_marked_block, write_text_atomic  # noqa: E402
-
-RESULTS = ROOT / "experiments" / "results"
 # (sensors, compass, jacobians): the four sensor settings with the standard EKF first, for
 # every scenario; then FEJ where the heading is unobservable (no compass), which is where the
 # standard EKF's inconsistency comes from (with the compass the two agree to 2 decimals:
@@ -175,35 +171,30 @@ def run_setting(
 
 
 def table(rows: list[dict]) -> str:
-    lines = [
-        "| scenario | sensors | compass | Jacobians | gyro noise | ANEES (95% bounds) | "
-        "steps inside | optimistic from | NIS/dof sonar | compass | DVL | ATE median [m] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-
     def nis(v):
         return "–" if v is None else f"{v['per_dof']:.2f}"
 
-    for r in rows:
+    def line(r: dict) -> str:
         lo, hi = r["anees_bounds_95"]
         opt = r["optimistic_from_s"]
         opt = "never" if opt is None else f"{opt:.0f} s of {r['duration_s']:.0f}"
-        lines.append(
-            f"| {r['scenario']} | {r['sensors']} | {'yes' if r['compass'] else 'no'} | "
+        return (
+            f"{r['scenario']} | {r['sensors']} | {'yes' if r['compass'] else 'no'} | "
             f"{r['jacobians']} | x{r.get('gyro_scale', 1.0):g} | "
             f"{r['anees_mean']:.2f} ({lo:.2f}–{hi:.2f}) | "
             f"{100 * r['nees_fraction_inside']:.0f}% | {opt} | {nis(r['nis']['sonar'])} | "
-            f"{nis(r['nis']['compass'])} | {nis(r['nis']['dvl'])} | {r['ate_median']:.2f} |"
+            f"{nis(r['nis']['compass'])} | {nis(r['nis']['dvl'])} | {r['ate_median']:.2f}"
         )
-    return "\n".join(lines)
+
+    header = (
+        "scenario | sensors | compass | Jacobians | gyro noise | ANEES (95% bounds) | "
+        "steps inside | optimistic from | NIS/dof sonar | compass | DVL | ATE median [m]"
+    )
+    return "\n".join(common.md_table(header, map(line, rows)))
 
 
 def figure(rows: list[dict], scenario: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = common.pyplot()
     mine = [
         r
         for r in rows
@@ -226,18 +217,12 @@ def figure(rows: list[dict], scenario: str, path: Path) -> None:
         ax.set_xlabel("time [s]")
         ax.legend(fontsize=8)
         ax.set_ylabel("average pose NEES (3 dof)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=110)
 
 
 def heading_figure(rows: list[dict], path: Path) -> None:
     """ANEES over time of the inflated-gyro, no-compass runs: standard EKF against FEJ."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = common.pyplot()
     mine = [r for r in rows if r.get("gyro_scale", 1.0) != 1.0]
     scenarios = sorted({r["scenario"] for r in mine}, key=sim.SCENARIOS.index)
     if not scenarios:
@@ -254,9 +239,7 @@ def heading_figure(rows: list[dict], path: Path) -> None:
         ax.set_xlabel("time [s]")
         ax.legend(fontsize=8)
     axes[0][0].set_ylabel("average pose NEES (3 dof)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=110)
 
 
 def all_rows(directory: Path = RESULTS) -> list[dict]:
@@ -287,15 +270,17 @@ def write_tables() -> str:
     return text
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--missions", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=0)
+def main(argv=None) -> None:
+    ap = common.parser(__doc__)
+    ap.add_argument("--missions", type=count(1), default=50, help="per setting")
+    common.add_seed(ap)
     ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS), choices=sim.SCENARIOS)
-    ap.add_argument("--noise", default="matched", choices=("matched", "default"))
+    ap.add_argument(
+        "--noise", default="matched", choices=("matched", "default"), help="the filter's noise"
+    )
     ap.add_argument(
         "--gyro-scale",
-        type=float,
+        type=finite_float(0, lo_open=True),
         default=None,
         help="only the no-compass settings (standard and FEJ), with the simulator's gyro noise "
         "times this: heading uncertainty grows faster, where Bailey et al. found EKF-SLAM "
@@ -308,7 +293,7 @@ def main() -> None:
         "--sensors", nargs="+", default=None, choices=("nominal", "realistic"), help="only these"
     )
     ap.add_argument("--compass", default=None, choices=("yes", "no"), help="only these")
-    ap.add_argument("--out", default=str(RESULTS / "consistency.json"))
+    common.add_out(ap, RESULTS / "consistency.json", "results file (merged with its rows)")
     ap.add_argument(
         "--missing", action="store_true", help="skip the settings --out already has a row for"
     )
@@ -318,16 +303,12 @@ def main() -> None:
         action="store_true",
         help="only write the table of all results into README.md and docs/reliability.md",
     )
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.tables:
         print(write_tables())
         return
-    jax.config.update("jax_enable_x64", True)
-    out = Path(args.out)
-    try:  # before any work: the folder exists and can be written, or one line now
-        outputs.prepare_output(out)
-    except OSError as e:
-        sys.exit(f"consistency: {e.filename}: {e.strerror}")
+    common.enable_x64()
+    out = common.prepare(args.out, "consistency")  # before any work, or one line now
     rows = json.loads(out.read_text())["rows"] if out.exists() else []
     if args.replot:
         every = all_rows(out.parent)
@@ -359,7 +340,7 @@ def main() -> None:
         )
         rows = [r for r in rows if key_of(r) != key_of(row)] + [row]
         rows.sort(key=lambda r: (sim.SCENARIOS.index(r["scenario"]), key_of(r)[1:]))
-        write_text_atomic(out, json.dumps({"rows": rows}))
+        common.write_json(out, {"rows": rows})
         print(table([row]).splitlines()[-1], f"({row['seconds']:.0f} s)", flush=True)
         if args.gyro_scale is None:
             figure(all_rows(out.parent), scenario, out.with_name(f"consistency_{scenario}.png"))

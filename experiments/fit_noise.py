@@ -14,22 +14,19 @@ experiments/results/NAME.json (``--name``, default fit_noise) and prints a markd
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
+import common
 import jax
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from jaxslam import config as config_mod  # noqa: E402
-from jaxslam import pipeline, sim  # noqa: E402
-from tuning import noise as noise_mod  # noqa: E402
-from tuning.problem import auto_n_max  # noqa: E402
+from jaxslam import config as config_mod
+from jaxslam import pipeline, sim
+from jaxslam.argtypes import count, finite_float
+from tuning import noise as noise_mod
+from tuning.problem import auto_n_max
 
 
 def truth(sc: sim.SimConfig) -> dict[str, float | None]:
@@ -45,24 +42,26 @@ def truth(sc: sim.SimConfig) -> dict[str, float | None]:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--scenario", default="three_loops")
-    ap.add_argument("--logs", type=int, default=2)
-    ap.add_argument("--duration", type=float, default=1200.0, help="seconds per log")
-    ap.add_argument("--n-max", type=int, default=None, help="default: the scenario's")
-    ap.add_argument("--seed", type=int, default=0)
+    ap = common.parser(__doc__)
+    ap.add_argument("--scenario", default="three_loops", choices=sim.SCENARIOS)
+    ap.add_argument("--logs", type=count(1), default=2, help="simulated logs")
+    ap.add_argument(
+        "--duration", type=finite_float(0, lo_open=True), default=1200.0, help="seconds per log"
+    )
+    ap.add_argument("--n-max", type=count(1), default=None, help="default: the scenario's")
+    common.add_seed(ap)
     ap.add_argument(
         "--landmark-spacing",
-        type=float,
+        type=finite_float(0, lo_open=True),
         default=sim.SimConfig.landmark_spacing,
         help="one landmark per this many metres of path (the fit's cost per step is quadratic "
         "in the number of landmarks)",
     )
     ap.add_argument("--verbose", action="store_true", help="print every BFGS step")
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    common.add_out(ap)
     ap.add_argument("--name", default="fit_noise", help="results file stem")
     args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+    common.enable_x64()
     sc = sim.SimConfig(max_duration=args.duration, landmark_spacing=args.landmark_spacing)
     logs = [
         pipeline.mission_to_log(
@@ -109,20 +108,21 @@ def main(argv=None) -> None:
         "negloglik": {"start": fit.start_negloglik, "fitted": fit.negloglik},
         "seconds": seconds,
     }
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{args.name}.json").write_text(json.dumps(result, indent=2))
+    common.write_json(Path(args.out) / f"{args.name}.json", result, indent=2)
     print(f"{args.logs} logs x {args.duration:.0f} s of {args.scenario}, {seconds:.0f} s\n")
-    print("| parameter | truth | start | estimate | std. error | relative error |")
-    print("|---|---|---|---|---|---|")
-    for r in rows:
+    print("\n".join(table(rows)))
+    print(f"\nNIS: {json.dumps(fit.nis)}")
+
+
+def table(rows: list[dict]) -> list[str]:
+    def line(r: dict) -> str:
         tv = "-" if r["truth"] is None else f"{r['truth']:.4g}"
         se = "-" if r["std_error"] is None else f"{r['std_error']:.2g}"
         rel = "-" if r["relative_error"] is None else f"{100 * r['relative_error']:+.1f}%"
-        print(
-            f"| {r['parameter']} | {tv} | {r['start']:.4g} | {r['estimate']:.4g} | {se} | {rel} |"
-        )
-    print(f"\nNIS: {json.dumps(fit.nis)}")
+        return f"{r['parameter']} | {tv} | {r['start']:.4g} | {r['estimate']:.4g} | {se} | {rel}"
+
+    header = "parameter | truth | start | estimate | std. error | relative error"
+    return common.md_table(header, map(line, rows))
 
 
 if __name__ == "__main__":

@@ -14,21 +14,17 @@ Writes experiments/results/loop_gate.json and prints a markdown table.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
-import jax
+import common
 import jax.numpy as jnp
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from jaxslam import loop_closure, montecarlo, sim  # noqa: E402
-from jaxslam.ekf import default_params  # noqa: E402
+from jaxslam import loop_closure, montecarlo, sim
+from jaxslam.argtypes import count
+from jaxslam.ekf import default_params
 
 
 def run(missions: int, seed: int, scenarios: tuple[str, ...]) -> list[dict]:
@@ -74,35 +70,33 @@ def run(missions: int, seed: int, scenarios: tuple[str, ...]) -> list[dict]:
 
 
 def table(rows: list[dict]) -> str:
-    out = [
-        "| scenario | clutter / step | mode | ATE [m] | final error [m] | wrong pairings | "
-        "precision | loops detected | NEES |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
+    def line(r: dict) -> str:
         loops = f"{r['loops_detected']:.2f}" if r["mode"] == "gate" else "(after the run)"
-        out.append(
-            f"| {r['scenario']} | {r['clutter_per_step']} | {r['mode']} | {r['ate']:.3f} | "
+        return (
+            f"{r['scenario']} | {r['clutter_per_step']} | {r['mode']} | {r['ate']:.3f} | "
             f"{r['final_error']:.3f} | {r['pairings_wrong']:.1f} | {r['assoc_precision']:.4f} | "
-            f"{loops} | {r['nees_mean']:.2f} |"
+            f"{loops} | {r['nees_mean']:.2f}"
         )
-    return "\n".join(out)
+
+    header = (
+        "scenario | clutter / step | mode | ATE [m] | final error [m] | wrong pairings | "
+        "precision | loops detected | NEES"
+    )
+    return "\n".join(common.md_table(header, map(line, rows)))
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--missions", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--scenarios", default="one_loop,three_loops")
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap = common.parser(__doc__)
+    ap.add_argument("--missions", type=count(1), default=50, help="per setting")
+    common.add_seed(ap)
+    ap.add_argument("--scenarios", default="one_loop,three_loops", help="comma-separated")
+    common.add_out(ap)
     args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+    common.enable_x64()
     rows = run(args.missions, args.seed, tuple(args.scenarios.split(",")))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "loop_gate.json").write_text(json.dumps(rows, indent=2))
+    path = common.write_json(Path(args.out) / "loop_gate.json", rows, indent=2)
     print(table(rows))
-    print(f"wrote {out / 'loop_gate.json'}")
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -12,23 +12,19 @@ loop_sweep.png (precision against recall, one curve per anchor and threshold kin
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
 import time
 from functools import partial
 from pathlib import Path
 
+import common
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from jaxslam import batching, sim  # noqa: E402
-from jaxslam import loop_closure as lc  # noqa: E402
-from jaxslam.ekf import default_params, init_belief, run_filter  # noqa: E402
+from jaxslam import batching, sim
+from jaxslam import loop_closure as lc
+from jaxslam.argtypes import count
+from jaxslam.ekf import default_params, init_belief, run_filter
 
 SCENARIOS = ("one_loop", "three_loops", "lawnmower", "figure_eight")
 FRACTIONS = np.array([0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05])
@@ -125,11 +121,7 @@ def run(missions: int, n_max: int, seed: int) -> dict:
 
 
 def figure(results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = common.pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 5))
     for anchor, color in zip(lc.ANCHORS, ("tab:blue", "tab:red"), strict=True):
         for kind, style in (("fraction", "-o"), ("absolute", "--s")):
@@ -151,27 +143,24 @@ def figure(results: dict, path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("five-rule detector, threshold sweep")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=120)
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--missions", type=int, default=20)
-    ap.add_argument("--n-max", type=int, default=128)
-    ap.add_argument("--seed", type=int, default=1000)
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap = common.parser(__doc__)
+    ap.add_argument("--missions", type=count(1), default=20, help="per looping scenario")
+    ap.add_argument("--n-max", type=count(1), default=128, help="landmark slots")
+    common.add_seed(ap, 1000)
+    common.add_out(ap)
     args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+    common.enable_x64()
     results = run(args.missions, args.n_max, args.seed)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "loop_sweep.json").write_text(json.dumps(results, indent=2))
+    path = common.write_json(out / "loop_sweep.json", results, indent=2)
     figure(results, out / "loop_sweep.png")
     best = max(results["curves"], key=lambda r: r["f1"])
     print(f"best F1 {best['f1']:.3f}: {best}")
-    print(f"wrote {out / 'loop_sweep.json'}")
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

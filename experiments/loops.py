@@ -21,25 +21,21 @@ Writes experiments/results/loops.json, loops.png and prints a markdown table.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
+import common
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from jaxslam import batching, outputs, runner, sim  # noqa: E402
-from jaxslam import loop_closure as lc  # noqa: E402
-from jaxslam.contracts import Assoc  # noqa: E402
-from jaxslam.ekf import default_params, init_belief  # noqa: E402
-from jaxslam.io import write_text_atomic  # noqa: E402
-from tuning.problem import auto_n_max  # noqa: E402
+from jaxslam import batching, runner, sim
+from jaxslam import loop_closure as lc
+from jaxslam.argtypes import count
+from jaxslam.contracts import Assoc
+from jaxslam.ekf import default_params, init_belief
+from tuning.problem import auto_n_max
 
 INITIAL_STD = (0.1, 0.1, np.deg2rad(1.0), 0.05, 0.05)
 VARIANTS = ("five_rules_first", "five_rules_nearest", "reobservation", "deviation", "oracle")
@@ -217,7 +213,7 @@ def run(
                         "n_events": [int(x) for x in n_events],
                         "seconds": time.perf_counter() - t0,
                     }
-                    write_text_atomic(saved, json.dumps(state))
+                    common.write_json(saved, state)
             for name in VARIANTS:
                 tp, fp, fn = counts[name]
                 row = {
@@ -244,28 +240,22 @@ def run(
 
 
 def table(results: dict) -> str:
-    out = [
-        f"Settings: {results['settings']}; ICNN association, tentative landmarks (15 s).",
-        "",
-        "| scenario | sensors | variant | events / mission | detections / mission | precision "
-        "| recall | F1 |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in results["rows"]:
-        out.append(
-            f"| {r['scenario']} | {'realistic' if r['realistic'] else 'nominal'} | "
-            f"{r['variant']} | {r['events_per_mission']:.2f} | {r['detections_per_mission']:.2f} | "
-            f"{r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} |"
-        )
-    return "\n".join(out)
+    header = (
+        "scenario | sensors | variant | events / mission | detections / mission | precision "
+        "| recall | F1"
+    )
+    rows = (
+        f"{r['scenario']} | {'realistic' if r['realistic'] else 'nominal'} | "
+        f"{r['variant']} | {r['events_per_mission']:.2f} | {r['detections_per_mission']:.2f} | "
+        f"{r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f}"
+        for r in results["rows"]
+    )
+    settings = f"Settings: {results['settings']}; ICNN association, tentative landmarks (15 s)."
+    return "\n".join([settings, "", *common.md_table(header, rows)])
 
 
 def figure(results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = common.pyplot()
     sensors = [r for r in (False, True) if any(x["realistic"] == r for x in results["rows"])]
     fig, axes = plt.subplots(1, len(sensors), figsize=(6 * len(sensors), 4.5), sharey=True)
     axes = np.atleast_1d(axes)
@@ -284,18 +274,16 @@ def figure(results: dict, path: Path) -> None:
         ax.grid(alpha=0.3, axis="y")
     axes[0].set_ylabel("event F1")
     axes[-1].legend(fontsize=8, loc="lower left")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=120)
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--missions", type=int, default=100)
-    ap.add_argument("--chunk", type=int, default=20)
-    ap.add_argument("--n-max", type=int, default=None, help="default: per scenario")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS))
+    ap = common.parser(__doc__)
+    ap.add_argument("--missions", type=count(1), default=100, help="per scenario and sensor set")
+    ap.add_argument("--chunk", type=count(1), default=20, help="missions filtered at a time")
+    ap.add_argument("--n-max", type=count(1), default=None, help="default: per scenario")
+    common.add_seed(ap)
+    ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS), choices=sim.SCENARIOS)
     ap.add_argument(
         "--sensors", nargs="+", default=["nominal", "realistic"], choices=["nominal", "realistic"]
     )
@@ -304,15 +292,11 @@ def main(argv=None) -> None:
         action="store_true",
         help="keep the rows of loops.json for other scenarios / sensors",
     )
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    common.add_out(ap)
     args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+    common.enable_x64()
     out = Path(args.out)
-    path = out / "loops.json"
-    try:  # before any work: the folder exists and can be written, or one line now
-        outputs.prepare_output(path)
-    except OSError as e:
-        sys.exit(f"loops: {e.filename}: {e.strerror}")
+    path = common.prepare(out / "loops.json", "loops")  # before any work, or one line now
     kept = []
     if args.merge and path.is_file():
         mine = {(sc, se == "realistic") for sc in args.scenarios for se in args.sensors}
@@ -324,7 +308,7 @@ def main(argv=None) -> None:
 
     def save(partial):
         merged = {**partial, "rows": kept + partial["rows"]}
-        write_text_atomic(path, json.dumps(merged, indent=2))
+        common.write_json(path, merged, indent=2)
 
     results = run(
         args.missions,

@@ -16,23 +16,18 @@ Writes experiments/results/numerics.json and numerics.png and prints a summary.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
+import common
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from jaxslam import ekf
+from jaxslam.argtypes import count
 
-from jaxslam import ekf  # noqa: E402
-from jaxslam.io import write_text_atomic  # noqa: E402
-
-RESULTS = ROOT / "experiments" / "results"
 DT, YAW_RATE, SPEED = 0.1, 0.1, 1.0  # a 10 m radius circle, 63 s a lap
 N_LANDMARKS, M = 12, 4
 SIGMA = dict(gyro=0.001, accel=0.002, compass=np.deg2rad(1.0), dvl=0.02, r=0.5, b=np.deg2rad(1))
@@ -189,11 +184,7 @@ def summary(res: dict) -> dict:
 
 
 def figure(res: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = common.pyplot()
     rows = res["rows"]
     hours = np.array([r["t"] for r in rows]) / 3600.0
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
@@ -208,23 +199,21 @@ def figure(res: dict, path: Path) -> None:
         ax.set_xlabel("mission time [h]")
     axes[0].legend()
     axes[1].legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=110)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=1_000_000)
-    ap.add_argument("--chunk", type=int, default=50_000)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(RESULTS / "numerics.json"))
-    args = ap.parse_args()
-    jax.config.update("jax_enable_x64", True)
+def main(argv=None) -> None:
+    ap = common.parser(__doc__)
+    ap.add_argument("--steps", type=count(1), default=1_000_000, help="filter steps")
+    ap.add_argument("--chunk", type=count(1), default=50_000, help="steps between checks")
+    common.add_seed(ap)
+    common.add_out(ap, common.RESULTS / "numerics.json", "results file (the figure beside it)")
+    args = ap.parse_args(argv)
+    common.enable_x64()
     res = run(args.steps, args.chunk, args.seed)
     out = Path(args.out)
     result = {"summary": summary(res), **res}
-    write_text_atomic(out, json.dumps(result, indent=1))
+    common.write_json(out, result, indent=1)
     figure(res, out.with_suffix(".png"))
     print(json.dumps(result["summary"], indent=1))
 

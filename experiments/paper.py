@@ -29,7 +29,6 @@ Every number in the report is computed here (or read from the named results file
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import shutil
@@ -39,23 +38,20 @@ import warnings
 from functools import partial
 from pathlib import Path
 
+import common
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import CONFIGS, RESULTS, ROOT, SHARED
+from loops import THRESHOLDS, rates, score_variants
+from real_data import jaxslam
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "experiments"))
-
-from loops import THRESHOLDS, rates, score_variants  # noqa: E402
-from real_data import jaxslam  # noqa: E402
-
-from jaxslam import batching, ekf, outputs, runner, sim  # noqa: E402
-from jaxslam import config as config_mod  # noqa: E402
-from jaxslam import loop_closure as lc  # noqa: E402
-from jaxslam.io import replace_marked_block, write_text_atomic  # noqa: E402
-from jaxslam.progress import Progress  # noqa: E402
-from tuning.problem import auto_n_max  # noqa: E402
+from jaxslam import batching, ekf, runner, sim
+from jaxslam import config as config_mod
+from jaxslam import loop_closure as lc
+from jaxslam.argtypes import count
+from jaxslam.io import replace_marked_block
+from tuning.problem import auto_n_max
 
 SIZES = {
     "demo": {"missions": 6, "scenarios": ("one_loop", "three_loops"), "realistic": ()},
@@ -68,8 +64,7 @@ SIZES = {
     },
 }
 INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
-SHARED = ROOT.parent / "shared" / "data"
-DEFAULT_OUT = ROOT / "experiments" / "results" / "paper"
+DEFAULT_OUT = RESULTS / "paper"
 
 
 def params_of(cfg: dict):
@@ -128,7 +123,7 @@ def mrclam(out: Path) -> dict | None:
     # the hand-set camera noise (the first setting tried, before any fit): the best of the
     # settings experiments/real_data.py compares (the fitted Gaussian gates too tightly for
     # the camera's heavy-tailed errors)
-    cfg = ROOT / "experiments" / "configs" / "mrclam_wide.json"
+    cfg = CONFIGS / "mrclam_wide.json"
     summary = run_log(log, run, out, "fig5_mrclam.png", "--config", cfg)
     return {"config": str(cfg.relative_to(ROOT)), **summary}
 
@@ -192,11 +187,7 @@ def uncertainty(scenario: str, seed: int, out: Path) -> dict:
 
 
 def _uncertainty_figure(t, pose_trace, lm, detected, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = common.pyplot()
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     a1.semilogy(t, pose_trace, "k-", lw=1)
     a1.set_ylabel("pose cov trace (xx + yy) [m²]")
@@ -220,9 +211,7 @@ def _uncertainty_figure(t, pose_trace, lm, detected, path: Path) -> None:
         ax.grid(alpha=0.3)
     a2.legend(fontsize=8, loc="upper left")
     a1.set_title("one_loop: uncertainty before and after the loop (green: detection)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=110)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -507,7 +496,7 @@ def report(res: dict, out: Path) -> str:
         *body(res),
     ]
     text = "\n".join(lines) + "\n"
-    write_text_atomic(out / "report.md", text)
+    common.write_text(out / "report.md", text)
     return text
 
 
@@ -529,7 +518,7 @@ def write_readmes(res: dict, out: Path, root: Path = ROOT) -> list[Path]:
 
 
 def _tuned_rows() -> list[dict]:
-    path = ROOT / "experiments" / "results" / "tuning.json"
+    path = RESULTS / "tuning.json"
     if not path.is_file():
         return []
     rows = json.loads(path.read_text()).get("rows", [])
@@ -546,7 +535,7 @@ SINGLE_STEPS = ("fig2", "fig3", "uncertainty", "fig5", "mrclam")
 def with_progress(label: str, fn):
     """``fn()`` under a progress line (a bar on a terminal; plain lines every few seconds
     otherwise, also while a compile or a long filter call blocks)."""
-    with Progress(1, label=f"[paper] {label}", unit="mission") as bar:
+    with common.progress("paper", label, 1, unit="mission") as bar:
         bar.phase("simulating and filtering")
         result = fn()
         bar.update(1)
@@ -567,11 +556,11 @@ def single_steps(out: Path, seed: int) -> dict:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--size", choices=tuple(SIZES), default="demo")
-    ap.add_argument("--missions", type=int, default=None, help="override the size's count")
+    ap = common.parser(__doc__)
+    ap.add_argument("--size", choices=tuple(SIZES), default="demo", help="how many missions")
+    ap.add_argument("--missions", type=count(1), default=None, help="override the size's count")
     ap.add_argument("--out", default=None, help="default: experiments/results/paper")
-    ap.add_argument("--seed", type=int, default=0)
+    common.add_seed(ap)
     ap.add_argument(
         "--readme",
         action="store_true",
@@ -592,13 +581,13 @@ def main(argv=None) -> None:
         results = out / "paper.json"
         if not results.is_file():
             sys.exit(f"paper: {results}: no results to redo steps of (run without --redo)")
-        jax.config.update("jax_enable_x64", True)
+        common.enable_x64()
         res = json.loads(results.read_text())
         for key in args.redo:
             t = time.perf_counter()
             res[key] = single_steps(out, args.seed)[key]()
             print(f"[paper] {key}: {time.perf_counter() - t:.0f} s", flush=True)
-        write_text_atomic(results, json.dumps(res, indent=1))
+        common.write_json(results, res, indent=1)
         report(res, out)
         if out.resolve() == DEFAULT_OUT.resolve() and res.get("size") == "full":
             for doc in write_readmes(res, out):
@@ -613,10 +602,7 @@ def main(argv=None) -> None:
         return
     size = SIZES[args.size]
     missions = args.missions or size["missions"]
-    try:  # before any work: OUT can be written (parents created), or one line now
-        outputs.prepare_output(out / "work")
-    except OSError as e:
-        sys.exit(f"paper: {e.filename}: {e.strerror}")
+    common.prepare(out / "work", "paper")  # before any work: OUT can be written, or one line
     (out / "work").mkdir(exist_ok=True)
     t0 = time.perf_counter()
     # progress after every step (and every Monte-Carlo chunk): the same command resumes
@@ -639,11 +625,11 @@ def main(argv=None) -> None:
         progress = earlier
         t0 -= progress["seconds"]
         print(f"[paper] resuming: {', '.join(progress['done']) or 'nothing'} done", flush=True)
-    jax.config.update("jax_enable_x64", True)
+    common.enable_x64()
 
     def save() -> None:
         progress["seconds"] = time.perf_counter() - t0
-        write_text_atomic(saved, json.dumps(progress))
+        common.write_json(saved, progress)
 
     def mc_key(scenario: str, realistic: bool) -> str:
         return f"monte_carlo{'_realistic' if realistic else ''}/{scenario}"
@@ -651,7 +637,7 @@ def main(argv=None) -> None:
     def mc(scenario: str, realistic: bool = False) -> dict:
         key = mc_key(scenario, realistic)
 
-        bar = Progress(missions, label=f"[paper] {key}", unit="missions")
+        bar = common.progress("paper", key, missions)
 
         def keep(state):
             progress["partial"][key] = state
@@ -684,7 +670,7 @@ def main(argv=None) -> None:
     ]
     res["tuned"] = _tuned_rows()
     res["seconds"] = time.perf_counter() - t0
-    write_text_atomic(out / "paper.json", json.dumps(res, indent=1))
+    common.write_json(out / "paper.json", res, indent=1)
     report(res, out)
     shutil.rmtree(out / "work", ignore_errors=True)
     saved.unlink(missing_ok=True)

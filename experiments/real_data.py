@@ -23,25 +23,19 @@ Writes experiments/results/real_data.json, real_data.md, mrclam.png and stpere.p
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
 import shutil
-import sys
 import time
 from pathlib import Path
 
+import common
 import numpy as np
+from common import CONFIGS, RESULTS, ROOT, SHARED
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from jaxslam import cli, io, metrics  # noqa: E402
-
-SHARED = ROOT.parent / "shared" / "data"
-CONFIGS = ROOT / "experiments" / "configs"
-RESULTS = ROOT / "experiments" / "results"
+from jaxslam import cli, io, metrics
+from jaxslam.argtypes import finite_float
 
 
 def jaxslam(*args: str) -> None:
@@ -92,7 +86,7 @@ def fitted(log_dirs: list[Path], start: Path, out: Path, refit: bool) -> dict:
 def run(log_dir: Path, config: Path | dict, out: Path, work: Path) -> dict:
     if isinstance(config, dict):
         path = work / f"{out.name}.config.json"
-        path.write_text(json.dumps(config, indent=1))
+        common.write_json(path, config, indent=1)
         config = path
     if out.exists():
         shutil.rmtree(out)
@@ -346,11 +340,7 @@ def _best_heading_offset(log_dir: Path) -> float:
 
 
 def _stpere_figure(log, tracks: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = common.pyplot()
     fig, ax = plt.subplots(figsize=(7, 8), dpi=100)
     gt = log.groundtruth
     ax.plot(gt["x"], gt["y"], "g-", lw=1.5, label="DGPS")
@@ -364,9 +354,7 @@ def _stpere_figure(log, tracks: dict, path: Path) -> None:
     ax.set_title("St Pere marina (Ribas et al. 2007): DVL + MTi navigation against DGPS")
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    common.save_figure(fig, path)
 
 
 def table(res: dict) -> str:
@@ -377,41 +365,51 @@ def table(res: dict) -> str:
         f"loop truth r_gt {m['loop_truth']['r_gt']:.2f} m, l_min {m['loop_truth']['l_min']:.2f}"
         " m).",
         "",
-        "| run | ATE [m] | dead reckoning ATE [m] | final error [m] | landmarks | association "
-        "precision | association recall | loop detections (TP/FP/FN) | loop F1 |",
-        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, r in m["runs"].items():
+
+    def mrclam_row(name: str, r: dict) -> str:
         a, lp = r["association"], r["loops"]
         s = lp.get("score", {})
-        lines.append(
-            f"| {name} | {r['ate']:.3f} | {r['dr_ate']:.3f} | {r['final_error']:.3f} | "
+        return (
+            f"{name} | {r['ate']:.3f} | {r['dr_ate']:.3f} | {r['final_error']:.3f} | "
             f"{r['landmarks']} | {a['precision']:.3f} | {a['recall']:.3f} | "
             f"{lp['detections']} ({s.get('tp', 0):.0f}/{s.get('fp', 0):.0f}/"
-            f"{s.get('fn', 0):.0f}) | {s.get('f1', float('nan')):.3f} |"
+            f"{s.get('fn', 0):.0f}) | {s.get('f1', float('nan')):.3f}"
         )
+
+    lines += common.md_table(
+        "run | ATE [m] | dead reckoning ATE [m] | final error [m] | landmarks | association "
+        "precision | association recall | loop detections (TP/FP/FN) | loop F1",
+        (mrclam_row(name, r) for name, r in m["runs"].items()),
+    )
     s = res["stpere"]
     lines += [
         "",
         "St Pere marina (Ribas et al. 2007), navigation only (DVL + MTi) against DGPS:",
         "",
-        "| run | ATE [m] | final error [m] | max error [m] | drift [% of distance] |",
-        "|---|---|---|---|---|",
+        *common.md_table(
+            "run | ATE [m] | final error [m] | max error [m] | drift [% of distance]",
+            (
+                f"{name} | {r['ate_rmse']:.2f} | {r['final_error']:.2f} | {r['max_error']:.2f} | "
+                f"{r['drift_percent']:.2f}"
+                for name, r in {**s["runs"], **s["mounting"]}.items()
+            ),
+        ),
     ]
-    for name, r in {**s["runs"], **s["mounting"]}.items():
-        lines.append(
-            f"| {name} | {r['ate_rmse']:.2f} | {r['final_error']:.2f} | {r['max_error']:.2f} | "
-            f"{r['drift_percent']:.2f} |"
-        )
     noise = ("compass_std", "dvl_std", "heading_process_std", "velocity_process_std")
-    lines += ["", "| St Pere noise | nominal | fitted (± standard error) |", "|---|---|---|"]
     fitn = s["noise_fitted"]
     se = fitn.get("standard_errors", {})
-    for k in noise:
-        lines.append(
-            f"| {k} | {_fmt(s['noise_start'].get(_alias(k)))} | {_fmt(fitn.get(k))} "
-            f"± {_fmt(se.get(k))} |"
-        )
+    lines += [
+        "",
+        *common.md_table(
+            "St Pere noise | nominal | fitted (± standard error)",
+            (
+                f"{k} | {_fmt(s['noise_start'].get(_alias(k)))} | {_fmt(fitn.get(k))} "
+                f"± {_fmt(se.get(k))}"
+                for k in noise
+            ),
+        ),
+    ]
     return "\n".join(lines)
 
 
@@ -433,11 +431,16 @@ def _fmt(v) -> str:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = common.parser(__doc__)
     ap.add_argument("--work", default=str(RESULTS / "real_data_work"), help="scratch folder")
-    ap.add_argument("--fit-seconds", type=float, default=200.0, help="MRCLAM fit excerpt")
+    ap.add_argument(
+        "--fit-seconds",
+        type=finite_float(0, lo_open=True),
+        default=200.0,
+        help="MRCLAM fit excerpt",
+    )
     ap.add_argument("--refit", action="store_true", help="fit the noise again")
-    ap.add_argument("--only", choices=("mrclam", "stpere"), default=None)
+    ap.add_argument("--only", choices=("mrclam", "stpere"), default=None, help="one dataset")
     ap.add_argument(
         "--readme",
         action="store_true",
@@ -456,7 +459,7 @@ def main(argv=None) -> None:
     def save(key: str, value: dict) -> dict:
         res = json.loads(path.read_text()) if path.is_file() else {}  # another part may have run
         res[key] = value
-        path.write_text(json.dumps(res, indent=1))
+        common.write_json(path, res, indent=1)
         return res
 
     res: dict = {}

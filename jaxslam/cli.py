@@ -959,18 +959,12 @@ def cmd_montecarlo(args) -> None:
 
 
 def cmd_bench(args) -> None:
-    import importlib.util
+    from jaxslam import benchmark
 
-    script = Path(__file__).resolve().parents[1] / "experiments" / "bench.py"
-    if not script.is_file():
-        raise CliError(f"jaxslam bench runs {script}, which needs a source checkout of jaxslam")
-    spec = importlib.util.spec_from_file_location("jaxslam_bench", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
     forwarded = list(args.bench_args)
     if forwarded[:1] == ["--"]:
         forwarded = forwarded[1:]
-    module.main(forwarded)
+    benchmark.main(forwarded, prog="jaxslam bench --")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1063,7 +1057,7 @@ def build_parser() -> argparse.ArgumentParser:
     mc.set_defaults(func=cmd_montecarlo)
     b = sub.add_parser(
         "bench",
-        help="run experiments/bench.py (jaxslam against its peers; pass its options after --)",
+        help="time jaxslam against its floor (options after --; peers: experiments/bench.py)",
         formatter_class=HelpFormatter,
     )
     b.add_argument("bench_args", nargs=argparse.REMAINDER, help="e.g. -- --full --repeats 5")

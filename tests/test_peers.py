@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from experiments.bench import bench_mission, stack
 from experiments.peers import batched_reference
+from jaxslam.benchmark import bench_mission, stack
 from jaxslam.ekf import default_params
 from tests.reference_ekf import run_reference
 

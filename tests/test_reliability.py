@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import math
 import statistics
+import sys
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -175,6 +176,7 @@ def test_returns_beyond_the_step_capacity_are_counted_by_the_gridder():
 
 
 def load_numerics():
+    sys.path.insert(0, str(ROOT / "experiments"))  # its skeleton, experiments/common.py
     spec = importlib.util.spec_from_file_location("numerics", ROOT / "experiments/numerics.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

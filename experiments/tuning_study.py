@@ -1,8 +1,8 @@
 """Tuned against default loop-detector thresholds, per scenario, on held-out missions; and the
 searchers compared (best score, wall time, evaluations).
 
-    python experiments/tuning.py                       # 16 train + 16 test missions each
-    python experiments/tuning.py --missions 4 --scenarios one_loop three_loops
+    python experiments/tuning_study.py                       # 16 train + 16 test missions each
+    python experiments/tuning_study.py --missions 4 --scenarios one_loop three_loops
 
 For every scenario: filter B training and B test missions once (tuning.problem.simulate, the
 run config's defaults: ICNN, tentative landmarks, anchor ``nearest``), then run each searcher
@@ -12,25 +12,21 @@ experiments/results/tuning.json and prints two markdown tables.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
-import jax
+import common
 import jax.numpy as jnp
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from jaxslam import config as config_mod  # noqa: E402
-from jaxslam import sim  # noqa: E402
-from tuning import problem as problem_mod  # noqa: E402
-from tuning import search as search_mod  # noqa: E402
-from tuning.objectives import Objective  # noqa: E402
-from tuning.space import SearchSpace  # noqa: E402
+from jaxslam import config as config_mod
+from jaxslam import sim
+from jaxslam.argtypes import count
+from tuning import problem as problem_mod
+from tuning import search as search_mod
+from tuning.objectives import Objective
+from tuning.space import SearchSpace
 
 SEARCHERS = {
     "lhs": {"candidates": 512},
@@ -54,7 +50,7 @@ def run(scenarios, missions: int, seed: int, realistic: bool) -> dict:
         default_unit = space.unit_of(base)
         for name, kwargs in SEARCHERS.items():
             ev = search_mod.Evaluator(train, space, objective, base)
-            res = search_mod.search(ev, name, seed=seed, **kwargs)
+            res = search_mod.search(ev, name, search_mod.SearchSettings(seed=seed, **kwargs))
             tr, _ = ev.scores(np.stack([default_unit, res.best_unit]))
             te, te_counts = tester.scores(np.stack([default_unit, res.best_unit]))
             row = {
@@ -81,39 +77,36 @@ def run(scenarios, missions: int, seed: int, realistic: bool) -> dict:
 
 
 def tables(results: dict) -> str:
-    out = [
-        f"Default thresholds: {results['default']}; objective event F1 pooled over missions.",
-        "",
-        "| scenario | sensors | searcher | F1 train default | F1 train tuned | F1 test default "
-        "| F1 test tuned | evaluations (hard + gradient) | search s |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in results["rows"]:
-        out.append(
-            f"| {r['scenario']} | {'realistic' if r['realistic'] else 'nominal'} | "
-            f"{r['searcher']} | {r['train_default']:.3f} | {r['train_tuned']:.3f} | "
-            f"{r['test_default']:.3f} | {r['test_tuned']:.3f} | "
-            f"{r['evaluations']} + {r['gradient_evaluations']} | {r['search_seconds']:.1f} |"
-        )
-    return "\n".join(out)
+    header = (
+        "scenario | sensors | searcher | F1 train default | F1 train tuned | F1 test default "
+        "| F1 test tuned | evaluations (hard + gradient) | search s"
+    )
+    rows = (
+        f"{r['scenario']} | {'realistic' if r['realistic'] else 'nominal'} | "
+        f"{r['searcher']} | {r['train_default']:.3f} | {r['train_tuned']:.3f} | "
+        f"{r['test_default']:.3f} | {r['test_tuned']:.3f} | "
+        f"{r['evaluations']} + {r['gradient_evaluations']} | {r['search_seconds']:.1f}"
+        for r in results["rows"]
+    )
+    lines = common.md_table(header, rows)
+    default = f"Default thresholds: {results['default']}; objective event F1 pooled over missions."
+    return "\n".join([default, "", *lines])
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--missions", type=int, default=16, help="train and test missions each")
-    ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS))
-    ap.add_argument("--realistic", action="store_true")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap = common.parser(__doc__)
+    ap.add_argument("--missions", type=count(1), default=16, help="train and test missions each")
+    ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS), choices=sim.SCENARIOS)
+    ap.add_argument("--realistic", action="store_true", help="compass bias and DVL scale error")
+    common.add_seed(ap)
+    common.add_out(ap)
     args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+    common.enable_x64()
     results = run(args.scenarios, args.missions, args.seed, args.realistic)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     name = "tuning-realistic.json" if args.realistic else "tuning.json"
-    (out / name).write_text(json.dumps(results, indent=2))
+    path = common.write_json(Path(args.out) / name, results, indent=2)
     print(tables(results))
-    print(f"wrote {out / name}")
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":
