@@ -36,7 +36,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxslam import models
 from jaxslam.contracts import Assoc
@@ -66,12 +66,12 @@ class Association(NamedTuple):
     truncated: Bool[Array, ""]  # JCBB hit max_nodes or max_candidates this step
 
 
-def chi2_2dof(prob: Array) -> Array:
+def chi2_2dof(prob: ArrayLike) -> Array:
     """Chi-square quantile for 2 degrees of freedom (closed form, differentiable)."""
     return -2.0 * jnp.log1p(-prob)
 
 
-def chi2_even_quantiles(prob: Float[Array, ""], k_max: int) -> Float[Array, " K"]:
+def chi2_even_quantiles(prob: Float[ArrayLike, ""], k_max: int) -> Float[Array, " K"]:
     """Chi-square quantiles at ``prob`` for 0, 2, 4, ..., 2 k_max degrees of freedom.
 
     Even degrees of freedom have the closed-form CDF ``1 - exp(-x/2) sum_{j<k} (x/2)^j / j!``
@@ -98,7 +98,7 @@ def chi2_even_quantiles(prob: Float[Array, ""], k_max: int) -> Float[Array, " K"
     return jnp.concatenate([jnp.zeros(1, dtype), x])
 
 
-def landmark_blocks(cov: Float[Array, "n n"], n_max: int):
+def landmark_blocks(cov: Float[ArrayLike, "n n"], n_max: int):
     """Pose-landmark cross blocks (N, 3, 2) and landmark diagonal blocks (N, 2, 2) of ``cov``."""
     p_pl = cov[0:3, models.POSE_DIM :].reshape(3, n_max, 2).transpose(1, 0, 2)
     idx = models.POSE_DIM + 2 * jnp.arange(n_max)[:, None] + jnp.arange(2)[None, :]
@@ -107,13 +107,13 @@ def landmark_blocks(cov: Float[Array, "n n"], n_max: int):
 
 
 def gate(
-    mean: Float[Array, " n"],
-    cov: Float[Array, "n n"],
-    active: Bool[Array, " N"],
-    z: Float[Array, "M 2"],
-    r_range: Float[Array, ""],
-    r_bearing: Float[Array, ""],
-    linearize_at: tuple[Float[Array, " 3"], Float[Array, "N 2"]] | None = None,
+    mean: Float[ArrayLike, " n"],
+    cov: Float[ArrayLike, "n n"],
+    active: Bool[ArrayLike, " N"],
+    z: Float[ArrayLike, "M 2"],
+    r_range: Float[ArrayLike, ""],
+    r_bearing: Float[ArrayLike, ""],
+    linearize_at: tuple[Float[ArrayLike, " 3"], Float[ArrayLike, "N 2"]] | None = None,
 ) -> Gating:
     """Innovations, covariances S and D^2 = v' S^-1 v (eq. 5) of all return-landmark pairs.
 
@@ -337,18 +337,18 @@ def _known(gating: Gating, usable, ids, active, labels) -> Association:
 def associate(
     method: str,
     gating: Gating,
-    z: Float[Array, "M 2"],
-    valid: Bool[Array, " M"],
-    ids: Int[Array, " M"],
-    active: Bool[Array, " N"],
-    labels: Int[Array, " N"],
-    gate_prob: Float[Array, ""],
-    new_landmark_prob: Float[Array, ""],
+    z: Float[ArrayLike, "M 2"],
+    valid: Bool[ArrayLike, " M"],
+    ids: Int[ArrayLike, " M"],
+    active: Bool[ArrayLike, " N"],
+    labels: Int[ArrayLike, " N"],
+    gate_prob: Float[ArrayLike, ""],
+    new_landmark_prob: Float[ArrayLike, ""],
     *,
-    cov: Float[Array, "n n"] | None = None,
-    r_range: Float[Array, ""] | None = None,
-    r_bearing: Float[Array, ""] | None = None,
-    max_nodes: Int[Array, ""] | int = 1000,
+    cov: Float[ArrayLike, "n n"] | None = None,
+    r_range: Float[ArrayLike, ""] | None = None,
+    r_bearing: Float[ArrayLike, ""] | None = None,
+    max_nodes: Int[ArrayLike, ""] | int = 1000,
     max_candidates: int = MAX_CANDIDATES,
 ) -> Association:
     """Pair the returns of one step with landmark slots; see the module docstring.

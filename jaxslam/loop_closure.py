@@ -38,7 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxslam.contracts import Assoc
 from jaxslam.defaults import DETECTOR as _D
@@ -326,7 +326,7 @@ def smooth_step(params, temperature, state: _SmoothState, inp: DetectorInputs, *
 def detect_smooth(
     params: DetectorParams,
     inputs: DetectorInputs,
-    temperature: Float[Array, ""],
+    temperature: Float[ArrayLike, ""],
     *,
     n_max: int,
     anchor: str = _D["anchor"],
@@ -374,11 +374,11 @@ def _windows(events, event_valid, tol):
 
 
 def score_events(
-    detected: Bool[Array, " T"],
-    t: Float[Array, " T"],
-    events: Float[Array, "E 2"],
-    event_valid: Bool[Array, " E"] | None = None,
-    tol: float | Array = _D["tol"],
+    detected: Bool[ArrayLike, " T"],
+    t: Float[ArrayLike, " T"],
+    events: Float[ArrayLike, "E 2"],
+    event_valid: Bool[ArrayLike, " E"] | None = None,
+    tol: float | ArrayLike = _D["tol"],
 ) -> Score:
     """Event-based precision / recall / F1 (traced; events padded to a fixed E with a mask).
 
@@ -404,11 +404,11 @@ def score_events(
 
 
 def smooth_counts(
-    intensity: Float[Array, " T"],
-    t: Float[Array, " T"],
-    events: Float[Array, "E 2"],
-    event_valid: Bool[Array, " E"] | None = None,
-    tol: float | Array = _D["tol"],
+    intensity: Float[ArrayLike, " T"],
+    t: Float[ArrayLike, " T"],
+    events: Float[ArrayLike, "E 2"],
+    event_valid: Bool[ArrayLike, " E"] | None = None,
+    tol: float | ArrayLike = _D["tol"],
 ) -> tuple[Float[Array, ""], Float[Array, ""], Float[Array, ""]]:
     """Soft (true positives, detections, events): ``sum_e 1 - prod_{t in W_e} (1 - p_t)``,
     ``sum_t p_t`` and the number of events; the hard counts when ``p`` is 0/1 and the windows
@@ -424,11 +424,11 @@ def smooth_counts(
 
 
 def smooth_f1(
-    intensity: Float[Array, " T"],
-    t: Float[Array, " T"],
-    events: Float[Array, "E 2"],
-    event_valid: Bool[Array, " E"] | None = None,
-    tol: float | Array = _D["tol"],
+    intensity: Float[ArrayLike, " T"],
+    t: Float[ArrayLike, " T"],
+    events: Float[ArrayLike, "E 2"],
+    event_valid: Bool[ArrayLike, " E"] | None = None,
+    tol: float | ArrayLike = _D["tol"],
 ) -> Float[Array, ""]:
     """Smooth counterpart of F1 from :func:`smooth_counts`: 2 TP / (detections + events)."""
     tp, n_det, n_ev = smooth_counts(intensity, t, events, event_valid, tol)
@@ -496,7 +496,7 @@ def build_table(
     n_max: int,
     anchor: str = _D["anchor"],
     buffer: int = _D["buffer"],
-    anchor_spacing: Float[Array, ""] | float = _D["anchor_spacing"],
+    anchor_spacing: Float[ArrayLike, ""] | float = _D["anchor_spacing"],
 ) -> DetectionTable:
     """The :class:`DetectionTable` of one mission (``inputs`` with a leading time axis)."""
     if anchor not in ANCHORS:
@@ -581,7 +581,7 @@ def detect_table(params: DetectorParams, table: DetectionTable) -> Bool[Array, "
 
 
 def smooth_table(
-    params: DetectorParams, table: DetectionTable, temperature: Float[Array, ""]
+    params: DetectorParams, table: DetectionTable, temperature: Float[ArrayLike, ""]
 ) -> Float[Array, " S"]:
     """The smooth detector's intensity at the kept steps; equal to :func:`detect_smooth` there
     (it is exactly 0 at the other steps)."""

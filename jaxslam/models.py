@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 POSE_DIM = 5
 LANDMARK_DIM = 2
@@ -22,27 +22,29 @@ SONAR_DIM = 2
 NAV_DIM = 3
 
 
-def wrap_angle(a: Array) -> Array:
+def wrap_angle(a: ArrayLike) -> Array:
     """Wrap angles to [-pi, pi)."""
     w = (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
     # (a + pi) just below 0 rounds to 2 pi in the modulo, which would give +pi.
     return jnp.where(w >= jnp.pi, w - 2 * jnp.pi, w)
 
 
-def safe_norm(d: Float[Array, "... 2"]) -> Float[Array, " ..."]:
+def safe_norm(d: Float[ArrayLike, "... 2"]) -> Float[Array, " ..."]:
     """Euclidean norm whose gradient stays finite at zero (double-where guard)."""
     sq = jnp.sum(d * d, axis=-1)
     positive = sq > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, sq, 1.0)), 0.0)
 
 
-def safe_arctan2(y: Array, x: Array) -> Array:
+def safe_arctan2(y: ArrayLike, x: ArrayLike) -> Array:
     """arctan2 whose gradient stays finite at the origin."""
     origin = (x == 0) & (y == 0)
     return jnp.where(origin, 0.0, jnp.arctan2(jnp.where(origin, 0.0, y), jnp.where(origin, 1.0, x)))
 
 
-def motion(pose: Float[Array, " 5"], control: Float[Array, " 3"], dt: Float[Array, ""]) -> Array:
+def motion(
+    pose: Float[ArrayLike, " 5"], control: Float[ArrayLike, " 3"], dt: Float[ArrayLike, ""]
+) -> Array:
     """Eq. (2) without its noise terms: the pose after ``dt`` seconds under ``control``."""
     x, y, phi, vx, vy = pose
     ax, ay, w = control
@@ -54,13 +56,16 @@ def motion(pose: Float[Array, " 5"], control: Float[Array, " 3"], dt: Float[Arra
     )
 
 
-def motion_jacobian(pose: Array, control: Array, dt: Array) -> Float[Array, " ..."]:
+def motion_jacobian(pose: ArrayLike, control: ArrayLike, dt: ArrayLike) -> Float[Array, " ..."]:
     """d motion / d pose."""
     return jax.jacfwd(motion)(pose, control, dt)
 
 
 def process_noise_cov(
-    q_xy: Float[Array, " 2"], q_phi: Float[Array, ""], q_v: Float[Array, " 2"], dt: Array
+    q_xy: Float[ArrayLike, " 2"],
+    q_phi: Float[ArrayLike, ""],
+    q_v: Float[ArrayLike, " 2"],
+    dt: ArrayLike,
 ) -> Float[Array, " ..."]:
     """Q = blockdiag(Q^N, Q^L) for one step of ``dt`` seconds.
 
@@ -71,7 +76,7 @@ def process_noise_cov(
     return jnp.diag(sig * sig * dt)
 
 
-def sonar(pose: Float[Array, " 3"], landmark: Float[Array, " 2"]) -> Float[Array, " 2"]:
+def sonar(pose: Float[ArrayLike, " 3"], landmark: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:
     """Eq. (3): range and bearing (wrapped) from pose ``[x, y, phi]`` to a point landmark."""
     d = landmark - pose[:2]
     bearing = safe_arctan2(d[1], d[0]) - pose[2]
@@ -79,13 +84,13 @@ def sonar(pose: Float[Array, " 3"], landmark: Float[Array, " 2"]) -> Float[Array
 
 
 def sonar_jacobians(
-    pose: Float[Array, " 3"], landmark: Float[Array, " 2"]
+    pose: Float[ArrayLike, " 3"], landmark: Float[ArrayLike, " 2"]
 ) -> tuple[Float[Array, "2 3"], Float[Array, "2 2"]]:
     """(d sonar / d [x, y, phi], d sonar / d landmark)."""
     return jax.jacfwd(sonar, argnums=(0, 1))(pose, landmark)
 
 
-def inverse_sonar(pose: Float[Array, " 3"], z: Float[Array, " 2"]) -> Float[Array, " 2"]:
+def inverse_sonar(pose: Float[ArrayLike, " 3"], z: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:
     """The landmark position that would produce return ``z = [range, bearing]`` from ``pose``."""
     r, b = z
     a = pose[2] + b
@@ -93,24 +98,26 @@ def inverse_sonar(pose: Float[Array, " 3"], z: Float[Array, " 2"]) -> Float[Arra
 
 
 def inverse_sonar_jacobians(
-    pose: Float[Array, " 3"], z: Float[Array, " 2"]
+    pose: Float[ArrayLike, " 3"], z: Float[ArrayLike, " 2"]
 ) -> tuple[Float[Array, "2 3"], Float[Array, "2 2"]]:
     """(d inverse_sonar / d [x, y, phi], d inverse_sonar / d [range, bearing])."""
     return jax.jacfwd(inverse_sonar, argnums=(0, 1))(pose, z)
 
 
-def nav(pose: Float[Array, " 5"]) -> Float[Array, " 3"]:
+def nav(pose: Float[ArrayLike, " 5"]) -> Float[Array, " 3"]:
     """Eq. (4): compass heading and DVL body velocities ``[phi, vx, vy]``."""
     return pose[2:5]
 
 
-def nav_residual(z: Float[Array, " 3"], predicted: Float[Array, " 3"]) -> Float[Array, " 3"]:
+def nav_residual(
+    z: Float[ArrayLike, " 3"], predicted: Float[ArrayLike, " 3"]
+) -> Float[Array, " 3"]:
     """Innovation of eq. (4) with the heading part wrapped to [-pi, pi)."""
     r = z - predicted
     return r.at[0].set(wrap_angle(r[0]))
 
 
-def sonar_residual(z: Float[Array, "... 2"], predicted: Float[Array, "... 2"]) -> Array:
+def sonar_residual(z: Float[ArrayLike, "... 2"], predicted: Float[ArrayLike, "... 2"]) -> Array:
     """Innovation of eq. (3) with the bearing part wrapped to [-pi, pi)."""
     r = z - predicted
     return r.at[..., 1].set(wrap_angle(r[..., 1]))

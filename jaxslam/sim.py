@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from jaxslam import models
 from jaxslam.contracts import StepInputs, step_inputs
@@ -275,19 +275,19 @@ def n_landmarks(name: str, config: SimConfig) -> int:
     return max(1, int(round(path.path_length[-1] / config.landmark_spacing)))
 
 
-def _beam_angle(t: Array, fov: float, rate: float) -> Array:
+def _beam_angle(t: ArrayLike, fov: float, rate: float) -> Array:
     """Triangular sweep between -fov and +fov."""
     period = 4 * fov / rate
     phase = (t % period) / period
     return fov * (4 * jnp.abs(phase - 0.5) - 1)
 
 
-def _ticks(k: Array, dt: float, rate: float) -> Array:
+def _ticks(k: ArrayLike, dt: float, rate: float) -> Array:
     """Number of sensor ticks j / rate (j >= 1) in (0, k * dt], robust to rounding."""
     return jnp.floor(k * (dt * rate) + 1e-9)
 
 
-def simulate(key: Array, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
+def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
     """Draw one mission. Vmappable over ``key``; jit with ``scenario`` and ``config`` static."""
     dtype = jnp.asarray(1.0).dtype
     path = path_of(scenario, config)
@@ -418,7 +418,7 @@ simulate_jit = jax.jit(simulate, static_argnames=("scenario", "config"))
 _simulate_batch = jax.jit(jax.vmap(simulate, (0, None, None)), static_argnums=(1, 2))
 
 
-def simulate_batch(keys: Array, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
+def simulate_batch(keys: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
     """``B`` missions from ``B`` keys in one compiled call (cached per scenario and config)."""
     return _simulate_batch(keys, scenario, config)
 
