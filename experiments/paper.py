@@ -555,7 +555,7 @@ def single_steps(out: Path, seed: int) -> dict:
     }
 
 
-def main(argv=None) -> None:
+def _parser():
     ap = common.parser(__doc__)
     ap.add_argument("--size", choices=tuple(SIZES), default="demo", help="how many missions")
     ap.add_argument("--missions", type=count(1), default=None, help="override the size's count")
@@ -575,31 +575,69 @@ def main(argv=None) -> None:
         help="recompute only these single-mission steps of OUT/paper.json (e.g. after a "
         "default changed), keep its other results, and write the READMEs as --readme does",
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def _write_readmes(res: dict, out: Path) -> None:
+    for doc in write_readmes(res, out):
+        print(f"[paper] wrote {doc}")
+
+
+def _redo(args, out: Path) -> None:
+    """Recompute the single-mission steps ``args.redo`` of OUT/paper.json."""
+    results = out / "paper.json"
+    if not results.is_file():
+        sys.exit(f"paper: {results}: no results to redo steps of (run without --redo)")
+    common.enable_x64()
+    res = json.loads(results.read_text())
+    for key in args.redo:
+        t = time.perf_counter()
+        res[key] = single_steps(out, args.seed)[key]()
+        print(f"[paper] {key}: {time.perf_counter() - t:.0f} s", flush=True)
+    common.write_json(results, res, indent=1)
+    report(res, out)
+    if out.resolve() == DEFAULT_OUT.resolve() and res.get("size") == "full":
+        _write_readmes(res, out)
+
+
+def _readme_only(out: Path) -> None:
+    results = out / "paper.json"
+    if not results.is_file():
+        sys.exit(f"paper: {results}: no results to write (run the same without --readme)")
+    _write_readmes(json.loads(results.read_text()), out)
+
+
+def _load_progress(saved: Path, job: dict) -> dict | None:
+    """The saved progress of this job, None if there is none; exits if it is another job's."""
+    if not saved.is_file():
+        return None
+    try:
+        earlier = json.loads(saved.read_text())
+    except ValueError:
+        earlier = None
+    if not isinstance(earlier, dict) or earlier.get("job") != job:
+        # never discard saved work silently: it may be hours of Monte-Carlo missions
+        was = earlier.get("job") if isinstance(earlier, dict) else "unreadable"
+        sys.exit(
+            f"paper: {saved}: progress of another job ({was}), not {job}; rerun with "
+            "those settings to finish it, or remove the file (or choose another --out) to "
+            "start afresh"
+        )
+    return earlier
+
+
+def _mc_key(scenario: str, realistic: bool) -> str:
+    return f"monte_carlo{'_realistic' if realistic else ''}/{scenario}"
+
+
+def main(argv=None) -> None:
+    """Run the paper's steps at ``--size`` (resuming saved progress) and write the report."""
+    args = _parser().parse_args(argv)
     out = Path(args.out or DEFAULT_OUT)
     if args.redo:
-        results = out / "paper.json"
-        if not results.is_file():
-            sys.exit(f"paper: {results}: no results to redo steps of (run without --redo)")
-        common.enable_x64()
-        res = json.loads(results.read_text())
-        for key in args.redo:
-            t = time.perf_counter()
-            res[key] = single_steps(out, args.seed)[key]()
-            print(f"[paper] {key}: {time.perf_counter() - t:.0f} s", flush=True)
-        common.write_json(results, res, indent=1)
-        report(res, out)
-        if out.resolve() == DEFAULT_OUT.resolve() and res.get("size") == "full":
-            for doc in write_readmes(res, out):
-                print(f"[paper] wrote {doc}")
-        return
+        return _redo(args, out)
     if args.readme:
-        results = out / "paper.json"
-        if not results.is_file():
-            sys.exit(f"paper: {results}: no results to write (run the same without --readme)")
-        for doc in write_readmes(json.loads(results.read_text()), out):
-            print(f"[paper] wrote {doc}")
-        return
+        return _readme_only(out)
     size = SIZES[args.size]
     missions = args.missions or size["missions"]
     common.prepare(out / "work", "paper")  # before any work: OUT can be written, or one line
@@ -608,21 +646,10 @@ def main(argv=None) -> None:
     # progress after every step (and every Monte-Carlo chunk): the same command resumes
     job = {"size": args.size, "missions": missions, "seed": args.seed}
     saved = out / ".paper_progress.json"
-    progress = {"job": job, "done": {}, "partial": {}, "seconds": 0.0}
-    if saved.is_file():
-        try:
-            earlier = json.loads(saved.read_text())
-        except ValueError:
-            earlier = None
-        if not isinstance(earlier, dict) or earlier.get("job") != job:
-            # never discard saved work silently: it may be hours of Monte-Carlo missions
-            was = earlier.get("job") if isinstance(earlier, dict) else "unreadable"
-            sys.exit(
-                f"paper: {saved}: progress of another job ({was}), not {job}; rerun with "
-                "those settings to finish it, or remove the file (or choose another --out) to "
-                "start afresh"
-            )
-        progress = earlier
+    progress = _load_progress(saved, job)
+    if progress is None:
+        progress = {"job": job, "done": {}, "partial": {}, "seconds": 0.0}
+    else:
         t0 -= progress["seconds"]
         print(f"[paper] resuming: {', '.join(progress['done']) or 'nothing'} done", flush=True)
     common.enable_x64()
@@ -631,11 +658,8 @@ def main(argv=None) -> None:
         progress["seconds"] = time.perf_counter() - t0
         common.write_json(saved, progress)
 
-    def mc_key(scenario: str, realistic: bool) -> str:
-        return f"monte_carlo{'_realistic' if realistic else ''}/{scenario}"
-
     def mc(scenario: str, realistic: bool = False) -> dict:
-        key = mc_key(scenario, realistic)
+        key = _mc_key(scenario, realistic)
 
         bar = common.progress("paper", key, missions)
 
@@ -652,8 +676,8 @@ def main(argv=None) -> None:
             return monte_carlo(scenario, missions, realistic, seed, state=state, save=keep)
 
     steps = list(single_steps(out, args.seed).items())
-    steps += [(mc_key(sc, False), partial(mc, sc)) for sc in size["scenarios"]]
-    steps += [(mc_key(sc, True), partial(mc, sc, True)) for sc in size["realistic"]]
+    steps += [(_mc_key(sc, False), partial(mc, sc)) for sc in size["scenarios"]]
+    steps += [(_mc_key(sc, True), partial(mc, sc, True)) for sc in size["realistic"]]
     for key, fn in steps:
         if key in progress["done"]:
             continue
@@ -665,8 +689,8 @@ def main(argv=None) -> None:
     done = progress["done"]
     res: dict = {"size": args.size, "missions": missions}
     res.update({k: v for k, v in done.items() if not k.startswith("monte_carlo")})
-    res["monte_carlo"] = [done[mc_key(sc, False)] for sc in size["scenarios"]] + [
-        done[mc_key(sc, True)] for sc in sim.SCENARIOS if sc in size["realistic"]
+    res["monte_carlo"] = [done[_mc_key(sc, False)] for sc in size["scenarios"]] + [
+        done[_mc_key(sc, True)] for sc in sim.SCENARIOS if sc in size["realistic"]
     ]
     res["tuned"] = _tuned_rows()
     res["seconds"] = time.perf_counter() - t0
@@ -676,8 +700,7 @@ def main(argv=None) -> None:
     saved.unlink(missing_ok=True)
     print(f"[paper] wrote {out / 'report.md'} in {res['seconds']:.0f} s")
     if args.size == "full" and out.resolve() == DEFAULT_OUT.resolve():
-        for doc in write_readmes(res, out):
-            print(f"[paper] wrote {doc}")
+        _write_readmes(res, out)
 
 
 if __name__ == "__main__":
