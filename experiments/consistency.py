@@ -253,7 +253,7 @@ def all_rows(directory: Path = RESULTS) -> list[dict]:
 
 def write_tables() -> str:
     """The table of every row in experiments/results/consistency*.json, written between the
-    ``<!-- consistency-table -->`` markers of README.md and docs/reliability.md."""
+    ``<!-- consistency-table -->`` markers of docs/reliability.md."""
     rows = all_rows()
     rows.sort(
         key=lambda r: (
@@ -265,7 +265,7 @@ def write_tables() -> str:
         )
     )
     text = table(rows)
-    for doc in (ROOT / "README.md", ROOT / "docs" / "reliability.md"):
+    for doc in (ROOT / "docs" / "reliability.md",):
         replace_marked_block(doc, "consistency-table", text)
     return text
 
@@ -301,7 +301,7 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--tables",
         action="store_true",
-        help="only write the table of all results into README.md and docs/reliability.md",
+        help="only write the table of all results into docs/reliability.md",
     )
     args = ap.parse_args(argv)
     if args.tables:

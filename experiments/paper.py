@@ -502,16 +502,16 @@ def report(res: dict, out: Path) -> str:
 
 def write_readmes(res: dict, out: Path, root: Path = ROOT) -> list[Path]:
     """The results of ``res`` (figures in ``out``) into the ``<!-- paper -->`` blocks of
-    experiments/README.md (every figure and table) and README.md (the headline table), so that
+    experiments/README.md (every figure and table) and docs/paper.md (the headline table), so that
     the numbers there are the script's. Returns the files changed."""
     readme = root / "experiments" / "README.md"
     figures = Path(out).resolve().relative_to(readme.parent.resolve()).as_posix() + "/"
     full = [made_by(res), "", *headline(res), "", *body(res, figures, level=3)]
     short = [made_by(res) + " Every figure and table: "
-             "[experiments/README.md](experiments/README.md#the-paper-reproduced).", "",
+             "[experiments/README.md](../experiments/README.md#the-paper-reproduced).", "",
              *headline(res)]  # fmt: skip
     changed = []
-    for doc, lines in ((readme, full), (root / "README.md", short)):
+    for doc, lines in ((readme, full), (root / "docs" / "paper.md", short)):
         if doc.is_file() and replace_marked_block(doc, "paper", "\n".join(lines)):
             changed.append(doc)
     return changed
@@ -564,7 +564,7 @@ def _parser():
     ap.add_argument(
         "--readme",
         action="store_true",
-        help="no runs: write OUT/paper.json's results into README.md and experiments/README.md "
+        help="no runs: write OUT/paper.json's results into docs/paper.md and experiments/README.md "
         "(a full-size run into the default OUT does this when it finishes)",
     )
     ap.add_argument(

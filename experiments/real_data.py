@@ -444,7 +444,7 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--readme",
         action="store_true",
-        help="no runs: write real_data.json's tables into README.md (a full run does this)",
+        help="no runs: write real_data.json's tables into docs/real-data.md (a full run does this)",
     )
     args = ap.parse_args(argv)
     if args.readme:
@@ -472,12 +472,12 @@ def main(argv=None) -> None:
 
 
 def write_tables(res: dict) -> str:
-    """The tables into real_data.md and between the README's ``<!-- real_data -->`` markers,
+    """The tables into real_data.md and between docs/real-data.md's ``<!-- real_data -->`` markers,
     so that no table there predates the code that made it."""
     md = table(res)
     io.write_text_atomic(RESULTS / "real_data.md", md + "\n")
-    if io.replace_marked_block(ROOT / "README.md", "real_data", md):
-        print(f"[real_data] wrote {ROOT / 'README.md'}", flush=True)
+    if io.replace_marked_block(ROOT / "docs" / "real-data.md", "real_data", md):
+        print(f"[real_data] wrote {ROOT / 'docs' / 'real-data.md'}", flush=True)
     return md
 
 

@@ -113,7 +113,8 @@ def _results(missions: int) -> dict:
 def test_write_readmes_fills_the_marked_blocks_from_the_results(tmp_path):
     paper = _paper()
     (tmp_path / "experiments").mkdir()
-    exp_readme, readme = tmp_path / "experiments" / "README.md", tmp_path / "README.md"
+    (tmp_path / "docs").mkdir()
+    exp_readme, readme = tmp_path / "experiments" / "README.md", tmp_path / "docs" / "paper.md"
     exp_readme.write_text("# Experiments\n\n<!-- paper -->\nold\n<!-- /paper -->\n\ntail\n")
     readme.write_text("# top\n\nno markers here\n")
     out = tmp_path / "experiments" / "results" / "paper"
