@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 DEMO ?= demo
 
-.PHONY: demo paper test lint format clean
+.PHONY: demo paper test test-fast lint format clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,11 +22,18 @@ paper: $(BIN)/.installed
 	$(BIN)/python experiments/paper.py --size full
 
 # The noise-fit and Monte-Carlo tests compile large programs: processes of their own keep
-# XLA's compiler within memory (it aborted when they shared one with the whole suite).
+# XLA's compiler within memory (it aborted when they shared one with the whole suite). All
+# three, and the jaxslam processes the tests start, share one persistent compilation cache
+# (.pytest_cache/jax-compilation-cache, see tests/conftest.py).
 test: $(BIN)/.installed lint
 	$(BIN)/python -m pytest -q --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
 	$(BIN)/python -m pytest -q tests/test_montecarlo.py
 	$(BIN)/python -m pytest -q tests/test_tuning_cli.py
+
+# The inner loop for development (under 3 minutes): lint and the tests not marked slow
+# (tests/conftest.py names the slow ones).
+test-fast: $(BIN)/.installed lint
+	$(BIN)/python -m pytest -q -m "not slow" --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .
