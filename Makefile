@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 DEMO ?= demo
 
-.PHONY: demo paper test test-fast lint format clean
+.PHONY: demo paper test test-suite test-mc-tuning test-fast lint format clean
 
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,11 +22,18 @@ paper: $(BIN)/.installed
 	$(BIN)/python experiments/paper.py --size full
 
 # The noise-fit and Monte-Carlo tests compile large programs: processes of their own keep
-# XLA's compiler within memory (it aborted when they shared one with the whole suite). All
-# three, and the jaxslam processes the tests start, share one persistent compilation cache
-# (.pytest_cache/jax-compilation-cache, see tests/conftest.py).
+# XLA's compiler within memory (it aborted when they shared one with the whole suite). They
+# run beside the rest of the suite (two lanes, one a core; their output is interleaved by
+# line). The test processes and the jaxslam processes they start share a persistent
+# compilation cache, one a lane (.pytest_cache/jax-compilation-cache*, see tests/conftest.py).
 test: $(BIN)/.installed lint
+	@$(MAKE) --no-print-directory -j2 --output-sync=line test-suite test-mc-tuning
+
+test-suite: $(BIN)/.installed
 	$(BIN)/python -m pytest -q --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
+
+test-mc-tuning: export JAX_COMPILATION_CACHE_DIR = $(CURDIR)/.pytest_cache/jax-compilation-cache-mc
+test-mc-tuning: $(BIN)/.installed
 	$(BIN)/python -m pytest -q tests/test_montecarlo.py
 	$(BIN)/python -m pytest -q tests/test_tuning_cli.py
 
