@@ -47,15 +47,69 @@ def _release_compiled_programs():
     jax.clear_caches()
 
 
-# `make test-fast` runs the tests not marked slow (`pytest -m "not slow"`). Slow: whole modules
-# whose tests run missions end to end, and single tests measured above a few seconds
-# (`pytest --durations`), with the tests that share their module-scoped fixtures.
-SLOW_MODULES: frozenset[str] = frozenset()
-SLOW_TESTS: frozenset[str] = frozenset()
+# `make test-fast` runs the tests not marked slow (`pytest -m "not slow"`). Slow: the modules
+# whose tests run missions end to end or start processes, the tests measured above a few seconds
+# (`pytest --durations`: about 3 s of CPU and more), and the tests that use the module-scoped
+# fixtures measured slow (whichever test comes first pays for them).
+SLOW_MODULES = frozenset(
+    {
+        "test_checkpoint.py",
+        "test_hostile.py",
+        "test_issue18_cli.py",
+        "test_issue18_input.py",
+        "test_issue18_options.py",
+        "test_issue18_outputs.py",
+        "test_montecarlo.py",
+        "test_tuning_cli.py",
+    }
+)
+SLOW_TESTS = frozenset(
+    {
+        "test_association.py::test_candidate_limit_is_reported",
+        "test_association.py::test_gate_icnn_and_jcbb_match_brute_force",
+        "test_association.py::test_icnn_and_nn_exclusion",
+        "test_association.py::test_jcbb_gate_sweep_compiles_once",
+        "test_association.py::test_jcbb_work_bound_returns_best_so_far_and_reports_it",
+        "test_cli.py::test_batched_run_of_two_logs_equals_separate_runs",
+        "test_cli.py::test_bench_subcommand_forwards_to_the_experiment_script",
+        "test_cli.py::test_console_script_help_lists_defaults",
+        "test_cli.py::test_readme_example_runs",
+        "test_cli.py::test_run_detects_the_loop_of_a_one_loop_log_in_the_logs_own_time",
+        "test_cli.py::test_unsafe_mission_names_stay_inside_out",
+        "test_docs.py::test_simulate_and_run_as_shown_write_their_outputs",
+        "test_grid.py::test_simulated_log_round_trip_grids_back_to_the_simulator_inputs",
+        "test_io.py::test_read_large_file_bit_exact",
+        "test_loop_closure.py::test_detector_matches_reference_on_random_timelines",
+        "test_loop_closure.py::test_event_scoring_matches_reference",
+        "test_loop_closure.py::test_settings_sweep_compiles_once_and_equals_separate_runs",
+        "test_loop_closure.py::test_smooth_f1_gradient_is_finite_and_matches_finite_differences",
+        "test_loop_closure.py::test_smooth_f1_of_hard_detections_is_f1_when_windows_do_not_overlap",
+        "test_loop_closure.py::test_table_detector_equals_scan_detector_and_reference",
+        "test_loop_closure.py::test_table_overflow_is_flagged_and_keeps_the_first_steps",
+        "test_paper.py::test_monte_carlo_chunked_and_resumed_equal_one_batch_and_single_runs",
+        "test_sim.py::test_batch_equals_single_runs",
+        "test_sim.py::test_mission_loop_truth_one_loop",
+        "test_sim.py::test_sonar_overflow_dense_field",
+        "test_tuning.py::test_interrupted_search_resumes_to_the_same_result",
+        "test_tuning.py::test_search_best_is_argmax_of_scored_and_beats_default",
+    }
+)
+SLOW_FIXTURES = frozenset(
+    {
+        "test_cli.py::run_dir",
+        "test_sim.py::batch",
+        "test_sim.py::realistic",
+        "test_tuning.py::synthetic",
+    }
+)
 
 
 def pytest_collection_modifyitems(items):
     for item in items:
         module = item.path.name
-        if module in SLOW_MODULES or f"{module}::{item.originalname}" in SLOW_TESTS:
+        if (
+            module in SLOW_MODULES
+            or f"{module}::{item.originalname}" in SLOW_TESTS
+            or any(f"{module}::{name}" in SLOW_FIXTURES for name in item.fixturenames)
+        ):
             item.add_marker(pytest.mark.slow)
