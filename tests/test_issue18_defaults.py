@@ -5,7 +5,7 @@ import inspect
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import config, filter, loop_closure, montecarlo
+from jaxslam import config, ekf, loop_closure, montecarlo
 
 # settings of the run config that the library has no default for (per-run capacities and grid)
 CLI_ONLY = {"filter": {"n_max", "m_max", "dt", "dtype", "initial_std"}}
@@ -27,13 +27,13 @@ def _library_defaults() -> dict[tuple[str, str], list]:
     def add(section, key, value, where):
         found.setdefault((section, key), []).append((where, value))
 
-    for k, v in filter.default_noise(jnp.float64)._asdict().items():
+    for k, v in ekf.default_noise(jnp.float64)._asdict().items():
         add("noise", k, v, "default_noise()")
-    params = filter.default_params(jnp.float64)
+    params = ekf.default_params(jnp.float64)
     for k, v in params._asdict().items():
         if k != "noise":
             add("association", k, v, "default_params()")
-    for k, v in filter.FilterParams._field_defaults.items():
+    for k, v in ekf.FilterParams._field_defaults.items():
         add("association", k, v, "FilterParams field default")
     for k, v in loop_closure.default_detector(jnp.float64)._asdict().items():
         if k != "rules":
@@ -42,10 +42,10 @@ def _library_defaults() -> dict[tuple[str, str], list]:
         if k != "rules":
             add("detector", k, v, "DetectorParams field default")
     functions = [
-        filter.run_filter,
-        filter.step,
-        filter.gated_step,
-        filter.predict,
+        ekf.run_filter,
+        ekf.step,
+        ekf.gated_step,
+        ekf.predict,
         loop_closure.detect,
         loop_closure.detect_smooth,
         loop_closure.detector_step,
@@ -99,5 +99,5 @@ def test_issue18_defaults_are_the_measured_ones_and_the_paper_setting_stays_reac
     # chosen by measurement (README): tentative landmarks dropped after 15 s, anchor "nearest"
     assert config.DEFAULTS["association"]["tentative_window"] > 0
     assert config.DEFAULTS["detector"]["anchor"] == "nearest"
-    assert float(filter.default_params().tentative_window) > 0
+    assert float(ekf.default_params().tentative_window) > 0
     assert "first" in loop_closure.ANCHORS
