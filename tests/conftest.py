@@ -47,19 +47,26 @@ def _release_compiled_programs():
     jax.clear_caches()
 
 
-# `make test-fast` runs the tests not marked slow (`pytest -m "not slow"`). Slow: the modules
-# whose tests run missions end to end or start processes, the tests measured above a few seconds
-# (`pytest --durations`: about 3 s of CPU and more), and the tests that use the module-scoped
-# fixtures measured slow (whichever test comes first pays for them).
+# `make test-fast` runs the tests not marked slow (`pytest -m "not slow"`). Slow: whole modules
+# whose tests run missions end to end, start processes, or compile many filters against the
+# reference (test_ekf.py: over 5 min of CPU; the others judged from what they run, not yet
+# measured test by test on an idle machine); single tests measured above a few
+# seconds (`pytest --durations`: about 3 s of CPU and more); and the tests that use the
+# module-scoped fixtures measured slow (whichever test comes first pays for them).
 SLOW_MODULES = frozenset(
     {
         "test_checkpoint.py",
+        "test_ekf.py",
         "test_hostile.py",
         "test_issue18_cli.py",
+        "test_issue18_defaults.py",
         "test_issue18_input.py",
+        "test_issue18_library.py",
         "test_issue18_options.py",
         "test_issue18_outputs.py",
         "test_montecarlo.py",
+        "test_nav_gate_default.py",
+        "test_reliability.py",
         "test_tuning_cli.py",
     }
 )
