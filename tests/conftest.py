@@ -80,6 +80,7 @@ SLOW_TESTS = frozenset(
         "test_cli.py::test_batched_run_of_two_logs_equals_separate_runs",
         "test_cli.py::test_bench_subcommand_forwards_to_the_experiment_script",
         "test_cli.py::test_console_script_help_lists_defaults",
+        "test_cli.py::test_outputs_never_overwrite_foreign_folders",
         "test_cli.py::test_readme_example_runs",
         "test_cli.py::test_run_detects_the_loop_of_a_one_loop_log_in_the_logs_own_time",
         "test_cli.py::test_unsafe_mission_names_stay_inside_out",
