@@ -67,14 +67,16 @@ INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
 DEFAULT_OUT = RESULTS / "paper"
 
 
-def params_of(cfg: dict):
+def params_of(cfg: config_mod.Config):
     return config_mod.filter_params(cfg, jnp.float64)
 
 
-def detector_settings(cfg: dict) -> lc.DetectorParams:
+def detector_settings(cfg: config_mod.Config) -> lc.DetectorParams:
     """The config's detector thresholds (the defaults: the paper's settings)."""
-    det = cfg["detector"]
-    return lc.default_detector(jnp.float64)._replace(**{k: jnp.asarray(det[k]) for k in THRESHOLDS})
+    det = cfg.detector
+    return lc.default_detector(jnp.float64)._replace(
+        **{k: jnp.asarray(getattr(det, k)) for k in THRESHOLDS}
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -147,7 +149,7 @@ def uncertainty(scenario: str, seed: int, out: Path) -> dict:
                 params,
                 b,
                 inp,
-                association=cfg["association"]["method"],
+                association=cfg.association.method,
                 **config_mod.static_settings(cfg),
             )
             d = jnp.diagonal(b.cov)[ekf.models.POSE_DIM :].reshape(-1, 2).sum(-1)
@@ -156,10 +158,10 @@ def uncertainty(scenario: str, seed: int, out: Path) -> dict:
         return jax.lax.scan(body, b0, inputs)
 
     _, (o, lm_trace) = run(b0, mission.inputs)
-    det = cfg["detector"]
+    det = cfg.detector
     settings = detector_settings(cfg)
     detected = np.asarray(
-        lc.detect(settings, lc.inputs_from_outputs(o), n_max=n_max, anchor=det["anchor"]).detected
+        lc.detect(settings, lc.inputs_from_outputs(o), n_max=n_max, anchor=det.anchor).detected
     )
     t = np.asarray(mission.t)
     pose_trace = np.asarray(o.pose_cov[:, 0, 0] + o.pose_cov[:, 1, 1])
@@ -248,7 +250,7 @@ def monte_carlo(
     mode = batching.resolve("auto", n_max)
     std = jnp.asarray(INITIAL_STD)
     gate = never_detect()
-    det = cfg["detector"]
+    det = cfg.detector
     settings = detector_settings(cfg)
 
     def ignore_old(b, inp):
@@ -290,7 +292,7 @@ def monte_carlo(
                 float(a + np.sum(b)) for a, b in zip(state["sums"][name], per_mission, strict=True)
             ]
         # the detector on the SLAM run's outputs (no re-run), against the same truth
-        counts, detections, _ = score_variants(batch, out, sc, n_max, settings, tol=det["tol"])
+        counts, detections, _ = score_variants(batch, out, sc, n_max, settings, tol=det.tol)
         if state["counts"] is None:
             state["counts"] = {v: [0, 0, 0] for v in counts}
             state["detections"] = {v: 0 for v in counts}

@@ -399,12 +399,13 @@ def table(res: dict) -> str:
     noise = ("compass_std", "dvl_std", "heading_process_std", "velocity_process_std")
     fitn = s["noise_fitted"]
     se = fitn.get("standard_errors", {})
+    start = s["noise_start"]
     lines += [
         "",
         *common.md_table(
             "St Pere noise | nominal | fitted (± standard error)",
             (
-                f"{k} | {_fmt(s['noise_start'].get(_alias(k)))} | {_fmt(fitn.get(k))} "
+                f"{k} | {_fmt(start.get(k, start.get(_alias(k))))} | {_fmt(fitn.get(k))} "
                 f"± {_fmt(se.get(k))}"
                 for k in noise
             ),
@@ -414,6 +415,7 @@ def table(res: dict) -> str:
 
 
 def _alias(name: str) -> str:
+    """The deprecated short name of a noise setting (results written before the long names)."""
     return {
         "compass_std": "r_heading",
         "dvl_std": "r_vel",

@@ -73,7 +73,7 @@ def run(scenarios, missions: int, seed: int, realistic: bool) -> dict:
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
-    return {"default": {k: float(cfg["detector"][k]) for k in space.names}, "rows": rows}
+    return {"default": {k: float(getattr(cfg.detector, k)) for k in space.names}, "rows": rows}
 
 
 def tables(results: dict) -> str:

@@ -1,4 +1,5 @@
-"""Argument types with ranges for every command line parser (``jaxslam`` and its plugins).
+"""Argument types with ranges for every command line parser (``jaxslam`` and its plugins),
+their parser and help formatter, and :class:`CliError` (a one-line error of a command).
 
 A value outside its range, not finite, or not a number is an argparse error: one line on
 stderr naming the option, exit status 2, never a traceback.
@@ -11,10 +12,16 @@ an int32 into its compiled program, so one range that every command can hold exa
 from __future__ import annotations
 
 import argparse
+import logging
 import math
+import sys
 
 MAX_INT = 2**31 - 1
 MAX_SEED = 2**31 - 1
+
+
+class CliError(Exception):
+    """Bad input to a command: ``jaxslam: error: <message>`` on stderr, exit status 2."""
 
 
 def _show(x: float) -> str:
@@ -96,3 +103,32 @@ class HelpFormatter(argparse.HelpFormatter):
         ):
             text += " (default: %(default)s)"
         return text
+
+
+# Warnings of the commands go through logging to stderr (stdout carries the results).
+logger = logging.getLogger("jaxslam")
+
+
+class _StderrHandler(logging.Handler):
+    """Writes ``jaxslam: <level>: <message>`` to the sys.stderr of the moment (not the one at
+    set-up)."""
+
+    def emit(self, record):
+        try:
+            text = f"jaxslam: {record.levelname.lower()}: {record.getMessage()}"
+            print(text, file=sys.stderr, flush=True)
+        except Exception:  # noqa: BLE001 - logging must not fail the command
+            self.handleError(record)
+
+
+def setup_logging() -> None:
+    if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
+        logger.addHandler(_StderrHandler())
+        logger.setLevel(logging.INFO)
+        logger.propagate = False
+
+
+def show_warning(message, category, filename, lineno, file=None, line=None):
+    """A ``warnings.showwarning`` for the commands: a deprecated config key (and any other
+    warning raised while a command runs) as one line on stderr, ``jaxslam: warning: ...``."""
+    logger.warning("%s", message)

@@ -1,4 +1,5 @@
-"""Run configuration: JSON with documented defaults; unknown keys are errors.
+"""Run configuration: JSON with documented defaults, parsed once at the edge into a typed,
+frozen :class:`Config`; unknown keys are errors.
 
 Every setting, its default and its unit (SI, radians; process sigmas per sqrt(second)); the
 values live in :mod:`jaxslam.defaults`, which the library's defaults read too:
@@ -6,9 +7,9 @@ values live in :mod:`jaxslam.defaults`, which the library's defaults read too:
 .. code-block:: json
 
     {
-      "noise": {"q_xy": [0.01, 0.01], "q_phi": 0.001, "q_v": [0.005, 0.005],
-                "r_range": 0.5, "r_bearing": 0.01745, "r_heading": 0.01745,
-                "r_vel": [0.02, 0.02]},
+      "noise": {"position_process_std": [0.01, 0.01], "heading_process_std": 0.001,
+                "velocity_process_std": [0.005, 0.005], "range_std": 0.5,
+                "bearing_std": 0.01745, "compass_std": 0.01745, "dvl_std": [0.02, 0.02]},
       "association": {"method": "icnn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
                       "max_nodes": 1000, "tentative_window": 15.0,
                       "nav_gate_prob": 1.0, "nav_gate_streak": 5},
@@ -21,27 +22,30 @@ values live in :mod:`jaxslam.defaults`, which the library's defaults read too:
     }
 
 ``m_max: null`` takes the largest number of returns in any grid step; ``dt: null`` the median
-IMU period of each log. ``nav_gate_prob`` is the compass/DVL outlier gate (a reading whose
-own NIS exceeds the chi-square quantile of this probability is skipped; 1 switches it off);
-``nav_gate_streak`` readings of a sensor rejected in a row let its next one through;
-``jacobians`` is ``"standard"`` (EKF) or ``"fej"`` (first-estimates Jacobians). The noise
-section also takes the descriptive names that ``jaxslam fit-noise`` writes
-(:data:`NOISE_ALIASES`: ``compass_std``, ``dvl_std``, ``range_std``, ``bearing_std``,
-``position_process_std``, ``heading_process_std``, ``velocity_process_std``; a scalar sets
-both components) and an informational ``standard_errors`` object. A ``"comment"`` (a string
-or an object) is accepted and ignored at the top level and in every section, e.g.
+IMU period of each log. "Gate" means one thing: a chi-square test on innovations.
+``gate_prob`` is the sonar association gate, ``nav_gate_prob`` the compass/DVL outlier gate
+(a reading whose own NIS exceeds the chi-square quantile of this probability is skipped; 1
+switches it off); ``nav_gate_streak`` readings of a sensor rejected in a row let its next one
+through; ``jacobians`` is ``"standard"`` (EKF) or ``"fej"`` (first-estimates Jacobians).
+
+One name per noise number: the long names above (what ``jaxslam fit-noise`` writes; a scalar
+sets both components of a two-component setting). The filter's short names (``q_xy``,
+``q_phi``, ``q_v``, ``r_range``, ``r_bearing``, ``r_heading``, ``r_vel``; :data:`NOISE_ALIASES`)
+are still accepted, each with a one-line :class:`DeprecatedKeyWarning` naming the new key.
+The noise section also takes an informational ``standard_errors`` object. A ``"comment"`` (a
+string or an object) is accepted and ignored at the top level and in every section, e.g.
 ``{"comment": "tuned for St Pere", "noise": {"comment": {"by": "fit-noise"}, ...}}``; an
-unknown key is an error that lists the accepted names (both names of each noise setting).
+unknown key is an error that lists the accepted names.
 
 Limits (anything else is a :class:`ConfigError`): noise sigmas lie in [1e-9, 1e3] and
 ``initial_std`` entries are 0 or in that range (outside it squares underflow or the
 covariance overflows); ``filter.dt`` is at most 3600 s; ``n_max`` <= 16384, ``m_max`` <= 1024,
 ``detector.buffer`` <= 1024, other integers < 2**31; a gate probability below 1 must not round
-to 1 (or 0) in ``filter.dtype`` (in float32, 0.99999999 is 1). ``max_nodes`` and
-``nav_gate_streak`` reach the filter as static arguments (:func:`static_settings`), the rest of
-``noise`` and ``association`` as traced floats (:func:`filter_params`). ``jaxslam run`` and
-``montecarlo`` also refuse, before compiling, an ``n_max`` whose estimated memory exceeds the
-machine's (:mod:`jaxslam.memory`).
+to 1 (or 0) in ``filter.dtype`` (in float32, 0.99999999 is 1). What changes the compiled
+program reaches the filter as one static :class:`jaxslam.contracts.FilterOptions`
+(:meth:`Config.options`), the rest of ``noise`` and ``association`` as traced floats
+(:meth:`Config.filter_params`). ``jaxslam run`` and ``montecarlo`` also refuse, before
+compiling, an ``n_max`` whose estimated memory exceeds the machine's (:mod:`jaxslam.memory`).
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ import copy
 import dataclasses
 import json
 import math
+import warnings
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -58,17 +63,32 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxslam import defaults as _defaults
-from jaxslam.association import METHODS
-from jaxslam.ekf import JACOBIANS, FilterParams, NoiseParams
-from jaxslam.loop_closure import ANCHORS, DetectorParams
+from jaxslam.contracts import ANCHORS, JACOBIANS, FilterOptions
+from jaxslam.contracts import ASSOCIATION_METHODS as METHODS
+from jaxslam.ekf import FilterParams, NoiseParams
+from jaxslam.loop_closure import DetectorParams
 from jaxslam.sim import SimConfig
 
 _DEG = math.radians(1.0)
 
+# The noise settings by the names users read (canonical) and the filter's short names
+# (NoiseParams fields; deprecated in a config file, accepted with a warning). A scalar for a
+# two-component setting applies to both components.
+NOISE_ALIASES = {
+    "position_process_std": "q_xy",
+    "heading_process_std": "q_phi",
+    "velocity_process_std": "q_v",
+    "range_std": "r_range",
+    "bearing_std": "r_bearing",
+    "compass_std": "r_heading",
+    "dvl_std": "r_vel",
+}
+DEPRECATED_NOISE_KEYS = {short: long for long, short in NOISE_ALIASES.items()}
+
 # One set of defaults, shared with the library (jaxslam.defaults): default_params(),
 # default_detector() and the keywords of run_filter / loop_closure.detect read the same values.
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "noise": copy.deepcopy(_defaults.NOISE),
+    "noise": {long: copy.deepcopy(_defaults.NOISE[short]) for long, short in NOISE_ALIASES.items()},
     "association": copy.deepcopy(_defaults.ASSOCIATION),
     "detector": copy.deepcopy(_defaults.DETECTOR),
     "filter": copy.deepcopy(_defaults.FILTER),
@@ -96,22 +116,14 @@ HELP = {
 }
 
 
-# Descriptive names accepted in the noise section (what `jaxslam fit-noise` writes); a scalar
-# for a two-component setting applies to both components.
-NOISE_ALIASES = {
-    "position_process_std": "q_xy",
-    "heading_process_std": "q_phi",
-    "velocity_process_std": "q_v",
-    "range_std": "r_range",
-    "bearing_std": "r_bearing",
-    "compass_std": "r_heading",
-    "dvl_std": "r_vel",
-}
-
-
 # A key accepted at the top level and in every section, ignored: a string or an object (a
 # tuned config's rationale, say).
 COMMENT = "comment"
+
+
+class DeprecatedKeyWarning(DeprecationWarning):
+    """A config file used an old name of a setting (one line naming the new one). The command
+    line prints it on stderr as ``jaxslam: warning: ...``."""
 
 
 class ConfigError(ValueError):
@@ -186,11 +198,27 @@ def _is_number(v: Any) -> bool:
         return False
 
 
-def merge(user: dict, where: str = "config") -> dict:
-    """Defaults updated with ``user``; raises ConfigError on unknown keys or bad values."""
+def merge(user: dict, where: str = "config", *, warn: bool = True) -> Config:
+    """The :class:`Config` of ``user`` (a JSON object; defaults fill what it leaves out);
+    raises ConfigError on unknown keys or bad values. A deprecated key is a
+    :class:`DeprecatedKeyWarning` (once the whole config is valid), unless not ``warn``."""
+    deprecated: list[str] = []
+    cfg = _merge_dict(user, where, deprecated)
+    if warn:
+        for message in deprecated:
+            warnings.warn(message, DeprecatedKeyWarning, stacklevel=2)
+    return Config.from_dict(cfg)
+
+
+parse = merge
+
+
+def _merge_dict(user: dict, where: str, deprecated: list[str]) -> dict:
+    """The validated JSON form of ``user`` (every section, defaults filled, long names)."""
     if not isinstance(user, dict):
         raise ConfigError(f"{where}: the top level must be a JSON object")
     cfg = copy.deepcopy(DEFAULTS)
+    noise_spelled: dict[str, str] = {}
     for section, values in _without_comment(user, where, "").items():
         if section not in cfg:
             raise ConfigError(
@@ -199,17 +227,20 @@ def merge(user: dict, where: str = "config") -> dict:
         if not isinstance(values, dict):
             raise ConfigError(f"{where}: section '{section}' must be an object")
         values = _without_comment(values, where, f"{section}.")
+        spelled = {}  # the key as the user wrote it, for the messages
         if section == "noise":
-            values = _noise_aliases(values, where)
+            values, spelled = _noise_aliases(values, where, deprecated)
         for key, value in values.items():
             if key not in cfg[section]:
                 raise ConfigError(
                     f"{where}: unknown key '{section}.{key}' (known: {_known_keys(section)})"
                 )
             cfg[section][key] = _check_value(
-                where, f"{section}.{key}", value, DEFAULTS[section][key]
+                where, f"{section}.{spelled.get(key, key)}", value, DEFAULTS[section][key]
             )
-    _validate(cfg, where)
+        if section == "noise":
+            noise_spelled = spelled
+    _validate(cfg, where, noise_spelled)
     return cfg
 
 
@@ -226,19 +257,19 @@ def _without_comment(values: dict, where: str, prefix: str) -> dict:
 
 
 def _known_keys(section: str) -> str:
-    """The keys a section accepts, for an error message (the noise section's descriptive
-    aliases beside the names they stand for)."""
+    """The keys a section accepts, for an error message (the noise section's deprecated short
+    names beside the long ones)."""
     if section != "noise":
         return ", ".join([*DEFAULTS[section], COMMENT])
-    long = {v: k for k, v in NOISE_ALIASES.items()}
-    names = [f"{k} or {long[k]}" if k in long else k for k in DEFAULTS["noise"]]
+    names = [f"{k} (or the deprecated {NOISE_ALIASES[k]})" for k in DEFAULTS["noise"]]
     return ", ".join([*names, "standard_errors", COMMENT])
 
 
-def _noise_aliases(values: dict, where: str) -> dict:
-    """The noise section with descriptive names mapped to the filter's; ``standard_errors``
-    (informational, written by fit-noise) is checked and dropped."""
-    out = {}
+def _noise_aliases(values: dict, where: str, deprecated: list[str]) -> tuple[dict, dict]:
+    """The noise section with the deprecated short names mapped to the long ones (a message
+    for each appended to ``deprecated``), and the user's spelling of each long name;
+    ``standard_errors`` (informational, written by fit-noise) is checked and dropped."""
+    out, spelled = {}, {}
     for key, value in values.items():
         if key == "standard_errors":
             if not isinstance(value, dict) or not all(
@@ -250,17 +281,25 @@ def _noise_aliases(values: dict, where: str) -> dict:
                     f"{', '.join(NOISE_ALIASES)} to non-negative numbers or null"
                 )
             continue
-        name = NOISE_ALIASES.get(key, key)
+        name = DEPRECATED_NOISE_KEYS.get(key, key)
         if name in out:
             raise ConfigError(f"{where}: 'noise.{key}' sets '{name}' a second time")
-        if key in NOISE_ALIASES and isinstance(DEFAULTS["noise"][name], list) and _is_number(value):
-            value = [value] * len(DEFAULTS["noise"][name])
+        if key in DEPRECATED_NOISE_KEYS:
+            deprecated.append(
+                f"{where}: 'noise.{key}' is deprecated: write 'noise.{name}' (the same value)"
+            )
+            spelled[name] = key
+        elif (
+            key in NOISE_ALIASES and isinstance(DEFAULTS["noise"][key], list) and _is_number(value)
+        ):
+            value = [value] * len(DEFAULTS["noise"][key])
         out[name] = value
-    return out
+    return out, spelled
 
 
-def _validate(cfg: dict, where: str) -> None:
-    for key, v in cfg["noise"].items():
+def _validate(cfg: dict, where: str, spelled: dict) -> None:
+    for name, v in cfg["noise"].items():
+        key = spelled.get(name, name)
         if any(x <= 0 for x in (v if isinstance(v, list) else [v])):
             raise ConfigError(f"{where}: 'noise.{key}' must be positive, got {v!r}")
         if any(not _MIN_STD <= x <= _MAX_STD for x in (v if isinstance(v, list) else [v])):
@@ -332,8 +371,8 @@ def _check_probabilities_in_dtype(a: dict, dtype: str, where: str) -> None:
             )
 
 
-def load(path: str | Path | None) -> dict:
-    """Read and validate a JSON config file (``None``: the defaults)."""
+def load(path: str | Path | None) -> Config:
+    """Read and validate a JSON config file into a :class:`Config` (``None``: the defaults)."""
     if path is None:
         return merge({})
     p = Path(path)
@@ -358,63 +397,215 @@ def load(path: str | Path | None) -> dict:
     return merge(user, str(p))
 
 
-def filter_params(cfg: dict, dtype=None) -> FilterParams:
-    """Traced parameters (noise, gates; floats only) from a merged config; the integer
-    settings are :func:`static_settings`."""
-    dtype = dtype or cfg["filter"]["dtype"]
-    n = cfg["noise"]
-
-    def f(v):
-        return jnp.asarray(v, dtype)
-
-    noise = NoiseParams(
-        q_xy=f(n["q_xy"]),
-        q_phi=f(n["q_phi"]),
-        q_v=f(n["q_v"]),
-        r_range=f(n["r_range"]),
-        r_bearing=f(n["r_bearing"]),
-        r_heading=f(n["r_heading"]),
-        r_vel=f(n["r_vel"]),
-    )
-    a = cfg["association"]
-    return FilterParams(
-        noise,
-        gate_prob=f(a["gate_prob"]),
-        new_landmark_prob=f(a["new_landmark_prob"]),
-        tentative_window=f(a["tentative_window"]),
-        nav_gate_prob=f(a["nav_gate_prob"]),
-    )
+load_config = load
 
 
-def static_settings(cfg: dict) -> dict[str, int]:
-    """The filter's static (integer) settings from a merged config, as keyword arguments of
-    :func:`jaxslam.ekf.run_filter`, ``step`` and ``gated_step``: ``max_nodes`` and
-    ``nav_gate_streak`` (the ``association`` section). :func:`filter_params` holds the traced,
-    floating ones."""
-    a = cfg["association"]
-    return {"max_nodes": int(a["max_nodes"]), "nav_gate_streak": int(a["nav_gate_streak"])}
+# ---------------------------------------------------------------------------------------------
+# The typed config
 
 
-def detector_params(cfg: dict, dtype=None) -> DetectorParams:
-    """Traced loop-detector thresholds from a merged config (anchor and buffer are static:
-    ``cfg['detector']['anchor']``, ``cfg['detector']['buffer']``)."""
-    dtype = dtype or cfg["filter"]["dtype"]
-    d = cfg["detector"]
-    f = partial(jnp.asarray, dtype=dtype)
-    return DetectorParams(
-        dt1=f(d["dt1"]),
-        dt2=f(d["dt2"]),
-        dt3=f(d["dt3"]),
-        dist=f(d["dist"]),
-        dist_fraction=f(d["dist_fraction"]),
-        anchor_spacing=f(d["anchor_spacing"]),
-        rules=jnp.ones(5, bool),
-    )
+def _frozen(value):
+    return tuple(value) if isinstance(value, list) else value
 
 
-def sim_config(cfg: dict, **overrides) -> SimConfig:
-    return SimConfig(**{**cfg["sim"], **overrides})
+def _json(value):
+    return list(value) if isinstance(value, tuple) else value
 
 
-def dumps(cfg: dict) -> str:
-    return json.dumps(cfg, indent=2)
+class _Section:
+    """A config section: a frozen dataclass whose fields are the section's keys."""
+
+    @classmethod
+    def from_dict(cls, values: dict):
+        return cls(**{k: _frozen(v) for k, v in values.items()})
+
+    def to_dict(self) -> dict:
+        return {f.name: _json(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+def _default(section: str, key: str):
+    return dataclasses.field(default=_frozen(DEFAULTS[section][key]))
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseConfig(_Section):
+    """Noise standard deviations (process sigmas per sqrt(s)), by their long names."""
+
+    position_process_std: tuple[float, float] = _default("noise", "position_process_std")
+    heading_process_std: float = _default("noise", "heading_process_std")
+    velocity_process_std: tuple[float, float] = _default("noise", "velocity_process_std")
+    range_std: float = _default("noise", "range_std")
+    bearing_std: float = _default("noise", "bearing_std")
+    compass_std: float = _default("noise", "compass_std")
+    dvl_std: tuple[float, float] = _default("noise", "dvl_std")
+
+
+@dataclasses.dataclass(frozen=True)
+class AssociationConfig(_Section):
+    method: str = _default("association", "method")
+    gate_prob: float = _default("association", "gate_prob")
+    new_landmark_prob: float = _default("association", "new_landmark_prob")
+    max_nodes: int = _default("association", "max_nodes")
+    tentative_window: float = _default("association", "tentative_window")
+    nav_gate_prob: float = _default("association", "nav_gate_prob")
+    nav_gate_streak: int = _default("association", "nav_gate_streak")
+
+
+@dataclasses.dataclass(frozen=True)
+class DetectorConfig(_Section):
+    dt1: float = _default("detector", "dt1")
+    dt2: float = _default("detector", "dt2")
+    dt3: float = _default("detector", "dt3")
+    dist: float = _default("detector", "dist")
+    dist_fraction: float = _default("detector", "dist_fraction")
+    anchor: str = _default("detector", "anchor")
+    anchor_spacing: float = _default("detector", "anchor_spacing")
+    buffer: int = _default("detector", "buffer")
+    tol: float = _default("detector", "tol")
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterConfig(_Section):
+    n_max: int = _default("filter", "n_max")
+    m_max: int | None = _default("filter", "m_max")
+    dt: float | None = _default("filter", "dt")
+    dtype: str = _default("filter", "dtype")
+    initial_std: tuple[float, float, float, float, float] = _default("filter", "initial_std")
+    jacobians: str = _default("filter", "jacobians")
+
+    @property
+    def itemsize(self) -> int:
+        """Bytes per floating number of the filter's arrays."""
+        return 8 if self.dtype == "float64" else 4
+
+
+_SECTIONS = {
+    "noise": NoiseConfig,
+    "association": AssociationConfig,
+    "detector": DetectorConfig,
+    "filter": FilterConfig,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A validated run configuration (frozen, hashable), one typed section per JSON section;
+    build it with :func:`load` / :func:`merge` (never directly from unchecked values)."""
+
+    noise: NoiseConfig = NoiseConfig()
+    association: AssociationConfig = AssociationConfig()
+    detector: DetectorConfig = DetectorConfig()
+    filter: FilterConfig = FilterConfig()
+    sim: SimConfig = SimConfig()
+
+    @classmethod
+    def from_dict(cls, cfg: dict) -> Config:
+        """From the validated JSON form (every section, long noise names)."""
+        return cls(
+            **{name: kind.from_dict(cfg[name]) for name, kind in _SECTIONS.items()},
+            sim=SimConfig(**cfg["sim"]),
+        )
+
+    def to_dict(self) -> dict:
+        """The JSON form (what report.json and the written configs hold; :func:`merge` of it
+        gives this config back)."""
+        out = {name: getattr(self, name).to_dict() for name in _SECTIONS}
+        out["sim"] = {f.name: getattr(self.sim, f.name) for f in dataclasses.fields(SimConfig)}
+        return out
+
+    def dumps(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    def updated(self, changes: dict, where: str = "config") -> Config:
+        """This config with ``changes`` (a JSON object of sections) applied and validated."""
+        cfg = self.to_dict()
+        for section, values in changes.items():
+            cfg.setdefault(section, {}).update(values)
+        return merge(cfg, where)
+
+    @property
+    def dtype(self):
+        """The filter's floating dtype (``jnp.float64`` or ``jnp.float32``)."""
+        return jnp.float64 if self.filter.dtype == "float64" else jnp.float32
+
+    def filter_params(self, dtype=None) -> FilterParams:
+        """Traced parameters (noise, gate probabilities; floats only); what changes the
+        compiled program is :meth:`options`."""
+        dtype = dtype or self.filter.dtype
+
+        def f(v):
+            return jnp.asarray(v, dtype)
+
+        n = self.noise
+        noise = NoiseParams(**{short: f(getattr(n, long)) for long, short in NOISE_ALIASES.items()})
+        a = self.association
+        return FilterParams(
+            noise,
+            gate_prob=f(a.gate_prob),
+            new_landmark_prob=f(a.new_landmark_prob),
+            tentative_window=f(a.tentative_window),
+            nav_gate_prob=f(a.nav_gate_prob),
+        )
+
+    def static_settings(self) -> dict[str, int]:
+        """``max_nodes`` and ``nav_gate_streak`` as keyword arguments of
+        :func:`jaxslam.ekf.run_filter`, ``step`` and ``gated_step``."""
+        a = self.association
+        return {"max_nodes": int(a.max_nodes), "nav_gate_streak": int(a.nav_gate_streak)}
+
+    def options(self, **changes) -> FilterOptions:
+        """The filter's static options (association method, Jacobians, JCBB bound, nav-gate
+        streak, the detector's anchor and buffer); ``changes`` override fields (e.g.
+        ``loop_gate=True``)."""
+        a, d = self.association, self.detector
+        return FilterOptions(
+            association=a.method,
+            jacobians=self.filter.jacobians,
+            max_nodes=int(a.max_nodes),
+            nav_gate_streak=int(a.nav_gate_streak),
+            anchor=d.anchor,
+            buffer=int(d.buffer),
+        ).replace(**changes)
+
+    def detector_params(self, dtype=None) -> DetectorParams:
+        """Traced loop-detector thresholds (anchor and buffer are static: :meth:`options`)."""
+        dtype = dtype or self.filter.dtype
+        d = self.detector
+        f = partial(jnp.asarray, dtype=dtype)
+        return DetectorParams(
+            dt1=f(d.dt1),
+            dt2=f(d.dt2),
+            dt3=f(d.dt3),
+            dist=f(d.dist),
+            dist_fraction=f(d.dist_fraction),
+            anchor_spacing=f(d.anchor_spacing),
+            rules=jnp.ones(5, bool),
+        )
+
+    def sim_config(self, **overrides) -> SimConfig:
+        """The simulator settings, with ``overrides`` (SimConfig fields)."""
+        return self.sim.replace(**overrides) if overrides else self.sim
+
+
+# Module-level forms of the Config methods (for callers that pass the config along).
+
+
+def filter_params(cfg: Config, dtype=None) -> FilterParams:
+    return cfg.filter_params(dtype)
+
+
+def static_settings(cfg: Config) -> dict[str, int]:
+    return cfg.static_settings()
+
+
+def detector_params(cfg: Config, dtype=None) -> DetectorParams:
+    return cfg.detector_params(dtype)
+
+
+def sim_config(cfg: Config, **overrides) -> SimConfig:
+    return cfg.sim_config(**overrides)
+
+
+def dumps(cfg: Config | dict) -> str:
+    """A config (or a JSON object of config sections) as indented JSON."""
+    return cfg.dumps() if isinstance(cfg, Config) else json.dumps(cfg, indent=2)

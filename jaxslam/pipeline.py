@@ -1,18 +1,34 @@
 """The pipeline: simulate, grid, filter and detect, the steps every front end calls.
 
+- :func:`simulate_and_filter`: missions ``fold_in(key(seed), i)`` simulated and filtered in
+  one batched call (the tuner, the experiments);
+- :func:`run_logs`: mission logs gridded, padded and filtered in one batched call, with their
+  dead-reckoning twins (``jaxslam run``);
+- :func:`detect_loops`: the five-rule loop detector over one log's filter outputs;
+- :func:`analyse`: everything ``jaxslam run`` writes about one log (trajectory with the
+  initial state used, map, associations, loops, consistency, scores) as a :class:`RunResult`,
+  which the writers (:mod:`jaxslam.writers`) only write.
+
 The command line, the Monte-Carlo driver, the tuner and the experiments compose these; the
-layers below (simulator, gridder, filter, detector) do not import this module.
+layers below (simulator, gridder, filter, detector) do not import this module. The library
+functions take the typed :class:`jaxslam.config.Config`, never a raw dict.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import time
+from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import sim
+from jaxslam import batching, grid, runner, sim
+from jaxslam.config import Config
+from jaxslam.contracts import Assoc, StepOutputs
+from jaxslam.ekf import Belief, init_belief, is_tentative, no_sonar
 from jaxslam.io import MissionLog
 
 
@@ -79,3 +95,509 @@ def mission_to_log(
         landmarks={"id": np.arange(lms.shape[0], dtype=np.int64), "x": lms[:, 0], "y": lms[:, 1]},
         loops_gt={"start": lt.events[:, 0], "end": lt.events[:, 1]},
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# simulated missions
+
+
+def mission_keys(seed: int, indices) -> jax.Array:
+    """The PRNG keys of missions ``indices``: mission ``i`` uses ``fold_in(key(seed), i)``,
+    whatever the batching."""
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(jnp.asarray(indices))
+
+
+def simulate_and_filter(
+    cfg: Config,
+    scenario: str,
+    indices,
+    seed: int,
+    *,
+    n_max: int,
+    sim_config: sim.SimConfig | None = None,
+    batch: str = "auto",
+):
+    """Missions ``indices`` of ``scenario`` (keys :func:`mission_keys`) simulated with
+    ``sim_config`` (default ``cfg.sim``) and filtered in one batched call, each from its true
+    initial pose with ``cfg.filter.initial_std``; returns ``(missions, final beliefs,
+    outputs)``, each with a leading mission axis."""
+    dtype = cfg.dtype
+    sim_config = cfg.sim if sim_config is None else sim_config
+    missions = sim.simulate_batch(mission_keys(seed, indices), scenario, sim_config)
+    std = jnp.asarray(cfg.filter.initial_std, dtype)
+    b0 = jax.vmap(lambda p: init_belief(p, std, n_max, dtype=dtype))(missions.initial_pose)
+    final, out = runner.run_batch(
+        cfg.filter_params(dtype),
+        b0,
+        missions.inputs,
+        cfg.association.method,
+        batching.resolve(batch, n_max),
+        cfg.filter.jacobians,
+        **cfg.static_settings(),
+    )
+    return missions, final, out
+
+
+# ---------------------------------------------------------------------------------------------
+# mission logs
+
+
+class LogResult(NamedTuple):
+    log: MissionLog
+    info: grid.GridInfo
+    steps: int  # grid steps of this log (before padding)
+    outputs: StepOutputs  # numpy, (steps, ...)
+    final: Belief  # numpy, unbatched
+    dead_reckoning: StepOutputs  # the same filter without sonar
+    run_time: float  # seconds for the whole batch (shared)
+    initial_pose: np.ndarray  # (5,) the state the filter started from
+    initial_std: np.ndarray  # (5,) ... and its standard deviations
+
+
+def initial_state(log: MissionLog, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The filter's initial state of ``log`` and its standard deviations: the log's initial
+    pose (and velocity, if given), ``cfg.filter.initial_std`` unless the log gives its own
+    pose sigmas."""
+    pose = np.zeros(5)
+    pose[:3] = log.initial_pose
+    velocity = log.meta.get("initial_velocity")
+    if velocity is not None:
+        pose[3:5] = velocity
+    std = np.asarray(cfg.filter.initial_std, float)
+    if "initial_pose_std" in log.meta:
+        std[:3] = log.meta["initial_pose_std"]
+    return pose, std
+
+
+def run_logs(
+    logs: list[MissionLog],
+    cfg: Config,
+    batch: str = "auto",
+    progress=None,
+    segment: int | None = None,
+) -> list[LogResult]:
+    """Filter every log in one batched, compiled call (``batch``: see :mod:`jaxslam.batching`),
+    then its dead-reckoning twin (the same filter without sonar) in another.
+
+    The time axis runs in segments of ``segment`` steps (default
+    :func:`jaxslam.runner.segment_length`; the results are the same for any length);
+    ``progress`` (a :class:`jaxslam.progress.Progress`, or None) is told the steps done after
+    each."""
+    f = cfg.filter
+    dtype = cfg.dtype
+    if dtype == jnp.float64 and not jax.config.read("jax_enable_x64"):
+        raise RuntimeError(
+            "float64 requested but JAX x64 is off: call jax.config.update('jax_enable_x64', True)"
+        )
+    gridded = [grid.grid_log(log, dt=f.dt, m_max=f.m_max) for log in logs]
+    steps = max(inp.dt.shape[0] for inp, _ in gridded)
+    segment = runner.segment_length(steps) if segment is None else int(segment)
+    if segment < 1:
+        raise ValueError(f"segment must be at least 1 step, got {segment}")
+    steps = segment * -(-steps // segment)  # no-op padding steps up to whole segments
+    m = max(inp.sonar_valid.shape[1] for inp, _ in gridded)
+    padded = [grid.pad_inputs(inp, steps, m) for inp, _ in gridded]
+    inputs = jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *padded)
+    inputs = jax.tree.map(
+        lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, inputs
+    )
+    states = [initial_state(log, cfg) for log in logs]
+
+    def beliefs(n_max):
+        b = [init_belief(*s, n_max=n_max, dtype=dtype) for s in states]
+        return jax.tree.map(lambda *a: jnp.stack(a), *b)
+
+    params = cfg.filter_params(dtype)
+    if progress is not None:
+        progress.total = float(steps)
+    start = time.perf_counter()
+    mode = batching.resolve(batch, f.n_max)
+    static = cfg.static_settings()
+    final, out = runner.run_segments(
+        params,
+        beliefs(f.n_max),
+        inputs,
+        cfg.association.method,
+        mode,
+        f.jacobians,
+        segment,
+        progress,
+        **static,
+    )
+    jax.block_until_ready(final)
+    elapsed = time.perf_counter() - start
+    if progress is not None:
+        progress.phase("dead reckoning")
+    # Dead reckoning: the same filter without sonar. Landmark slots never open then, so one
+    # slot gives exactly the same pose track at a fraction of the cost.
+    _, dr = runner.run_batch(
+        params,
+        beliefs(1),
+        no_sonar(inputs),
+        "nn",
+        batching.resolve(batch, 1),
+        f.jacobians,
+        **static,
+    )
+    final = jax.tree.map(np.asarray, final)
+    dr = jax.tree.map(np.asarray, dr)
+    results = []
+    for i, (log, (inp, info)) in enumerate(zip(logs, gridded, strict=True)):
+        n = inp.dt.shape[0]
+        results.append(
+            LogResult(
+                log=log,
+                info=info,
+                steps=n,
+                outputs=jax.tree.map(lambda a, i=i, n=n: a[i, :n], out),
+                final=jax.tree.map(lambda a, i=i: a[i], final),
+                dead_reckoning=jax.tree.map(lambda a, i=i, n=n: a[i, :n], dr),
+                run_time=elapsed,
+                initial_pose=states[i][0],
+                initial_std=states[i][1],
+            )
+        )
+    return results
+
+
+# ---------------------------------------------------------------------------------------------
+# loops
+
+
+class Loops(NamedTuple):
+    """The loop detector's result on one log."""
+
+    table: dict  # loops.csv columns, in log time; landmarks by their unique number
+    report: dict  # report.json "loops"
+    landmark_xy: np.ndarray | None  # final map position of the landmark defining each loop
+
+
+def detect_loops(result: LogResult, cfg: Config) -> Loops:
+    """The five-rule detector over this log's filter outputs, scored against the log's true
+    loop events when it has them."""
+    from jaxslam import loop_closure
+
+    info, o, fin = result.info, result.outputs, result.final
+    d = cfg.detector
+    inputs = jax.tree.map(jnp.asarray, loop_closure.inputs_from_outputs(o))
+    det = loop_closure.detect(
+        cfg.detector_params(o.pose.dtype),
+        inputs,
+        n_max=int(fin.active.shape[0]),
+        anchor=d.anchor,
+        buffer=d.buffer,
+    )
+    table = loop_closure.detections_table(det)
+    offset = float(info.t[0]) - float(o.t[0]) if result.steps else 0.0  # filter t -> log t
+    table["t"] = table["t"] + offset
+    table["loop_start_t"] = table["loop_start_t"] + offset
+    landmarks = fin.mean[5:].reshape(-1, 2)
+    loop_xy = landmarks[table["landmark"]].astype(float) if len(table["t"]) else None
+    # map.csv and associations.csv name landmarks by their unique number, not their slot
+    table["landmark"] = o.assoc_uid[table["step"], table["return_index"]]
+    report = {
+        "detections": int(len(table["t"])),
+        "anchor": d.anchor,
+        "settings": {k: getattr(d, k) for k in ("dt1", "dt2", "dt3", "dist", "dist_fraction")},
+    }
+    gt = result.log.loops_gt
+    if gt is not None:
+        events = np.stack([gt["start"], gt["end"]], axis=1).reshape(-1, 2)
+        score = loop_closure.score_events(
+            jnp.asarray(table["t"] >= -np.inf),
+            jnp.asarray(table["t"]),
+            jnp.asarray(events),
+            tol=d.tol,
+        )
+        report["score"] = {k: float(v) for k, v in score._asdict().items()}
+        report["true_events"] = int(len(events))
+    return Loops(table, report, loop_xy)
+
+
+# ---------------------------------------------------------------------------------------------
+# one log's result
+
+
+def nis_consistency(o: StepOutputs) -> dict:
+    """Per sensor, the innovations' NIS per degree of freedom over the run, with the 95 %
+    chi-square interval a consistent filter would give: far outside it, the noise settings do
+    not describe the sensor (too small above, too large below)."""
+    from jaxslam.montecarlo import nis_per_dof
+
+    out = {}
+    for name, nis, dof in (
+        ("compass", o.nis_compass, o.dof_compass),
+        ("dvl", o.nis_dvl, o.dof_dvl),
+        ("sonar", o.nis_sonar, o.dof_sonar),
+    ):
+        d = float(np.sum(dof))
+        if d == 0:
+            continue
+        total = float(np.sum(np.where(np.asarray(dof) > 0, nis, 0.0)))
+        per_dof, bounds = nis_per_dof(total, d)
+        out[name] = {"nis_per_dof": per_dof, "dof": int(d), "bounds_95": bounds}
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class RunResult:
+    """Everything ``jaxslam run`` writes about one log (numpy; the writers only write it)."""
+
+    log: MissionLog  # truth rows with non-finite values left out
+    t: np.ndarray  # (T + 1,) log time of the initial state and of every step
+    pose: np.ndarray  # (T + 1, 5) the initial state used, then the filter's estimate
+    pose_cov: np.ndarray  # (T + 1, 5, 5)
+    dr_pose: np.ndarray  # (T + 1, 5) dead reckoning (the same filter without sonar)
+    landmark_uid: np.ndarray  # (K,) the map's landmarks (active slots)
+    landmark_xy: np.ndarray  # (K, 2)
+    landmark_cov: np.ndarray  # (K, 2, 2)
+    observations: np.ndarray  # (K,)
+    landmark_label: np.ndarray  # (K,) the log's landmark_id that started it (-1: none)
+    tentative: np.ndarray  # (K,) seen once, still inside the tentative window
+    loops: Loops
+    association_status: np.ndarray  # (returns,) one word per row of sonar.csv
+    association_map_id: np.ndarray  # (returns,) -1 unless fused or new
+    report: dict  # report.json without provenance and output notes
+    nonfinite: dict  # report.json "nonfinite_outputs" of the estimates (the figure's: writer)
+    title: str  # of the figure
+
+
+def _associations(result: LogResult) -> tuple[np.ndarray, np.ndarray]:
+    """One status word and map id per sonar return of the log, in file order."""
+    log, info, o = result.log, result.info, result.outputs
+    kinds = {int(k): k.name.lower() for k in Assoc}
+    n_sonar = 0 if log.sonar is None else len(log.sonar["t"])
+    status = np.full(n_sonar, "invalid", dtype=object)
+    map_id = np.full(n_sonar, -1, np.int64)
+    steps_, slots = np.nonzero(info.sonar_row[: result.steps] >= 0)
+    rows = info.sonar_row[steps_, slots]
+    kind = o.assoc_kind[steps_, slots]
+    status[rows] = [kinds[int(k)] for k in kind]
+    map_id[rows] = o.assoc_uid[steps_, slots]  # the filter leaves -1 unless fused or new
+    status[info.sonar_dropped_rows] = "overflow"
+    status[info.sonar_early_rows] = "before_imu"  # more than one step before the first IMU
+    return status, map_id
+
+
+@np.errstate(over="ignore", invalid="ignore")  # non-finite results: see nonfinite_outputs
+def analyse(result: LogResult, cfg: Config) -> RunResult:
+    """One log's outputs: trajectory from the initial state used, map, associations, loops
+    (:func:`detect_loops`), the report (counts, consistency, scores against the truth)."""
+    from jaxslam import metrics
+
+    log, info, o, fin = result.log, result.info, result.outputs, result.final
+    t = np.concatenate([[info.t0], info.t])
+    pose0, std0 = result.initial_pose, result.initial_std
+    pose = np.concatenate([pose0[None], o.pose.astype(float)])
+    pose_cov = np.concatenate([np.diag(std0 * std0)[None], o.pose_cov.astype(float)])
+    dr_pose = np.concatenate([pose0[None], result.dead_reckoning.pose.astype(float)])
+    active = np.flatnonzero(fin.active)
+    lm_xy = fin.mean[5:].reshape(-1, 2)[active].astype(float)
+    idx = 5 + 2 * active[:, None] + np.arange(2)[None, :]
+    lm_cov = fin.cov[idx[:, :, None], idx[:, None, :]].astype(float)
+    observations = fin.obs_count[active].astype(int)
+    lm_label = grid.original_ids(info, fin.label[active])
+    tentative = is_tentative(
+        np.asarray(fin.active)[active], observations, cfg.association.tentative_window
+    )
+    loops = detect_loops(result, cfg)
+    status, map_id = _associations(result)
+    c = fin.counts
+    report = {
+        "log": log.name,
+        "steps": int(result.steps),
+        "dt": float(info.t[1] - info.t[0]) if result.steps > 1 else None,
+        "duration_s": float(info.t[result.steps - 1] - info.t0),
+        "association": cfg.association.method,
+        "landmarks": int(len(active)),
+        "tentative_landmarks": int(tentative.sum()),  # of those: seen once, not yet confirmed
+        "counts": {k: int(getattr(c, k)) for k in c._fields},
+        "overflows": {
+            "landmarks": int(c.landmark_overflow),
+            "returns": int(c.return_overflow),
+        },
+        "rejected_readings": {
+            "sonar_rejected": int(c.rejected),
+            "invalid_in_filter": int(c.invalid),  # non-finite or non-positive range
+            "nonfinite_in_log": info.nonfinite,
+        },
+        "loops": loops.report,
+        "status": int(fin.status),
+        "run_time_s": result.run_time,
+        "run_time_note": "one batched call for all logs of this run, compilation included",
+        "n_max": int(fin.active.shape[0]),
+        "m_max": int(o.assoc_kind.shape[1]),
+        "grid": {"t0": info.t0, "outside_imu": info.outside_imu, **_imu_gap(log.imu["t"])},
+    }
+    report["consistency"] = nis_consistency(o)
+    # Truth rows with a non-finite value cannot be scored: they are left out and counted.
+    gt, lm_truth, nonfinite_truth = _finite_truth(log)
+    if nonfinite_truth:
+        report["truth_nonfinite_rows"] = nonfinite_truth
+        log = dataclasses.replace(log, groundtruth=gt, landmarks=lm_truth)
+    if log.groundtruth is not None:
+        # Step 0 is the given initial pose (zero covariance): score the filtered steps only.
+        report["slam"] = metrics.evaluate(
+            info.t[: result.steps], o.pose, o.pose_cov, log.groundtruth
+        )
+        dr = result.dead_reckoning
+        report["dead_reckoning"] = metrics.evaluate(
+            info.t[: result.steps], dr.pose, dr.pose_cov, log.groundtruth
+        )
+        if not report["slam"]:
+            report["truth_note"] = (
+                "groundtruth.csv does not overlap the log's time span: no ATE/NEES computed"
+            )
+    if log.landmarks is not None:
+        report["map"] = metrics.map_error(lm_xy, lm_label, log.landmarks)
+    # what made this output: the resolved config (every section, defaults filled)
+    report["config"] = cfg.to_dict()
+    return RunResult(
+        log=log,
+        t=t,
+        pose=pose,
+        pose_cov=pose_cov,
+        dr_pose=dr_pose,
+        landmark_uid=fin.uid[active],
+        landmark_xy=lm_xy,
+        landmark_cov=lm_cov,
+        observations=observations,
+        landmark_label=lm_label,
+        tentative=tentative,
+        loops=loops,
+        association_status=status,
+        association_map_id=map_id,
+        report=report,
+        nonfinite=nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov),
+        title=f"{log.name}: EKF-SLAM ({cfg.association.method} association)",
+    )
+
+
+def nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov) -> dict:
+    """Which outputs hold NaN/inf (report.json ``nonfinite_outputs``): steps or landmarks per
+    file, and the first step of the trajectory that is not finite."""
+    out = {}
+    steps = ~np.all(np.isfinite(pose), axis=1)
+    for key, bad in (
+        ("trajectory.tum", steps),
+        ("trajectory_cov.csv", ~np.all(np.isfinite(pose_cov.reshape(len(pose_cov), -1)), axis=1)),
+        ("dead_reckoning", ~np.all(np.isfinite(dr_pose), axis=1)),
+        ("map.csv", ~(np.all(np.isfinite(lm_xy), axis=1) & np.all(np.isfinite(lm_cov), (1, 2)))),
+    ):
+        if bad.any():
+            out[key] = int(bad.sum())
+    if steps.any():
+        out["first_step"] = int(np.argmax(steps))  # row of trajectory.tum (0: the initial pose)
+    return out
+
+
+def _imu_gap(t: np.ndarray) -> dict:
+    """The longest interval between IMU samples and where it starts (report.json "grid")."""
+    if len(t) < 2:
+        return {"imu_max_gap_s": 0.0, "imu_gap_at": float(t[0])}
+    i = int(np.argmax(np.diff(t)))
+    return {"imu_max_gap_s": float(t[i + 1] - t[i]), "imu_gap_at": float(t[i])}
+
+
+def _finite_truth(log):
+    """groundtruth and landmarks tables without rows holding NaN/inf (they cannot be scored),
+    and the number of rows left out per file."""
+    out, counts = [], {}
+    for fname, table, cols in (
+        ("groundtruth.csv", log.groundtruth, ("t", "x", "y", "heading")),
+        ("landmarks.csv", log.landmarks, ("x", "y")),
+    ):
+        if table is not None:
+            ok = np.all([np.isfinite(table[c]) for c in cols], axis=0)
+            if not ok.all():
+                counts[fname] = int(np.sum(~ok))
+                table = {k: v[ok] for k, v in table.items()}
+        out.append(table)
+    return out[0], out[1], counts
+
+
+# ---------------------------------------------------------------------------------------------
+# what a user should know about a run
+
+_GAP_STEPS = 10  # an IMU gap longer than this many grid steps is warned about
+
+
+# A sensor whose innovations average more than this factor (or less than its inverse) of what
+# the noise model predicts, per degree of freedom, gets a warning: its sigma is off by sqrt.
+NIS_WARN_FACTOR = 2.0
+_NIS_SETTINGS = {
+    "compass": "noise.compass_std or heading_process_std",
+    "dvl": "noise.dvl_std or velocity_process_std",
+    "sonar": "noise.range_std / bearing_std",
+}
+
+
+def run_warnings(report: dict) -> list[str]:
+    """One line per problem of a run worth a warning, from its report (map full, returns
+    dropped, failed updates, inconsistent noise settings, gaps, non-finite results...)."""
+    c = report["counts"]
+    out = []
+    if c["landmark_overflow"]:
+        out.append(
+            f"{c['landmark_overflow']} returns could not start a landmark: the map is full "
+            f"(n_max = {report['n_max']}); raise filter.n_max"
+        )
+    if c["return_overflow"]:
+        out.append(
+            f"{c['return_overflow']} returns did not fit into m_max = {report['m_max']} slots "
+            "per step; raise filter.m_max"
+        )
+    if c["failed_updates"]:
+        out.append(f"{c['failed_updates']} updates failed (not positive definite) and were skipped")
+    if c.get("nav_rejected"):
+        out.append(
+            f"{c['nav_rejected']} compass/DVL readings were rejected as outliers "
+            "(association.nav_gate_prob; 1 switches the gate off)"
+        )
+    for sensor, v in report.get("consistency", {}).items():
+        r = v["nis_per_dof"]
+        if not (1 / NIS_WARN_FACTOR <= r <= NIS_WARN_FACTOR):
+            lo, hi = v["bounds_95"]
+            word = "larger" if r > 1 else "smaller"
+            out.append(
+                f"{sensor}: innovations {math.sqrt(r):.2g}x {word} than the noise model predicts "
+                f"(NIS per dof {r:.3g}, 95% bounds {lo:.3g}-{hi:.3g} over {v['dof']} dof): "
+                f"adjust {_NIS_SETTINGS[sensor]}, or fit them with jaxslam fit-noise"
+            )
+    bad = sum(report["rejected_readings"]["nonfinite_in_log"].values()) + c["invalid"]
+    if bad:
+        out.append(f"{bad} non-finite or invalid readings were skipped")
+    for sensor, n in report["grid"]["outside_imu"].items():
+        skipped = n.get("skipped", 0)
+        early = f" ({skipped} of them more than one step earlier: skipped)" if skipped else ""
+        out.append(
+            f"{sensor}: {n['before']} readings before the first IMU sample{early}, the others "
+            f"applied at the first step, and {n['after']} after the last (the last control is "
+            "held)"
+        )
+    gap = report["grid"].get("imu_max_gap_s", 0.0)
+    if report["dt"] is not None and gap > _GAP_STEPS * report["dt"]:
+        out.append(
+            f"imu.csv: {gap:g} s without an IMU sample after t = {report['grid']['imu_gap_at']!r} "
+            "(the last control is held through the gap)"
+        )
+    for fname, k in report.get("truth_nonfinite_rows", {}).items():
+        out.append(f"{fname}: {k} rows with a non-finite value were left out of the scoring")
+    if report["dt"] is not None and report["dt"] > 1.0:
+        out.append(f"the grid step is {report['dt']:g} s: are the time stamps in seconds?")
+    if report.get("truth_note"):
+        out.append(report["truth_note"])
+    bad_out = report.get("nonfinite_outputs", {})
+    if bad_out:
+        files = {k: v for k, v in bad_out.items() if isinstance(v, int) and k != "first_step"}
+        if files:
+            where = ", ".join(f"{k} ({v})" for k, v in files.items())
+            first = bad_out.get("first_step")
+            since = f", from trajectory row {first}" if first is not None else ""
+            out.append(f"non-finite results (steps or landmarks) in {where}{since}")
+        if bad_out.get("report.json"):
+            keys = ", ".join(bad_out["report.json"])
+            out.append(f"report.json: non-finite {keys} written as null")
+        if "figure.png" in bad_out:
+            out.append(f"figure.png: {bad_out['figure.png']}")
+    return out

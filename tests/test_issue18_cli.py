@@ -8,7 +8,8 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import cli, config, io, runner
+from jaxslam import cli, commands, config, io, runner
+from jaxslam.argtypes import CliError
 from tests.test_hostile import tiny_log
 
 # room for the 30 s log's landmarks: a full map would end the run with exit 3 (item 11)
@@ -40,7 +41,7 @@ def test_issue18_segmented_run_equals_one_scan(log_dir):
     padded = grid.pad_inputs(inp, seg * -(-n // seg))
     batch = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[None]), padded)
     b0 = jax.tree.map(lambda a: a[None], init_belief(np.zeros(5), np.full(5, 0.1), 4))
-    params = config.filter_params(cfg, jnp.float64)
+    params = cfg.filter_params(jnp.float64)
     args = ("icnn", "vmap", "standard")
     final1, out1 = runner.run_batch(params, b0, jax.tree.map(lambda a: a[:, :n], batch), *args)
     final2, out2 = runner.run_segments(params, b0, batch, *args, segment=seg)
@@ -73,7 +74,8 @@ def test_issue18_report_holds_the_resolved_config_and_version(first_run):
 
     _, out = first_run
     report = json.loads((out / "report.json").read_text())
-    assert report["config"] == json.loads(json.dumps(config.merge(SMALL)))  # defaults filled
+    # defaults filled
+    assert report["config"] == json.loads(json.dumps(config.merge(SMALL).to_dict()))
     assert set(report["config"]) == set(config.DEFAULTS)
     assert report["version"] == jaxslam.__version__
     git = report["git"]  # a checkout: HEAD and a dirty flag; else None
@@ -103,14 +105,14 @@ def test_issue18_run_with_another_config_refuses_then_force_replaces(first_run, 
 # issue 18 item 4
 def test_issue18_check_same_config_refuses_unreadable_or_foreign_records(tmp_path):
     (tmp_path / "summary.json").write_text(json.dumps({"config": {"a": 1}, "seed": 0}))
-    cli.check_same_config(tmp_path, "summary.json", {"config": {"a": 1}, "seed": 0}, False)
+    commands.check_same_config(tmp_path, "summary.json", {"config": {"a": 1}, "seed": 0}, False)
     for expected in ({"config": {"a": 2}, "seed": 0}, {"config": {"a": 1}, "seed": 1}):
-        with pytest.raises(cli.CliError, match="--force"):
-            cli.check_same_config(tmp_path, "summary.json", expected, False)
-        cli.check_same_config(tmp_path, "summary.json", expected, True)
+        with pytest.raises(CliError, match="--force"):
+            commands.check_same_config(tmp_path, "summary.json", expected, False)
+        commands.check_same_config(tmp_path, "summary.json", expected, True)
     (tmp_path / "summary.json").write_text("not json")
-    with pytest.raises(cli.CliError, match="another config"):
-        cli.check_same_config(tmp_path, "summary.json", {"config": {}}, False)
+    with pytest.raises(CliError, match="another config"):
+        commands.check_same_config(tmp_path, "summary.json", {"config": {}}, False)
 
 
 # issue 18 item 9

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxslam import cli, grid, io, montecarlo
+from jaxslam import cli, commands, grid, io, montecarlo
 from jaxslam import config as config_mod
 from jaxslam.io import LogFormatError
 from tests.test_hostile import (
@@ -458,17 +458,17 @@ def test_item29_long_mission_name_gets_a_short_safe_folder(tmp_path, capsys, cfg
     rc, stdout, err = run_cli(capsys, "run", log_dir, "--out", out, "--config", cfg_path)
     assert rc == 0, err
     (folder,) = [p for p in out.iterdir() if not p.name.startswith(".")]
-    assert len(folder.name) <= cli.MAX_NAME and folder.name.startswith("survey-xxx")
+    assert len(folder.name) <= commands.MAX_NAME and folder.name.startswith("survey-xxx")
     assert strict_json((folder / "report.json").read_text())["log"] == long_name
 
 
 # issue 18 item 29
 def test_item29_shortened_names_stay_distinct():
     a, b = "a" * 300 + "1", "a" * 300 + "2"
-    na, nb = cli.safe_name(a, a), cli.safe_name(b, b)
-    assert na != nb and len(na) <= cli.MAX_NAME and len(nb) <= cli.MAX_NAME
-    assert cli.safe_name("short", "folder") == "short"
-    assert cli.safe_name("x" * 300, "folder") == "folder"  # a usable folder name first
+    na, nb = commands.safe_name(a, a), commands.safe_name(b, b)
+    assert na != nb and len(na) <= commands.MAX_NAME and len(nb) <= commands.MAX_NAME
+    assert commands.safe_name("short", "folder") == "short"
+    assert commands.safe_name("x" * 300, "folder") == "folder"  # a usable folder name first
 
 
 # issue 18 item 29

@@ -47,7 +47,7 @@ def _assert_trees_equal(a, b):
 # issue 18 item 2
 @pytest.mark.parametrize("dtype", [None, jnp.float32, jnp.float64])
 def test_item2_every_leaf_of_the_params_is_floating(dtype):
-    trees = [jaxslam.default_params(dtype), config_mod.filter_params(config_mod.merge({}), dtype)]
+    trees = [jaxslam.default_params(dtype), config_mod.merge({}).filter_params(dtype)]
     for tree in trees:
         leaves = jax.tree.leaves(tree)
         assert len(leaves) == 11  # 7 noise arrays, 2 gates, tentative window, nav gate
@@ -332,7 +332,7 @@ def test_item2_config_static_settings_reach_run_logs_and_montecarlo(tmp_path, mo
     """The config's association.max_nodes / nav_gate_streak are no longer in the params: the
     command line's two filter drivers must pass them as static arguments (stopped before any
     compile)."""
-    from jaxslam import cli, io, montecarlo, runner
+    from jaxslam import cli, io, montecarlo, pipeline, runner
 
     settings = {"max_nodes": 7, "nav_gate_streak": 2}
     cfg = config_mod.merge({"association": settings})
@@ -349,7 +349,7 @@ def test_item2_config_static_settings_reach_run_logs_and_montecarlo(tmp_path, mo
     imu = {"t": np.arange(5) * 0.1, "ax": np.zeros(5), "ay": np.zeros(5), "wz": np.zeros(5)}
     log = io.MissionLog("m", {}, np.zeros(3), imu, None, None, None, None, None, None)
     with pytest.raises(_Stop):
-        runner.run_logs([log], cfg)
+        pipeline.run_logs([log], cfg)
     assert {k: seen["run_batch"][k] for k in settings} == settings
 
     monkeypatch.setattr(montecarlo, "run_montecarlo", record("run_montecarlo"))

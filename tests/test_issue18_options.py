@@ -194,10 +194,10 @@ def _must_not_run(*args, **kwargs):
 
 # issue 18 item 20
 def test_a_capacity_that_cannot_fit_is_refused_before_compiling(tmp_path, capsys, monkeypatch):
-    from jaxslam import memory, montecarlo, runner
+    from jaxslam import memory, montecarlo, pipeline
 
     monkeypatch.setattr(memory, "available_bytes", lambda: 16 * 10**9)  # a 16 GB machine
-    monkeypatch.setattr(runner, "run_logs", _must_not_run)
+    monkeypatch.setattr(pipeline, "run_logs", _must_not_run)
     monkeypatch.setattr(montecarlo, "run_montecarlo", _must_not_run)
     log = _tiny_log(tmp_path / "log", 6.0)
     config = tmp_path / "huge.json"
@@ -218,7 +218,7 @@ def test_a_capacity_that_cannot_fit_is_refused_before_compiling(tmp_path, capsys
 
 # issue 18 item 20
 def test_xla_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch):
-    from jaxslam import runner
+    from jaxslam import pipeline
 
     def exhausted(*args, **kwargs):
         raise jax.errors.JaxRuntimeError(
@@ -226,7 +226,7 @@ def test_xla_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch):
             "BufferAssignment OOM Debugging.\nBufferAssignment stats: ..."
         )
 
-    monkeypatch.setattr(runner, "run_logs", exhausted)
+    monkeypatch.setattr(pipeline, "run_logs", exhausted)
     log = _tiny_log(tmp_path / "log", 6.0)
     assert cli.main(["run", str(log), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -237,6 +237,6 @@ def test_xla_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch):
     def other(*args, **kwargs):  # any other runtime error is a bug: not hidden
         raise jax.errors.JaxRuntimeError("INTERNAL: something else")
 
-    monkeypatch.setattr(runner, "run_logs", other)
+    monkeypatch.setattr(pipeline, "run_logs", other)
     with pytest.raises(jax.errors.JaxRuntimeError):
         cli.main(["run", str(log), "--out", str(tmp_path / "out")])

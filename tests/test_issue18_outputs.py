@@ -87,12 +87,12 @@ def test_item1_montecarlo_into_a_folder_that_does_not_exist_yet(tmp_path, umask_
 def test_item1_an_output_that_cannot_be_created_fails_in_one_line_before_any_work(
     tmp_path, monkeypatch, capsys, command
 ):
-    from jaxslam import montecarlo, runner, sim
+    from jaxslam import montecarlo, pipeline, sim
     from tuning import noise, problem
 
     for module, name in (
         (montecarlo, "run_montecarlo"),
-        (runner, "run_logs"),
+        (pipeline, "run_logs"),
         (sim, "simulate_jit"),
         (problem, "simulate"),
         (noise, "fit_noise"),

@@ -57,8 +57,8 @@ def test_tune_writes_a_config_run_accepts_and_a_report(tmp_path):
     tuned = config_mod.load(out)  # loads as a run config
     report = json.loads((tmp_path / "tuned.report.json").read_text())
     for k, v in report["tuned"].items():
-        assert tuned["detector"][k] == pytest.approx(v)
-    assert tuned["association"]["method"] == "nn"  # the rest of the start config is kept
+        assert getattr(tuned.detector, k) == pytest.approx(v)
+    assert tuned.association.method == "nn"  # the rest of the start config is kept
     assert report["train"]["tuned"]["objective"] >= report["train"]["default"]["objective"]
     assert set(report["test"]) == {"default", "tuned"}
     assert report["missions"]["test_seed"] != report["missions"]["train_seed"]
@@ -112,8 +112,8 @@ def test_fit_noise_recovers_measurement_noise_within_its_standard_errors(tmp_pat
         assert abs(est - truth) <= 4 * se, (name, est, truth, se)  # a 4-sigma bound
         assert written["noise"][name] == pytest.approx(est)
         assert written["noise"]["standard_errors"][name] == pytest.approx(se)
-    assert cfg["noise"]["r_range"] == pytest.approx(report["estimate"]["range_std"])
-    assert cfg["noise"]["r_vel"] == pytest.approx([report["estimate"]["dvl_std"]] * 2)
+    assert cfg.noise.range_std == pytest.approx(report["estimate"]["range_std"])
+    assert list(cfg.noise.dvl_std) == pytest.approx([report["estimate"]["dvl_std"]] * 2)
     assert report["negloglik"]["fitted"] < report["negloglik"]["start"]
     assert report["nis"]["navigation"]["inside"] and report["nis"]["sonar"]["inside"]
 
@@ -206,7 +206,7 @@ def test_config_accepts_fit_noise_names_once():
     cfg = config_mod.merge(
         {"noise": {"dvl_std": 0.03, "compass_std": 0.01, "standard_errors": {"dvl_std": 0.001}}}
     )
-    assert cfg["noise"]["r_vel"] == [0.03, 0.03] and cfg["noise"]["r_heading"] == 0.01
+    assert cfg.noise.dvl_std == (0.03, 0.03) and cfg.noise.compass_std == 0.01
     with pytest.raises(config_mod.ConfigError, match="second time"):
         config_mod.merge({"noise": {"dvl_std": 0.03, "r_vel": [0.02, 0.02]}})
     with pytest.raises(config_mod.ConfigError, match="standard_errors"):

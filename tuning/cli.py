@@ -22,9 +22,9 @@ import numpy as np
 
 from jaxslam import config as config_mod
 from jaxslam import outputs
-from jaxslam.argtypes import SEED, HelpFormatter, count, finite_float
-from jaxslam.cli import CliError
-from jaxslam.io import write_text_atomic
+from jaxslam.argtypes import SEED, CliError, HelpFormatter, count, finite_float
+from jaxslam.config import Config
+from jaxslam.outputs import write_text_atomic
 
 
 def register(sub) -> None:
@@ -160,9 +160,9 @@ class _Progress:
             print(f"  {self.label} {done}/{total}, {seconds:.1f} s", file=sys.stderr, flush=True)
 
 
-def _tune_config(args) -> dict:
+def _tune_config(args) -> Config:
     cfg = config_mod.load(args.config)
-    s = cfg["sim"]
+    s, detector = {}, {}
     if args.realistic:
         s["realistic"] = True
     if args.clutter is not None:
@@ -174,13 +174,13 @@ def _tune_config(args) -> dict:
             raise CliError(f"--density must be positive, got {args.density}")
         s["landmark_spacing"] = 100.0 / args.density
     if args.anchor is not None:
-        cfg["detector"]["anchor"] = args.anchor
+        detector["anchor"] = args.anchor
     for name in ("missions", "candidates", "steps", "starts"):
         if getattr(args, name) < 1:
             raise CliError(f"--{name} must be at least 1")
     if args.test_missions is not None and args.test_missions < 1:
         raise CliError("--test-missions must be at least 1")
-    return config_mod.merge(cfg, args.config or "config")
+    return cfg.updated({"sim": s, "detector": detector}, args.config or "config")
 
 
 def cmd_tune(args) -> None:
@@ -192,9 +192,8 @@ def cmd_tune(args) -> None:
     plot_path = out.with_name(out.stem + ".png")
     _check_writes("jaxslam tune", out, [report_path, plot_path], [args.config])
     cfg = _tune_config(args)
-    if cfg["filter"]["dtype"] == "float64":
+    if cfg.filter.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
 
     from tuning import problem as problem_mod
     from tuning import search as search_mod
@@ -206,7 +205,7 @@ def cmd_tune(args) -> None:
     fingerprint = hashlib.sha256(
         json.dumps(
             {
-                "cfg": cfg,
+                "cfg": cfg.to_dict(),
                 "scenario": args.scenario,
                 "missions": args.missions,
                 "test_missions": test_missions,
@@ -268,8 +267,7 @@ def cmd_tune(args) -> None:
     train = problem("train", args.missions, args.seed)
     test = problem("test", test_missions, args.seed + 100000)
     filter_seconds = time.perf_counter() - t0
-    dtype = jnp.float64 if cfg["filter"]["dtype"] == "float64" else jnp.float32
-    base = config_mod.detector_params(cfg, dtype)
+    base = cfg.detector_params(cfg.dtype)
     space = SearchSpace()
     evaluator = search_mod.Evaluator(train, space, objective, base)
     result = search_mod.search(
@@ -288,9 +286,7 @@ def cmd_tune(args) -> None:
     train_scores, train_counts = evaluator.scores(units)
     test_scores, test_counts = tester.scores(units)
 
-    tuned = json.loads(json.dumps(cfg))
-    tuned["detector"].update(result.best)
-    config_mod.merge(tuned, str(out))  # what we write must load
+    tuned = cfg.updated({"detector": result.best}, str(out))  # what we write must load
 
     def scores(counts, score):
         tp, fp, fn = (int(x) for x in counts)
@@ -306,8 +302,8 @@ def cmd_tune(args) -> None:
 
     report = {
         "scenario": args.scenario,
-        "sim": cfg["sim"],
-        "anchor": cfg["detector"]["anchor"],
+        "sim": cfg.to_dict()["sim"],
+        "anchor": cfg.detector.anchor,
         "objective": {
             "name": args.objective,
             "beta": args.beta,
@@ -321,7 +317,7 @@ def cmd_tune(args) -> None:
             "test_seed": args.seed + 100000,
         },
         "events": {"train": train.n_events, "test": test.n_events},
-        "default": {k: float(cfg["detector"][k]) for k in space.names},
+        "default": {k: float(getattr(cfg.detector, k)) for k in space.names},
         "tuned": result.best,
         "train": {
             "default": scores(train_counts[0], train_scores[0]),
@@ -345,7 +341,7 @@ def cmd_tune(args) -> None:
     outputs.mark_file(out, "jaxslam tune")  # first: the files below are this command's
     _plot_search(report, plot_path)
     write_text_atomic(report_path, json.dumps(report, indent=2))
-    write_text_atomic(out, config_mod.dumps(tuned))
+    write_text_atomic(out, tuned.dumps())
     shutil.rmtree(work, ignore_errors=True)
     tr, te = report["train"], report["test"]
     print(
@@ -408,7 +404,7 @@ def cmd_fit_noise(args) -> None:
     if args.max_rounds < 1:
         raise CliError("--max-rounds must be at least 1")
     cfg = config_mod.load(args.config)
-    if cfg["filter"]["dtype"] == "float64":
+    if cfg.filter.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     logs = [io.read_log(p) for p in args.logs]
     from tuning import noise as noise_mod
@@ -423,7 +419,7 @@ def cmd_fit_noise(args) -> None:
         verbose=args.verbose,
     )
     seconds = time.perf_counter() - t0
-    written = json.loads(json.dumps(cfg))
+    written = cfg.to_dict()
     written["noise"] = {
         **{n: fit.estimate[n] for n in noise_mod.NAMES},
         "standard_errors": fit.std_error,
@@ -440,7 +436,7 @@ def cmd_fit_noise(args) -> None:
             n: float(math.exp(v))
             for n, v in zip(
                 noise_mod.NAMES,
-                noise_mod.theta_of(config_mod.filter_params(cfg).noise),
+                noise_mod.theta_of(cfg.filter_params().noise),
                 strict=True,
             )
         },
@@ -455,7 +451,7 @@ def cmd_fit_noise(args) -> None:
     }
     outputs.mark_file(out, "jaxslam fit-noise")  # first: the files below are this command's
     write_text_atomic(report_path, json.dumps(report, indent=2))
-    write_text_atomic(out, config_mod.dumps(written))
+    write_text_atomic(out, json.dumps(written, indent=2))
     floored = [n for n, f in fit.at_floor.items() if f]
     fixed = [n for n, ok in fit.identifiable.items() if not ok and n not in floored]
     parts = []

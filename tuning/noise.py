@@ -33,12 +33,12 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from jaxslam import config as config_mod
 from jaxslam import grid
+from jaxslam.config import Config
 from jaxslam.contracts import Assoc
 from jaxslam.ekf import NoiseParams, StepInputs, init_belief, run_filter, step
 from jaxslam.io import MissionLog
-from jaxslam.runner import initial_state
+from jaxslam.pipeline import initial_state
 
 # fitted quantity -> (NoiseParams field, unit); vector fields share one value (isotropic)
 PARAMETERS = {
@@ -78,10 +78,10 @@ class Prepared(NamedTuple):
     steps: list[int]
 
 
-def prepare(logs: list[MissionLog], cfg: dict) -> Prepared:
+def prepare(logs: list[MissionLog], cfg: Config) -> Prepared:
     """Grid every log on its own IMU period and pad them to one shape."""
-    f = cfg["filter"]
-    gridded = [grid.grid_log(log, dt=f["dt"], m_max=f["m_max"]) for log in logs]
+    f = cfg.filter
+    gridded = [grid.grid_log(log, dt=f.dt, m_max=f.m_max) for log in logs]
     steps = [inp.dt.shape[0] for inp, _ in gridded]
     m = max(inp.sonar_valid.shape[1] for inp, _ in gridded)
     padded = [grid.pad_inputs(inp, max(steps), m) for inp, _ in gridded]
@@ -92,8 +92,8 @@ def prepare(logs: list[MissionLog], cfg: dict) -> Prepared:
     )
 
 
-def _dtype(cfg):
-    return jnp.float64 if cfg["filter"]["dtype"] == "float64" else jnp.float32
+def _dtype(cfg: Config):
+    return cfg.dtype
 
 
 def _filter_logs(params, inputs, pose0, std0, n_max, association, static=()):
@@ -113,20 +113,20 @@ def _associate_pass(params, inputs, pose0, std0, association, n_max, static=()):
     return out.assoc_kind, out.assoc_uid
 
 
-def associate(prep: Prepared, cfg: dict, noise: NoiseParams) -> np.ndarray:
+def associate(prep: Prepared, cfg: Config, noise: NoiseParams) -> np.ndarray:
     """Landmark label of every sonar return (L, T, M) under ``noise``; -1: not used.
 
     A landmark seen only once carries no information about the noise and is dropped too."""
     dtype = _dtype(cfg)
-    params = config_mod.filter_params(cfg, dtype)._replace(noise=noise)
+    params = cfg.filter_params(dtype)._replace(noise=noise)
     kind, uid = _associate_pass(
         params,
         prep.inputs,
         jnp.asarray(prep.pose0, dtype),
         jnp.asarray(prep.std0, dtype),
-        cfg["association"]["method"],
-        cfg["filter"]["n_max"],
-        tuple(config_mod.static_settings(cfg).items()),
+        cfg.association.method,
+        cfg.filter.n_max,
+        tuple(cfg.static_settings().items()),
     )
     kind, uid = np.asarray(kind), np.asarray(uid)
     labels = np.where((kind == Assoc.FUSED) | (kind == Assoc.NEW), uid, -1)
@@ -308,10 +308,10 @@ def _nis_pass(params, inputs, pose0, std0, n_max):
     return out.nis_nav, out.dof_nav, out.nis_sonar, out.dof_sonar
 
 
-def nis_check(prep: Prepared, labels, cfg, noise: NoiseParams) -> dict:
+def nis_check(prep: Prepared, labels, cfg: Config, noise: NoiseParams) -> dict:
     """Summed NIS per sensor group against the 95 % chi-square interval of its total dof."""
     dtype = _dtype(cfg)
-    params = config_mod.filter_params(cfg, dtype)._replace(
+    params = cfg.filter_params(dtype)._replace(
         noise=noise, tentative_window=jnp.asarray(0.0, dtype), nav_gate_prob=jnp.asarray(1.0, dtype)
     )
     nn, dn, ns, ds = (
@@ -343,7 +343,7 @@ def nis_check(prep: Prepared, labels, cfg, noise: NoiseParams) -> dict:
 
 def fit_noise(
     logs: list[MissionLog],
-    cfg: dict,
+    cfg: Config,
     *,
     max_rounds: int = 4,
     max_steps: int = 100,
@@ -351,13 +351,13 @@ def fit_noise(
     progress: Callable[[str], None] | None = None,
     verbose: bool = False,
 ) -> NoiseFit:
-    """Fit the noise standard deviations of :data:`NAMES` to ``logs`` (``cfg``: a merged
-    :mod:`jaxslam.config`; its noise is the starting point). ``verbose`` prints every BFGS
+    """Fit the noise standard deviations of :data:`NAMES` to ``logs`` (``cfg``: a
+    :class:`jaxslam.config.Config`; its noise is the starting point). ``verbose`` prints every BFGS
     step (optimistix)."""
     say = progress or (lambda s: None)
     dtype = _dtype(cfg)
     prep = prepare(logs, cfg)
-    params = config_mod.filter_params(cfg, dtype)
+    params = cfg.filter_params(dtype)
     pose0 = jnp.asarray(prep.pose0, dtype)
     std0 = jnp.asarray(prep.std0, dtype)
     theta = jnp.asarray(theta_of(params.noise), dtype)

@@ -15,14 +15,12 @@ from pathlib import Path
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from jaxslam import batching, runner, sim
-from jaxslam import config as config_mod
 from jaxslam import loop_closure as lc
-from jaxslam.ekf import init_belief
+from jaxslam import pipeline, sim
+from jaxslam.config import Config
 from jaxslam.io import read_npz_arrays
 from jaxslam.outputs import atomic_file
 
@@ -119,7 +117,7 @@ def auto_n_max(scenario: str, config: sim.SimConfig) -> int:
 
 def simulate(
     scenario: str,
-    cfg: dict,
+    cfg: Config,
     *,
     missions: int,
     seed: int,
@@ -128,29 +126,16 @@ def simulate(
     progress: Callable[[int, int, float], None] | None = None,
 ) -> LoopProblem:
     """Simulate ``missions`` missions of ``scenario`` (mission i: ``fold_in(key(seed), i)``),
-    filter each once with ``cfg`` (a merged :mod:`jaxslam.config`) and build the problem."""
-    sim_cfg = config_mod.sim_config(cfg)
-    dtype = jnp.float64 if cfg["filter"]["dtype"] == "float64" else jnp.float32
-    params = config_mod.filter_params(cfg, dtype)
-    det = cfg["detector"]
+    filter each once with ``cfg`` (:func:`jaxslam.pipeline.simulate_and_filter`) and build the
+    problem."""
+    sim_cfg = cfg.sim
+    det = cfg.detector
     n_max = n_max or auto_n_max(scenario, sim_cfg)
-    std = jnp.asarray(cfg["filter"]["initial_std"], dtype)
-    mode = batching.resolve("auto", n_max)
     tables, events = [], []
     start = time.perf_counter()
     for lo in range(0, missions, chunk):
         idx = np.arange(lo, min(missions, lo + chunk))
-        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(idx)
-        batch = sim.simulate_batch(keys, scenario, sim_cfg)
-        b0 = jax.vmap(lambda p: init_belief(p, std, n_max, dtype=dtype))(batch.initial_pose)
-        _, out = runner.run_batch(
-            params,
-            b0,
-            batch.inputs,
-            cfg["association"]["method"],
-            mode,
-            **config_mod.static_settings(cfg),
-        )
+        batch, _, out = pipeline.simulate_and_filter(cfg, scenario, idx, seed, n_max=n_max)
         for b in range(idx.size):
             mission = jax.tree.map(lambda a, b=b: a[b], batch)
             events.append(sim.mission_loop_truth(mission, sim_cfg).events)
@@ -158,16 +143,16 @@ def simulate(
             out,
             events[-idx.size :],
             n_max=n_max,
-            anchor=det["anchor"],
-            buffer=det["buffer"],
-            anchor_spacing=det["anchor_spacing"],
-            tol=det["tol"],
+            anchor=det.anchor,
+            buffer=det.buffer,
+            anchor_spacing=det.anchor_spacing,
+            tol=det.tol,
         )
         tables.append(part.tables)
         if progress is not None:
             progress(int(idx[-1]) + 1, missions, time.perf_counter() - start)
     ev, valid = pad_events(events)
-    return LoopProblem(pad_tables(tables), ev, valid, np.asarray(det["tol"], np.float64))
+    return LoopProblem(pad_tables(tables), ev, valid, np.asarray(det.tol, np.float64))
 
 
 def save(problem: LoopProblem, path: Path) -> None:
