@@ -28,6 +28,7 @@ from jaxslam import batching, ekf, loop_closure, memory, models, outputs, sim
 from jaxslam.contracts import Assoc
 from jaxslam.defaults import DETECTOR as _D
 from jaxslam.io import read_npz_arrays
+from jaxslam.stats import chi2_ppf
 
 SCALARS = (
     "ate",
@@ -731,19 +732,7 @@ def init_distributed(
 
 
 # ---------------------------------------------------------------------------------------------
-# Statistics
-
-
-def chi2_ppf(p: float, dof: float) -> float:
-    """Chi-square quantile by bisection on the regularized incomplete gamma function."""
-    lo, hi = 0.0, max(10.0, dof + 20 * math.sqrt(2 * dof) + 20)
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if float(jax.scipy.special.gammainc(dof / 2.0, mid / 2.0)) < p:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
+# Statistics (chi-square quantiles: jaxslam.stats.chi2_ppf)
 
 
 def summarize(result: MonteCarloResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> dict:

@@ -39,6 +39,7 @@ from jaxslam.contracts import Assoc
 from jaxslam.ekf import NoiseParams, StepInputs, init_belief, run_filter, step
 from jaxslam.io import MissionLog
 from jaxslam.pipeline import initial_state
+from jaxslam.stats import chi2_interval
 
 # fitted quantity -> (NoiseParams field, unit); vector fields share one value (isotropic)
 PARAMETERS = {
@@ -290,16 +291,6 @@ class NoiseFit(NamedTuple):
     steps: int  # BFGS steps of the last round
     bfgs: list[dict]  # per association round: bfgs_outcome (the last is the estimate's)
     nis: dict  # NIS check of the refitted filter per sensor group
-
-
-def chi2_interval(dof: float, prob: float = 0.95) -> tuple[float, float]:
-    """Two-sided interval of a chi-square(dof) variable (Wilson-Hilferty; dof >= ~30)."""
-    z = {0.95: 1.959963984540054, 0.99: 2.5758293035489}[prob]
-
-    def q(zz):
-        return dof * (1 - 2 / (9 * dof) + zz * math.sqrt(2 / (9 * dof))) ** 3
-
-    return q(-z), q(z)
 
 
 @partial(jax.jit, static_argnames=("n_max",))
