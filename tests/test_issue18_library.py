@@ -119,7 +119,7 @@ def test_item19_probability_that_rounds_to_zero_and_legal_edges():
     # 1 switches the nav gate off: legal in both dtypes; the defaults are fine in float32
     for dtype in ("float32", "float64"):
         cfg = config_mod.merge(_probs(dtype, nav_gate_prob=1))
-        assert cfg["association"]["nav_gate_prob"] == 1.0
+        assert cfg.association.nav_gate_prob == 1.0
     params = config_mod.filter_params(config_mod.merge(_probs("float32")))
     for key in ("gate_prob", "new_landmark_prob"):
         assert 0 < float(getattr(params, key)) < 1
