@@ -17,7 +17,6 @@ import sys
 import textwrap
 import warnings
 from functools import partial
-from pathlib import Path
 
 import jax
 
