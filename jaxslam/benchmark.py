@@ -102,6 +102,7 @@ def bench_mission(n_landmarks: int, steps: int, seed: int = 0) -> dict:
 
 
 def to_inputs(ms: dict, dtype) -> StepInputs:
+    """The benchmark mission as the filter's inputs in ``dtype``."""
     steps = ms["dt"].shape[0]
     return StepInputs(
         dt=jnp.asarray(ms["dt"], dtype),
@@ -131,6 +132,7 @@ def timed(fn, repeats: int) -> tuple[float, float]:
 
 
 def machine_name() -> str:
+    """Host, CPU, devices and JAX version, for the benchmark's table."""
     cpu = platform.processor() or platform.machine()
     host = platform.node() or socket.gethostname()
     devices = f"{jax.device_count()} {jax.default_backend()} device(s)"

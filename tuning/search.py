@@ -93,6 +93,7 @@ class Evaluator:
         self.evaluations = 0
 
     def counts(self, unit: np.ndarray) -> np.ndarray:
+        """The (tp, fp, fn) of each setting (rows of ``unit``) over the problem's missions."""
         unit = np.atleast_2d(np.asarray(unit, np.float64))
         k = unit.shape[0]
         pad = (-k) % self.chunk
@@ -117,10 +118,12 @@ class Evaluator:
         return np.concatenate(out)[:k]
 
     def scores(self, unit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The hard objective of each setting, and its (tp, fp, fn)."""
         c = self.counts(unit)
         return np.asarray(self.objective.hard(c[:, 0], c[:, 1], c[:, 2])), c
 
     def smooth(self, logits: np.ndarray, temperature: float) -> tuple[np.ndarray, np.ndarray]:
+        """The smooth objective at ``temperature`` and its gradient in the logits."""
         pr = self.problem
         dtype = pr.tables.t.dtype
         v, g = _smooth_value_and_grad(
@@ -138,6 +141,8 @@ class Evaluator:
 
 
 class SearchResult(NamedTuple):
+    """The best setting a searcher found, and every setting it scored."""
+
     method: str
     best: dict[str, float]  # the searched thresholds of the best setting
     best_unit: np.ndarray
@@ -410,6 +415,7 @@ def _grad(evaluator, method, settings, state, rounds):
 
 
 def result_of(state: dict, space: SearchSpace) -> SearchResult:
+    """The :class:`SearchResult` of a (finished or checkpointed) search state."""
     unit = np.asarray(state["unit"], float).reshape(-1, space.dim)
     score = np.asarray(state["score"], float)
     counts = np.asarray(state["counts"], int).reshape(-1, 3)

@@ -30,6 +30,8 @@ DEFAULT_BOUNDS = {
 
 @dataclasses.dataclass(frozen=True)
 class SearchSpace:
+    """Box bounds of the searched thresholds; searchers work in the unit cube."""
+
     names: tuple[str, ...] = NAMES
     lower: tuple[float, ...] = tuple(DEFAULT_BOUNDS[n][0] for n in NAMES)
     upper: tuple[float, ...] = tuple(DEFAULT_BOUNDS[n][1] for n in NAMES)
@@ -46,6 +48,7 @@ class SearchSpace:
 
     @classmethod
     def of(cls, names=NAMES, bounds: dict | None = None) -> SearchSpace:
+        """The space of ``names`` with default bounds, overridden by ``bounds``."""
         unknown = sorted(set(names) - set(NAMES))
         if unknown:
             raise ValueError(f"cannot search {unknown}; searchable: {NAMES}")
@@ -54,9 +57,11 @@ class SearchSpace:
 
     @property
     def dim(self) -> int:
+        """The number of searched thresholds."""
         return len(self.names)
 
     def values(self, unit: Float[Array, "K D"]) -> Float[Array, "K D"]:
+        """Unit-cube points as threshold values (clipped to the box)."""
         lo = jnp.asarray(self.lower, unit.dtype)[None, :]
         hi = jnp.asarray(self.upper, unit.dtype)[None, :]
         return lo + (hi - lo) * jnp.clip(unit, 0.0, 1.0)
@@ -82,11 +87,13 @@ class SearchSpace:
         return np.clip((v - lo) / (hi - lo), 0.0, 1.0)
 
     def as_dict(self, unit_row) -> dict[str, float]:
+        """One unit-cube point as ``{threshold name: value}``."""
         vals = np.asarray(self.values(jnp.asarray(unit_row, jnp.float64)[None, :]))[0]
         return {n: float(v) for n, v in zip(self.names, vals, strict=True)}
 
 
 def random_points(key: Array, k: int, dim: int) -> np.ndarray:
+    """``k`` uniform points in the unit cube."""
     return np.asarray(jax.random.uniform(key, (k, dim), jnp.float64))
 
 
