@@ -1,5 +1,6 @@
 """Test-wide JAX settings: float64 and strict rank promotion (the library never sets them), and
-one persistent compilation cache for the whole run.
+one persistent compilation cache for the whole run, and the array shapes of the typed modules
+checked at every call (:data:`TYPECHECKED`).
 
 The cache: every pytest process of ``make test`` and every ``jaxslam`` subprocess the tests
 start (they inherit the environment set here) store the programs they compile in one folder,
@@ -15,6 +16,22 @@ from pathlib import Path
 
 import jax
 import pytest
+from jaxtyping import install_import_hook
+
+# Shapes checked at runtime: every annotated function of these modules (``Float[Array, "n n"]``
+# and kin) is wrapped by jaxtyping + beartype when the tests import it, so a call with an
+# array of the wrong shape, dtype kind or rank fails in the tests (at trace time under jit).
+# The hook must be installed before anything imports the package.
+TYPECHECKED = (
+    "jaxslam.association",
+    "jaxslam.contracts",
+    "jaxslam.grid",
+    "jaxslam.loop_closure",
+    "jaxslam.metrics",
+    "jaxslam.models",
+    "jaxslam.sim",
+)
+install_import_hook(list(TYPECHECKED), "beartype.beartype")
 
 _CACHE = {
     "JAX_COMPILATION_CACHE_DIR": str(
