@@ -122,6 +122,7 @@ class _StderrHandler(logging.Handler):
 
 
 def setup_logging() -> None:
+    """Send the package's log messages to stderr, one plain line each (once per process)."""
     if not any(isinstance(h, _StderrHandler) for h in logger.handlers):
         logger.addHandler(_StderrHandler())
         logger.setLevel(logging.INFO)

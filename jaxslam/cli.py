@@ -90,6 +90,7 @@ def _add_convert(sub) -> None:
 
 
 def cmd_simulate(args) -> None:
+    """``jaxslam simulate``: write a simulated mission log."""
     out, log = commands.simulate(args)
     print(
         f"wrote {out}: {args.scenario}, seed {args.seed}, {len(log.imu['t'])} IMU samples, "
@@ -99,6 +100,7 @@ def cmd_simulate(args) -> None:
 
 
 def cmd_convert(args) -> None:
+    """``jaxslam convert``: a real dataset as a mission log."""
     out, log = commands.convert(args)
     parts = [f"{len(log.imu['t'])} IMU samples"]
     for field in ("compass", "dvl", "sonar", "groundtruth", "loops_gt"):
@@ -115,6 +117,7 @@ def cmd_convert(args) -> None:
 
 
 def cmd_run(args) -> int:
+    """``jaxslam run``: EKF-SLAM on logs; the exit status says whether the map was full."""
     from jaxslam.pipeline import run_warnings
 
     plan = commands.plan_run(args)
@@ -146,6 +149,7 @@ def cmd_run(args) -> int:
 
 
 def cmd_montecarlo(args) -> None:
+    """``jaxslam montecarlo``: many simulated missions in one program, scored."""
     done = commands.montecarlo(args)
     if done is None:  # not the writing process of a multi-process run
         return
@@ -169,6 +173,7 @@ def cmd_montecarlo(args) -> None:
 
 
 def cmd_bench(args) -> None:
+    """``jaxslam bench``: time the filter (the arguments after ``--`` go to the benchmark)."""
     from jaxslam import benchmark
 
     forwarded = list(args.bench_args)
@@ -181,6 +186,7 @@ def cmd_bench(args) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``jaxslam`` parser with every sub-command (plug-ins included)."""
     from jaxslam import sim
 
     p = Parser(prog="jaxslam", description="EKF-SLAM with loop-closure detection for AUVs (JAX).")

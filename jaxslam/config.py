@@ -154,15 +154,13 @@ def _show(value: Any) -> str:
 
 
 def _check_value(where: str, key: str, value: Any, default: Any) -> Any:
+    """``value`` of the type of ``default`` (booleans, strings, lists of numbers, numbers)."""
     name = f"{where}: '{key}'"
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{name} must be true or false, got {_show(value)}")
-        return value
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{name} must be a string, got {_show(value)}")
-        return value
+    for kind, what in ((bool, "true or false"), (str, "a string")):
+        if isinstance(default, kind):
+            if not isinstance(value, kind):
+                raise ConfigError(f"{name} must be {what}, got {_show(value)}")
+            return value
     if isinstance(default, list):
         if not (
             isinstance(value, list)
@@ -180,13 +178,18 @@ def _check_value(where: str, key: str, value: Any, default: Any) -> Any:
     if not _is_number(value):
         raise ConfigError(f"{name} must be a number, got {_show(value)}")
     if isinstance(default, int) or key in _NULLABLE_INTEGERS:
-        if not float(value).is_integer():
-            raise ConfigError(f"{name} must be an integer, got {_show(value)}")
-        limit = _LIMITS.get(key, _MAX_INT)
-        if abs(value) > limit:
-            raise ConfigError(f"{name} must be at most {limit}, got {_show(value)}")
-        return int(value)
+        return _check_integer(name, key, value)
     return float(value)
+
+
+def _check_integer(name: str, key: str, value: float) -> int:
+    """An integral number within the key's limit."""
+    if not float(value).is_integer():
+        raise ConfigError(f"{name} must be an integer, got {_show(value)}")
+    limit = _LIMITS.get(key, _MAX_INT)
+    if abs(value) > limit:
+        raise ConfigError(f"{name} must be at most {limit}, got {_show(value)}")
+    return int(value)
 
 
 def _is_number(v: Any) -> bool:
@@ -298,7 +301,20 @@ def _noise_aliases(values: dict, where: str, deprecated: list[str]) -> tuple[dic
 
 
 def _validate(cfg: dict, where: str, spelled: dict) -> None:
-    for name, v in cfg["noise"].items():
+    """Ranges and choices of every section (the types are checked on reading)."""
+    _validate_noise(cfg["noise"], where, spelled)
+    _validate_association(cfg["association"], where)
+    _validate_detector(cfg["detector"], where)
+    _validate_filter(cfg["filter"], where)
+    _check_probabilities_in_dtype(cfg["association"], cfg["filter"]["dtype"], where)
+    try:
+        SimConfig(**cfg["sim"])
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: 'sim': {e}") from None
+
+
+def _validate_noise(noise: dict, where: str, spelled: dict) -> None:
+    for name, v in noise.items():
         key = spelled.get(name, name)
         if any(x <= 0 for x in (v if isinstance(v, list) else [v])):
             raise ConfigError(f"{where}: 'noise.{key}' must be positive, got {v!r}")
@@ -306,7 +322,9 @@ def _validate(cfg: dict, where: str, spelled: dict) -> None:
             raise ConfigError(
                 f"{where}: 'noise.{key}' must lie in [{_MIN_STD:g}, {_MAX_STD:g}], got {v!r}"
             )
-    a = cfg["association"]
+
+
+def _validate_association(a: dict, where: str) -> None:
     if a["method"] not in METHODS:
         raise ConfigError(f"{where}: 'association.method' must be one of {METHODS}")
     for key in ("gate_prob", "new_landmark_prob"):
@@ -322,7 +340,9 @@ def _validate(cfg: dict, where: str, spelled: dict) -> None:
         raise ConfigError(f"{where}: 'association.nav_gate_prob' must lie in (0, 1] (1: off)")
     if a["nav_gate_streak"] < 0:
         raise ConfigError(f"{where}: 'association.nav_gate_streak' must be >= 0")
-    d = cfg["detector"]
+
+
+def _validate_detector(d: dict, where: str) -> None:
     for key in ("dt1", "dt2", "dt3", "dist", "dist_fraction", "tol"):
         if d[key] < 0:
             raise ConfigError(f"{where}: 'detector.{key}' must be >= 0, got {d[key]!r}")
@@ -332,7 +352,9 @@ def _validate(cfg: dict, where: str, spelled: dict) -> None:
         raise ConfigError(
             f"{where}: 'detector.anchor_spacing' must be positive and 'detector.buffer' >= 1"
         )
-    f = cfg["filter"]
+
+
+def _validate_filter(f: dict, where: str) -> None:
     if f["n_max"] < 1:
         raise ConfigError(f"{where}: 'filter.n_max' must be at least 1")
     if f["m_max"] is not None and f["m_max"] < 1:
@@ -341,7 +363,6 @@ def _validate(cfg: dict, where: str, spelled: dict) -> None:
         raise ConfigError(f"{where}: 'filter.dt' must be positive (at most {_MAX_DT:g} s) or null")
     if f["dtype"] not in ("float32", "float64"):
         raise ConfigError(f"{where}: 'filter.dtype' must be 'float32' or 'float64'")
-    _check_probabilities_in_dtype(a, f["dtype"], where)
     if f["jacobians"] not in JACOBIANS:
         raise ConfigError(f"{where}: 'filter.jacobians' must be one of {JACOBIANS}")
     if any(x < 0 for x in f["initial_std"]):
@@ -351,10 +372,6 @@ def _validate(cfg: dict, where: str, spelled: dict) -> None:
             f"{where}: 'filter.initial_std' entries must be 0 or lie in "
             f"[{_MIN_STD:g}, {_MAX_STD:g}], got {f['initial_std']!r}"
         )
-    try:
-        SimConfig(**cfg["sim"])
-    except (TypeError, ValueError) as e:
-        raise ConfigError(f"{where}: 'sim': {e}") from None
 
 
 def _check_probabilities_in_dtype(a: dict, dtype: str, where: str) -> None:
@@ -442,6 +459,8 @@ class NoiseConfig(_Section):
 
 @dataclasses.dataclass(frozen=True)
 class AssociationConfig(_Section):
+    """The ``association`` section: data association and the gates' probabilities."""
+
     method: str = _default("association", "method")
     gate_prob: float = _default("association", "gate_prob")
     new_landmark_prob: float = _default("association", "new_landmark_prob")
@@ -453,6 +472,8 @@ class AssociationConfig(_Section):
 
 @dataclasses.dataclass(frozen=True)
 class DetectorConfig(_Section):
+    """The ``detector`` section: the five rules' thresholds and the anchors."""
+
     dt1: float = _default("detector", "dt1")
     dt2: float = _default("detector", "dt2")
     dt3: float = _default("detector", "dt3")
@@ -466,6 +487,8 @@ class DetectorConfig(_Section):
 
 @dataclasses.dataclass(frozen=True)
 class FilterConfig(_Section):
+    """The ``filter`` section: capacities, grid step, dtype, initial sigmas, Jacobians."""
+
     n_max: int = _default("filter", "n_max")
     m_max: int | None = _default("filter", "m_max")
     dt: float | None = _default("filter", "dt")
@@ -514,6 +537,7 @@ class Config:
         return out
 
     def dumps(self) -> str:
+        """The config as JSON text (long names), as ``jaxslam`` writes it."""
         return json.dumps(self.to_dict(), indent=2)
 
     def updated(self, changes: dict, where: str = "config") -> Config:
@@ -591,18 +615,22 @@ class Config:
 
 
 def filter_params(cfg: Config, dtype=None) -> FilterParams:
+    """:meth:`Config.filter_params`."""
     return cfg.filter_params(dtype)
 
 
 def static_settings(cfg: Config) -> dict[str, int]:
+    """:meth:`Config.static_settings`."""
     return cfg.static_settings()
 
 
 def detector_params(cfg: Config, dtype=None) -> DetectorParams:
+    """:meth:`Config.detector_params`."""
     return cfg.detector_params(dtype)
 
 
 def sim_config(cfg: Config, **overrides) -> SimConfig:
+    """:meth:`Config.sim_config`."""
     return cfg.sim_config(**overrides)
 
 

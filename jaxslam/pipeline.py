@@ -143,6 +143,8 @@ def simulate_and_filter(
 
 
 class LogResult(NamedTuple):
+    """One log's run: the log, its grid, the filter's outputs and the initial state used."""
+
     log: MissionLog
     info: grid.GridInfo
     steps: int  # grid steps of this log (before padding)
@@ -535,6 +537,15 @@ _NIS_SETTINGS = {
 def run_warnings(report: dict) -> list[str]:
     """One line per problem of a run worth a warning, from its report (map full, returns
     dropped, failed updates, inconsistent noise settings, gaps, non-finite results...)."""
+    return [
+        *_count_warnings(report),
+        *_consistency_warnings(report),
+        *_input_warnings(report),
+        *_output_warnings(report.get("nonfinite_outputs", {})),
+    ]
+
+
+def _count_warnings(report: dict) -> list[str]:
     c = report["counts"]
     out = []
     if c["landmark_overflow"]:
@@ -554,6 +565,11 @@ def run_warnings(report: dict) -> list[str]:
             f"{c['nav_rejected']} compass/DVL readings were rejected as outliers "
             "(association.nav_gate_prob; 1 switches the gate off)"
         )
+    return out
+
+
+def _consistency_warnings(report: dict) -> list[str]:
+    out = []
     for sensor, v in report.get("consistency", {}).items():
         r = v["nis_per_dof"]
         if not (1 / NIS_WARN_FACTOR <= r <= NIS_WARN_FACTOR):
@@ -564,7 +580,14 @@ def run_warnings(report: dict) -> list[str]:
                 f"(NIS per dof {r:.3g}, 95% bounds {lo:.3g}-{hi:.3g} over {v['dof']} dof): "
                 f"adjust {_NIS_SETTINGS[sensor]}, or fit them with jaxslam fit-noise"
             )
-    bad = sum(report["rejected_readings"]["nonfinite_in_log"].values()) + c["invalid"]
+    return out
+
+
+def _input_warnings(report: dict) -> list[str]:
+    out = []
+    bad = (
+        sum(report["rejected_readings"]["nonfinite_in_log"].values()) + report["counts"]["invalid"]
+    )
     if bad:
         out.append(f"{bad} non-finite or invalid readings were skipped")
     for sensor, n in report["grid"]["outside_imu"].items():
@@ -587,17 +610,20 @@ def run_warnings(report: dict) -> list[str]:
         out.append(f"the grid step is {report['dt']:g} s: are the time stamps in seconds?")
     if report.get("truth_note"):
         out.append(report["truth_note"])
-    bad_out = report.get("nonfinite_outputs", {})
-    if bad_out:
-        files = {k: v for k, v in bad_out.items() if isinstance(v, int) and k != "first_step"}
-        if files:
-            where = ", ".join(f"{k} ({v})" for k, v in files.items())
-            first = bad_out.get("first_step")
-            since = f", from trajectory row {first}" if first is not None else ""
-            out.append(f"non-finite results (steps or landmarks) in {where}{since}")
-        if bad_out.get("report.json"):
-            keys = ", ".join(bad_out["report.json"])
-            out.append(f"report.json: non-finite {keys} written as null")
-        if "figure.png" in bad_out:
-            out.append(f"figure.png: {bad_out['figure.png']}")
+    return out
+
+
+def _output_warnings(bad_out: dict) -> list[str]:
+    out = []
+    files = {k: v for k, v in bad_out.items() if isinstance(v, int) and k != "first_step"}
+    if files:
+        where = ", ".join(f"{k} ({v})" for k, v in files.items())
+        first = bad_out.get("first_step")
+        since = f", from trajectory row {first}" if first is not None else ""
+        out.append(f"non-finite results (steps or landmarks) in {where}{since}")
+    if bad_out.get("report.json"):
+        keys = ", ".join(bad_out["report.json"])
+        out.append(f"report.json: non-finite {keys} written as null")
+    if "figure.png" in bad_out:
+        out.append(f"figure.png: {bad_out['figure.png']}")
     return out

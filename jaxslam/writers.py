@@ -23,6 +23,7 @@ _PLOT_LIMIT = 1e15  # |coordinate| [m] beyond which a value is not drawn (it ove
 
 
 def write_csv(path: Path, header: list[str], rows) -> None:
+    """A CSV file with ``header`` and ``rows``."""
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(header)

@@ -184,6 +184,7 @@ def _tune_config(args) -> Config:
 
 
 def cmd_tune(args) -> None:
+    """``jaxslam tune``: search the detector's thresholds on simulated missions."""
     import jax
 
     out = Path(args.out)
@@ -393,6 +394,7 @@ def _plot_search(report: dict, path: Path) -> None:
 
 
 def cmd_fit_noise(args) -> None:
+    """``jaxslam fit-noise``: fit the noise sigmas to logs by maximum likelihood."""
     import jax
 
     from jaxslam import io

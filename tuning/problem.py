@@ -26,6 +26,8 @@ from jaxslam.outputs import atomic_file
 
 
 class LoopProblem(NamedTuple):
+    """Filter outputs of B missions as detection tables, with their true loop events."""
+
     tables: lc.DetectionTable  # leading mission axis B
     events: Float[Array, "B E 2"]  # true loop events (start, end) [s], padded
     event_valid: Bool[Array, "B E"]
@@ -33,10 +35,12 @@ class LoopProblem(NamedTuple):
 
     @property
     def missions(self) -> int:
+        """The number of missions B."""
         return int(self.events.shape[0])
 
     @property
     def n_events(self) -> int:
+        """The number of true loop events over all missions."""
         return int(np.sum(np.asarray(self.event_valid)))
 
 
@@ -72,6 +76,7 @@ def pad_tables(tables: list[lc.DetectionTable]) -> lc.DetectionTable:
 
 
 def pad_events(events: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Events of several missions in one (B, E, 2) array with a validity mask."""
     e_max = max(1, max(len(e) for e in events))
     out = np.zeros((len(events), e_max, 2))
     valid = np.zeros((len(events), e_max), bool)
