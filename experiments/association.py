@@ -36,7 +36,7 @@ import numpy as np
 from jaxslam import montecarlo, sim
 from jaxslam.argtypes import count, finite_float
 from jaxslam.association import associate, gate
-from jaxslam.ekf import default_params
+from jaxslam.ekf import FilterOptions, default_params
 
 METHODS = ("nn", "icnn", "jcbb")
 CLUTTER_PER_STEP = (0.0, 0.03, 0.1)
@@ -96,7 +96,7 @@ def quality(
                         seed=seed,
                         sim_config=cfg,
                         n_max=n_max,
-                        association=method,
+                        options=FilterOptions(association=method),
                     )
                     m = res.missions
                     row = {

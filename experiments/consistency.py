@@ -34,7 +34,7 @@ from common import RESULTS, ROOT
 
 from jaxslam import montecarlo, sim
 from jaxslam.argtypes import count, finite_float
-from jaxslam.ekf import default_params
+from jaxslam.ekf import FilterOptions, default_params
 from jaxslam.io import replace_marked_block
 
 # (sensors, compass, jacobians): the four sensor settings with the standard EKF first, for
@@ -109,9 +109,8 @@ def run_setting(
         seed=seed,
         sim_config=cfg,
         n_max=n_max,
-        association="known",
+        options=FilterOptions(association="known", jacobians=jacobians),
         initial_std=INITIAL_STD,
-        jacobians=jacobians,
         compass=compass,
         initial_error=True,
     )

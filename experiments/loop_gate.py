@@ -24,7 +24,7 @@ import numpy as np
 
 from jaxslam import loop_closure, montecarlo, sim
 from jaxslam.argtypes import count
-from jaxslam.ekf import default_params
+from jaxslam.ekf import FilterOptions, default_params
 
 
 def run(missions: int, seed: int, scenarios: tuple[str, ...]) -> list[dict]:
@@ -35,6 +35,7 @@ def run(missions: int, seed: int, scenarios: tuple[str, ...]) -> list[dict]:
             cfg = sim.SimConfig(clutter_rate=clutter / 0.1)
             for mode in ("monitor", "gate"):
                 t0 = time.perf_counter()
+                options = FilterOptions(association="icnn", loop_gate=mode == "gate")
                 res = montecarlo.run_montecarlo(
                     params,
                     scenario,
@@ -42,9 +43,8 @@ def run(missions: int, seed: int, scenarios: tuple[str, ...]) -> list[dict]:
                     seed=seed,
                     sim_config=cfg,
                     n_max=128,
-                    association="icnn",
-                    loop_gate=None if mode == "monitor" else loop_closure.default_detector(),
-                    anchor="nearest",
+                    options=options,  # anchor "nearest" (the default)
+                    detector=loop_closure.default_detector(),
                 )
                 m = res.missions
                 row = {

@@ -34,7 +34,7 @@ from jaxslam import batching, runner, sim
 from jaxslam import loop_closure as lc
 from jaxslam.argtypes import count
 from jaxslam.contracts import Assoc
-from jaxslam.ekf import default_params, init_belief
+from jaxslam.ekf import FilterOptions, default_params, init_belief
 from tuning.problem import auto_n_max
 
 INITIAL_STD = (0.1, 0.1, np.deg2rad(1.0), 0.05, 0.05)
@@ -195,8 +195,9 @@ def run(
                 b0 = jax.vmap(lambda p, n=n_max: init_belief(p, jnp.asarray(INITIAL_STD), n))(
                     batch.initial_pose
                 )
+                icnn = FilterOptions(association="icnn")
                 _, out = runner.run_batch(
-                    params, b0, batch.inputs, "icnn", batching.resolve("auto", n_max)
+                    params, b0, batch.inputs, icnn, batching.resolve("auto", n_max)
                 )
                 c, d, e = score_variants(batch, out, cfg, n_max)
                 for name in VARIANTS:

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import ekf
+from jaxslam import contracts, ekf
 from jaxslam.argtypes import count
 
 DT, YAW_RATE, SPEED = 0.1, 0.1, 1.0  # a 10 m radius circle, 63 s a lap
@@ -72,17 +72,16 @@ def chunk_inputs(
     r = np.take_along_axis(rng_true, order, axis=1) + SIGMA["r"] * rng.standard_normal((steps, M))
     b = np.take_along_axis(bearing_true, order, axis=1)
     b = np.angle(np.exp(1j * (b + SIGMA["b"] * rng.standard_normal((steps, M)))))
-    inputs = ekf.StepInputs(
-        dt=np.full(steps, DT),
-        control=control,
+    inputs = contracts.step_inputs(
+        np.full(steps, DT),
+        control,
         compass=compass,
-        compass_count=compass_on.astype(np.int32),
+        compass_count=compass_on,
         dvl=dvl,
-        dvl_count=dvl_on.astype(np.int32),
+        dvl_count=dvl_on,
         sonar=np.stack([r, b], axis=-1),
         sonar_valid=take,
-        sonar_id=np.where(take, order, -1).astype(np.int32),
-        sonar_overflow=np.zeros(steps, np.int32),
+        sonar_id=np.where(take, order, -1),
     )
     return inputs, np.column_stack([xy, phi])
 

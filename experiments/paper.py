@@ -29,6 +29,7 @@ Every number in the report is computed here (or read from the named results file
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import shutil
@@ -134,6 +135,15 @@ def mrclam(out: Path) -> dict | None:
 # uncertainty before and after the loop (Fig. 3's claim)
 
 
+@dataclasses.dataclass(frozen=True)
+class _LandmarkTrace(ekf.Observe):
+    """Each step's outputs and the trace of each mapped landmark's covariance (NaN: none)."""
+
+    def hook(self, acc, prior, inputs, belief, out, extra):
+        d = jnp.diagonal(belief.cov)[ekf.models.POSE_DIM :].reshape(-1, 2).sum(-1)
+        return acc, (out, jnp.where(belief.active, d, jnp.nan))
+
+
 def uncertainty(scenario: str, seed: int, out: Path) -> dict:
     cfg = config_mod.load(None)
     params = params_of(cfg)
@@ -142,22 +152,8 @@ def uncertainty(scenario: str, seed: int, out: Path) -> dict:
     n_max = auto_n_max(scenario, sc)
     b0 = ekf.init_belief(mission.initial_pose, jnp.asarray(INITIAL_STD), n_max)
 
-    @jax.jit
-    def run(b0, inputs):
-        def body(b, inp):
-            b, o = ekf.step(
-                params,
-                b,
-                inp,
-                association=cfg.association.method,
-                **config_mod.static_settings(cfg),
-            )
-            d = jnp.diagonal(b.cov)[ekf.models.POSE_DIM :].reshape(-1, 2).sum(-1)
-            return b, (o, jnp.where(b.active, d, jnp.nan))
-
-        return jax.lax.scan(body, b0, inputs)
-
-    _, (o, lm_trace) = run(b0, mission.inputs)
+    trace = _LandmarkTrace()
+    _, (o, lm_trace) = ekf.run_filter(params, b0, mission.inputs, cfg.options(), observe=trace)
     det = cfg.detector
     settings = detector_settings(cfg)
     detected = np.asarray(
@@ -253,10 +249,10 @@ def monte_carlo(
     det = cfg.detector
     settings = detector_settings(cfg)
 
+    icnn = cfg.options(association="icnn")
+
     def ignore_old(b, inp):
-        return ekf.run_filter(
-            params, b, inp, association="icnn", loop_gate=gate, **config_mod.static_settings(cfg)
-        )
+        return ekf.run_filter(params, b, inp, icnn.replace(loop_gate=True), detector=gate)
 
     ignore_old_batch = batching.over_missions(ignore_old, mode)
     if state is None:
@@ -273,9 +269,9 @@ def monte_carlo(
         batch = sim.simulate_batch(keys, scenario, sc)
         b0 = jax.vmap(lambda p: ekf.init_belief(p, std, n_max))(batch.initial_pose)
         t0 = time.perf_counter()
-        _, out = runner.run_batch(params, b0, batch.inputs, "icnn", mode)
+        _, out = runner.run_batch(params, b0, batch.inputs, icnn, mode)
         dr0 = jax.vmap(lambda p: ekf.init_belief(p, std, 1))(batch.initial_pose)
-        _, dr = runner.run_batch(params, dr0, ekf.no_sonar(batch.inputs), "icnn", "vmap")
+        _, dr = runner.run_batch(params, dr0, ekf.no_sonar(batch.inputs), icnn, "vmap")
         _, ign = ignore_old_batch(b0, batch.inputs)
         state["seconds"] += time.perf_counter() - t0
         truth = np.asarray(batch.true_pose)[..., :2]

@@ -5,7 +5,8 @@ The public API (see README.md):
 - models: :mod:`jaxslam.models` (eqs. 2-4 of the paper and the inverse sonar model)
 - filter: :func:`init_belief`, :func:`predict`, :func:`update_nav`, :func:`step`,
   :func:`run_filter`, pytrees :class:`Belief`, :class:`StepInputs`, :class:`StepOutputs`,
-  :class:`FilterParams`, :class:`NoiseParams`, status bits :class:`RESULTS`
+  :class:`FilterParams`, :class:`NoiseParams`, the static settings :class:`FilterOptions`,
+  status bits :class:`RESULTS`
 - association: :mod:`jaxslam.association` (gating, NN, ICNN, JCBB)
 - loop closure: :mod:`jaxslam.loop_closure` (the five rules, hard and smooth, event scoring);
   :func:`gated_step` runs the filter with the detector in gate mode
@@ -26,6 +27,7 @@ _FROM_FILTER = (
     "RESULTS",
     "Belief",
     "Counters",
+    "FilterOptions",
     "FilterParams",
     "NoiseParams",
     "StepInputs",

@@ -39,9 +39,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from jaxslam import models
+from jaxslam.contracts import ASSOCIATION_METHODS as METHODS
 from jaxslam.contracts import Assoc
 
-METHODS = ("nn", "icnn", "jcbb", "known")
 MAX_CANDIDATES = 8  # nearest compatible landmarks a return considers in JCBB
 
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from jaxslam import batching
 from jaxslam.argtypes import HelpFormatter, Parser, count
-from jaxslam.contracts import StepInputs
+from jaxslam.contracts import StepInputs, step_inputs
 from jaxslam.ekf import default_params, init_belief, run_filter
 from jaxslam.outputs import write_text_atomic
 
@@ -103,18 +103,15 @@ def bench_mission(n_landmarks: int, steps: int, seed: int = 0) -> dict:
 
 def to_inputs(ms: dict, dtype) -> StepInputs:
     """The benchmark mission as the filter's inputs in ``dtype``."""
-    steps = ms["dt"].shape[0]
-    return StepInputs(
-        dt=jnp.asarray(ms["dt"], dtype),
-        control=jnp.asarray(ms["u"], dtype),
-        compass=jnp.asarray(ms["compass"], dtype),
-        compass_count=jnp.asarray(ms["compass_count"], jnp.int32),
-        dvl=jnp.asarray(ms["dvl"], dtype),
-        dvl_count=jnp.asarray(ms["dvl_count"], jnp.int32),
-        sonar=jnp.asarray(ms["z"], dtype),
-        sonar_valid=jnp.ones((steps, M), bool),
-        sonar_id=jnp.asarray(ms["ids"], jnp.int32),
-        sonar_overflow=jnp.zeros(steps, jnp.int32),
+    return step_inputs(
+        jnp.asarray(ms["dt"], dtype),
+        ms["u"],
+        compass=ms["compass"],
+        compass_count=ms["compass_count"],
+        dvl=ms["dvl"],
+        dvl_count=ms["dvl_count"],
+        sonar=ms["z"],
+        sonar_id=ms["ids"],
     )
 
 

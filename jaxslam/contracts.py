@@ -108,7 +108,13 @@ class FilterOptions:
     - ``loop_gate``: the loop detector in ``gate`` mode (old landmarks fused only at a detected
       loop; its thresholds are traced ``DetectorParams``); ``False``: monitor mode;
     - ``anchor``, ``buffer``: the detector's rule-4 anchor (``"first"``: the paper;
-      ``"nearest"``) and the number of anchor positions kept per landmark.
+      ``"nearest"``) and the number of anchor positions kept per landmark;
+    - ``checkpoint``: steps per ``jax.checkpoint`` segment of the scan (0: none), for reverse
+      mode over long missions: the backward pass then keeps the belief at the segment
+      boundaries and recomputes one segment at a time. The results do not depend on it.
+
+    Pass it as ``run_filter(params, belief0, inputs, options)``; a field fails with a one-line
+    ValueError or TypeError naming it.
     """
 
     association: str = _A["method"]
@@ -118,6 +124,7 @@ class FilterOptions:
     loop_gate: bool = False
     anchor: str = _D["anchor"]
     buffer: int = _D["buffer"]
+    checkpoint: int = 0
 
     def __post_init__(self):
         for name, allowed in (
@@ -127,7 +134,12 @@ class FilterOptions:
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name, low in (("max_nodes", 1), ("nav_gate_streak", 0), ("buffer", 1)):
+        for name, low in (
+            ("max_nodes", 1),
+            ("nav_gate_streak", 0),
+            ("buffer", 1),
+            ("checkpoint", 0),
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer):
                 raise TypeError(f"{name} must be a Python int (a static setting), got {v!r}")

@@ -1,4 +1,4 @@
-"""Functional EKF-SLAM: pure step kernels and one ``lax.scan`` driver.
+"""Functional EKF-SLAM: pure step kernels and one ``lax.scan`` driver (:func:`run_filter`).
 
 Belief layout: ``mean = [x, y, phi, vx, vy, m1x, m1y, ..., mNx, mNy]`` of fixed capacity
 ``n = 5 + 2 * N_max``, with an ``active`` mask over landmark slots. Rows and columns of inactive
@@ -13,12 +13,18 @@ Typical use::
     params = default_params()
     belief0 = init_belief(initial_pose, initial_std, n_max=64)
     final, out = run_filter(params, belief0, inputs)      # jitted; vmap/grad compose
+    final, out = run_filter(params, belief0, inputs, FilterOptions(association="jcbb"))
+
+Every setting that changes the compiled program is a field of one frozen, hashable
+:class:`FilterOptions` (the driver's single static argument); an observe hook
+(:class:`Observe`) decides what the scan keeps per step.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -28,34 +34,22 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxslam import loop_closure, models
 from jaxslam.association import associate, chi2_2dof, gate
+from jaxslam.contracts import JACOBIANS as JACOBIANS
 from jaxslam.contracts import (
     RESULT_MEANINGS,
     RESULTS,
     Assoc,
     FilterError,
+    FilterOptions,
     StepInputs,
     StepOutputs,
 )
 from jaxslam.defaults import ASSOCIATION as _A
-from jaxslam.defaults import DETECTOR as _D
 from jaxslam.defaults import FILTER as _F
 from jaxslam.defaults import NOISE as _N
 
 # ---------------------------------------------------------------------------------------------
 # Pytrees
-
-
-JACOBIANS = ("standard", "fej")
-
-
-STATIC_ARGNAMES = (
-    "association",
-    "anchor",
-    "buffer",
-    "jacobians",
-    "max_nodes",
-    "nav_gate_streak",
-)  # static arguments of the jitted run (the rest are traced)
 
 
 class NoiseParams(NamedTuple):
@@ -73,8 +67,8 @@ class NoiseParams(NamedTuple):
 class FilterParams(NamedTuple):
     """Everything the filter reads that may be traced (swept, tuned, differentiated): a pytree
     of floating leaves only, so ``jax.grad`` with respect to it works. The integer settings
-    (``max_nodes``, ``nav_gate_streak``) are static keyword arguments of :func:`run_filter`,
-    :func:`step` and :func:`gated_step`."""
+    (``max_nodes``, ``nav_gate_streak``) are fields of :class:`FilterOptions`, the static
+    argument of :func:`run_filter`, :func:`step` and :func:`gated_step`."""
 
     noise: NoiseParams
     gate_prob: Float[Array, ""]  # fuse a return when D^2 < chi2_2(gate_prob)
@@ -88,14 +82,14 @@ class FilterParams(NamedTuple):
     # spread, but only where the noise model is consistent: on real logs whose sensors are
     # noisier than their sigmas say (the St Pere DVL: NIS 15 per dof) it rejects good readings
     # and the track drifts, so it is off unless asked for.
-    # After ``nav_gate_streak`` (a static argument of run_filter / step) consecutive readings
+    # After ``nav_gate_streak`` (a field of FilterOptions) consecutive readings
     # of a sensor fail the gate, its readings are taken whatever their NIS until one passes
     # again: a run of "outliers" means the estimate, not the sensor, has moved (e.g. a speed
     # step the prediction missed), and rejecting them would lock the filter out.
     nav_gate_prob: Float[Array, ""] = _A["nav_gate_prob"]
 
 
-# Static settings of the filter (keyword arguments of run_filter / step / gated_step).
+# Defaults of the static settings (fields of FilterOptions).
 MAX_NODES = _A["max_nodes"]  # JCBB: hypotheses evaluated per step at most
 NAV_GATE_STREAK = _A["nav_gate_streak"]  # consecutive nav-gate rejections, then taken
 
@@ -583,27 +577,50 @@ def remove_tentative(belief: Belief, window: Float[Array, ""]) -> tuple[Belief, 
     return belief, jnp.sum(stale).astype(jnp.int32)
 
 
+def _with(options: FilterOptions | None, **changes) -> FilterOptions:
+    """``options`` (default ``FilterOptions()``) with the keyword settings that are given
+    (not None) replaced: the old keyword arguments of :func:`run_filter` and :func:`step`."""
+    if options is None:
+        options = FilterOptions()
+    if not isinstance(options, FilterOptions):
+        raise TypeError(
+            f"options must be a jaxslam.FilterOptions, got {type(options).__name__} "
+            "(build it with FilterOptions(association=..., ...))"
+        )
+    changes = {k: v for k, v in changes.items() if v is not None}
+    return options.replace(**changes) if changes else options
+
+
 def step(
     params: FilterParams,
     belief: Belief,
     inputs: StepInputs,
+    options: FilterOptions | None = None,
     *,
-    association: str = _A["method"],
-    jacobians: str = _F["jacobians"],
-    max_nodes: int = MAX_NODES,
-    nav_gate_streak: int = NAV_GATE_STREAK,
+    association: str | None = None,
+    jacobians: str | None = None,
+    max_nodes: int | None = None,
+    nav_gate_streak: int | None = None,
 ) -> tuple[Belief, StepOutputs]:
     """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks.
 
-    ``jacobians``: ``"standard"`` (EKF, at the current estimate) or ``"fej"`` (first-estimates
-    Jacobians, Huang, Mourikis and Roumeliotis 2008: the motion Jacobian's heading column from
-    the predicted positions, see :func:`predict`; sonar Jacobians at the predicted pose and
-    each landmark's initial estimate). Static settings: ``max_nodes``, the JCBB hypotheses
-    evaluated per step at most; ``nav_gate_streak``, the consecutive nav-gate rejections of a
-    sensor after which its readings are taken until one passes (see :class:`FilterParams`).
+    ``options`` (:class:`FilterOptions`; the keywords replace its fields) selects the
+    association method, the ``jacobians``: ``"standard"`` (EKF, at the current estimate) or
+    ``"fej"`` (first-estimates Jacobians, Huang, Mourikis and Roumeliotis 2008: the motion
+    Jacobian's heading column from the predicted positions, see :func:`predict`; sonar
+    Jacobians at the predicted pose and each landmark's initial estimate), ``max_nodes``, the
+    JCBB hypotheses evaluated per step at most, and ``nav_gate_streak``, the consecutive
+    nav-gate rejections of a sensor after which its readings are taken until one passes (see
+    :class:`FilterParams`). Its loop settings are :func:`gated_step`'s.
     """
-    static = (jacobians, max_nodes, nav_gate_streak)
-    belief, out, _ = _step(params, belief, inputs, association, None, *static)
+    options = _with(
+        options,
+        association=association,
+        jacobians=jacobians,
+        max_nodes=max_nodes,
+        nav_gate_streak=nav_gate_streak,
+    )
+    belief, out, _ = _step(params, belief, inputs, options, None)
     return belief, out
 
 
@@ -612,36 +629,34 @@ def gated_step(
     detector: loop_closure.DetectorParams,
     carry: tuple[Belief, loop_closure.DetectorState],
     inputs: StepInputs,
+    options: FilterOptions | None = None,
     *,
-    association: str = _A["method"],
-    anchor: str = _D["anchor"],
-    jacobians: str = _F["jacobians"],
-    max_nodes: int = MAX_NODES,
-    nav_gate_streak: int = NAV_GATE_STREAK,
+    association: str | None = None,
+    anchor: str | None = None,
+    jacobians: str | None = None,
+    max_nodes: int | None = None,
+    nav_gate_streak: int | None = None,
 ) -> tuple[tuple[Belief, loop_closure.DetectorState], StepOutputs]:
     """:func:`step` with the loop detector in ``gate`` mode: a return associated with a
     landmark first seen more than ``dt2`` ago is fused only at a detected loop and for ``dt3``
-    seconds after it (the loop's re-observation phase); otherwise it is rejected."""
+    seconds after it (the loop's re-observation phase); otherwise it is rejected. The
+    detector's anchor is ``options.anchor``."""
+    options = _with(
+        options,
+        association=association,
+        anchor=anchor,
+        jacobians=jacobians,
+        max_nodes=max_nodes,
+        nav_gate_streak=nav_gate_streak,
+    )
     belief, state = carry
-    loop = (detector, state, anchor)
-    static = (jacobians, max_nodes, nav_gate_streak)
-    belief, out, state = _step(params, belief, inputs, association, loop, *static)
+    belief, out, state = _step(params, belief, inputs, options, (detector, state))
     return (belief, state), out
 
 
-def _step(
-    params,
-    belief,
-    inputs,
-    association,
-    loop,
-    jacobians="standard",
-    max_nodes=MAX_NODES,
-    nav_gate_streak=NAV_GATE_STREAK,
-):
-    if jacobians not in JACOBIANS:
-        raise ValueError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
-    max_nodes, nav_gate_streak = _check_static(max_nodes, nav_gate_streak)
+def _step(params, belief, inputs, options: FilterOptions, loop):
+    """One step (``loop``: ``(detector, state)`` of gate mode, or None); returns
+    (belief, outputs, the detector state or None)."""
     _check_params(params)
     _check_type("belief", belief, Belief)
     _check_type("inputs", inputs, StepInputs)
@@ -652,11 +667,10 @@ def _step(
             sonar_valid=jnp.zeros(1, bool),
             sonar_id=jnp.full(1, -1, jnp.int32),
         )
-        belief, out, state = _step(
-            params, belief, inputs, association, loop, jacobians, max_nodes, nav_gate_streak
-        )
+        belief, out, state = _step(params, belief, inputs, options, loop)
         return belief, _drop_sonar_slots(out), state
     noise = params.noise
+    jacobians = options.jacobians
     belief = predict(noise, belief, inputs.control, inputs.dt, jacobians=jacobians)
     belief, nis_nav, dof_nav, ll_nav, per_sensor = update_nav(
         noise,
@@ -666,14 +680,14 @@ def _step(
         inputs.dvl,
         inputs.dvl_count,
         params.nav_gate_prob,
-        nav_gate_streak,
+        options.nav_gate_streak,
     )
     detect_xy = belief.mean[0:2]
     z = inputs.sonar
     fej = (belief.prior_pose[0:3], belief.first_landmarks) if jacobians == "fej" else None
     gating = gate(belief.mean, belief.cov, belief.active, z, noise.r_range, noise.r_bearing, fej)
     assoc = associate(
-        association,
+        options.association,
         gating,
         z,
         inputs.sonar_valid,
@@ -685,11 +699,11 @@ def _step(
         cov=belief.cov,
         r_range=noise.r_range,
         r_bearing=noise.r_bearing,
-        max_nodes=max_nodes,
+        max_nodes=options.max_nodes,
     )
     loop_detected = jnp.zeros((), bool)
     if loop is not None:
-        assoc, loop_detected, loop = _loop_gate(belief, assoc, detect_xy, loop)
+        assoc, loop_detected, loop = _loop_gate(belief, assoc, detect_xy, loop, options.anchor)
     fuse = assoc.kind == Assoc.FUSED
     belief, nis_sonar, dof_sonar, ll_sonar = update_sonar(
         noise, belief, gating, assoc.slot, fuse, z
@@ -762,10 +776,10 @@ def _step(
     return belief, out, None if loop is None else loop[1]
 
 
-def _loop_gate(belief: Belief, assoc, detect_xy, loop):
+def _loop_gate(belief: Belief, assoc, detect_xy, loop, anchor):
     """Detect on this step's provisional associations, then drop the fusion of old landmarks
     unless a loop is detected now or was within the last ``dt3`` seconds."""
-    detector, state, anchor = loop
+    detector, state = loop
     slot = jnp.maximum(assoc.slot, 0)
     inputs = loop_closure.DetectorInputs(
         t=belief.t,
@@ -780,7 +794,7 @@ def _loop_gate(belief: Belief, assoc, detect_xy, loop):
     old = (assoc.kind == Assoc.FUSED) & (belief.t - belief.first_seen_t[slot] > detector.dt2)
     kind = jnp.where(old & ~in_loop, Assoc.REJECTED, assoc.kind).astype(jnp.int32)
     assoc = assoc._replace(kind=kind, slot=jnp.where(old & ~in_loop, -1, assoc.slot))
-    return assoc, det.detected, (detector, state, anchor)
+    return assoc, det.detected, (detector, state)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -835,15 +849,6 @@ def _check_type(name, value, cls):
             f"{name} must be a jaxslam.{cls.__name__}, got {type(value).__name__} "
             f"(build it with {cls.__name__}(...) or the jaxslam functions that return one)"
         )
-
-
-def _check_static(max_nodes, nav_gate_streak):
-    for name, v, low in (("max_nodes", max_nodes, 1), ("nav_gate_streak", nav_gate_streak, 0)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer):
-            raise TypeError(f"{name} must be a Python int (a static setting), got {v!r}")
-        if v < low:
-            raise ValueError(f"{name} must be at least {low}, got {v}")
-    return int(max_nodes), int(nav_gate_streak)
 
 
 def _concrete(x):
@@ -970,32 +975,111 @@ def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
             raise ValueError(f"inputs.{name} has shape {got}, expected {shape} (T={t[0]})")
 
 
-@partial(jax.jit, static_argnames=STATIC_ARGNAMES)
-def _run_filter_jit(
-    params,
-    belief0,
-    inputs,
-    association,
-    loop_gate,
-    anchor,
-    buffer,
-    jacobians,
-    max_nodes=MAX_NODES,
-    nav_gate_streak=NAV_GATE_STREAK,
-):
-    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
-    if loop_gate is None:
-        kernel = partial(step, params, association=association, **static)
-        final, out = jax.lax.scan(kernel, belief0, inputs)
-    else:
-        state0 = loop_closure.init_detector(
-            belief0.n_max, buffer if anchor == "nearest" else 0, belief0.mean.dtype
-        )
-        kernel = partial(
-            gated_step, params, loop_gate, association=association, anchor=anchor, **static
-        )
-        (final, _), out = jax.lax.scan(kernel, (belief0, state0), inputs)
-    return final, out
+# ---------------------------------------------------------------------------------------------
+# The scan driver and its observe hooks
+
+
+@dataclasses.dataclass(frozen=True)
+class Observe:
+    """What the scan keeps of each step: a frozen (hashable) hook, a static argument of the
+    driver. ``init(belief0)`` gives the accumulator carried through the scan (None: none);
+    ``hook(acc, prior, inputs, belief, out, extra)`` sees the belief before (``prior``) and
+    after (``belief``) a step, the step's :class:`StepInputs` and :class:`StepOutputs` and its
+    slice of the ``extra`` per-step data, and returns ``(acc, y)``; the ``y`` are stacked over
+    the steps and ``finish(acc, ys)`` is what :func:`run_filter` returns beside the final
+    belief. Subclass it (a frozen dataclass whose fields are static settings) for other
+    reductions; a padding step of a checkpointed run leaves ``acc`` unchanged."""
+
+    def init(self, belief0: Belief) -> Any:
+        return None
+
+    def hook(self, acc, prior: Belief, inputs, belief: Belief, out: StepOutputs, extra):
+        raise NotImplementedError
+
+    def finish(self, acc, ys):
+        return ys
+
+
+@dataclasses.dataclass(frozen=True)
+class KeepOutputs(Observe):
+    """The default: every step's :class:`StepOutputs`."""
+
+    def hook(self, acc, prior, inputs, belief, out, extra):
+        return acc, out
+
+
+@dataclasses.dataclass(frozen=True)
+class KeepLoglik(Observe):
+    """Each step's innovation log-likelihood only (``(T,)``; what a noise fit differentiates)."""
+
+    def hook(self, acc, prior, inputs, belief, out, extra):
+        return acc, out.loglik
+
+
+OUTPUTS = KeepOutputs()
+LOGLIK = KeepLoglik()
+
+
+def _scan(body, carry, xs, segment: int):
+    """``lax.scan(body, carry, xs)``; with ``segment`` > 0 a scan of ``jax.checkpoint``
+    segments of that many steps, each the plain scan (the time axis zero-padded to whole
+    segments, the padding's ``y`` dropped): reverse mode then stores the carry at the segment
+    boundaries only and recomputes one segment at a time."""
+    if not segment:
+        return jax.lax.scan(body, carry, xs)
+    steps = jax.tree.leaves(xs)[0].shape[0]
+    pad = (-steps) % segment
+    valid = jnp.ones(steps, bool)  # padded with False
+
+    def padded(a):
+        a = jnp.concatenate([a, jnp.zeros((pad, *a.shape[1:]), a.dtype)])
+        return a.reshape(-1, segment, *a.shape[1:])
+
+    def masked(c, x):  # a padding step must leave the accumulator (carry[-1]) unchanged
+        new, y = body(c, x[0])
+        acc = jax.tree.map(lambda n, o: jnp.where(x[1], n, o), new[-1], c[-1])
+        return (*new[:-1], acc), y
+
+    inner = masked if pad else (lambda c, x: body(c, x[0]))
+    segments = jax.checkpoint(lambda c, x: _scan(inner, c, x, 0))
+    carry, ys = _scan(segments, carry, jax.tree.map(padded, (xs, valid)), 0)
+    return carry, jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:steps], ys)
+
+
+def _drive(params, belief0, inputs, detector, extra, options: FilterOptions, observe: Observe):
+    """The one scan over filter steps, for every front end: :func:`step` (or
+    :func:`gated_step` with ``options.loop_gate``) over the time axis of ``inputs``, the
+    ``detector`` beside the filter in monitor mode when it is given without ``loop_gate``
+    (its detections in ``out.loop_detected``, as :func:`jaxslam.loop_closure.detect` would
+    find afterwards), ``observe`` choosing what is kept, in checkpointed segments of
+    ``options.checkpoint`` steps if asked. Returns (final belief, ``observe.finish(...)``)."""
+    state0 = None
+    if detector is not None:
+        buffer = options.buffer if options.anchor == "nearest" else 0
+        state0 = loop_closure.init_detector(belief0.n_max, buffer, belief0.mean.dtype)
+    acc0 = observe.init(belief0)
+
+    def body(carry, xs):
+        prior, state, acc = carry
+        inp, ext = xs
+        if options.loop_gate:
+            (belief, state), out = gated_step(params, detector, (prior, state), inp, options)
+        else:
+            belief, out = step(params, prior, inp, options)
+            if state is not None:
+                detector_in = loop_closure.inputs_from_outputs(out)
+                state, det = loop_closure.detector_step(
+                    detector, state, detector_in, anchor=options.anchor
+                )
+                out = out._replace(loop_detected=det.detected)
+        acc, y = observe.hook(acc, prior, inp, belief, out, ext)
+        return (belief, state, acc), y
+
+    (final, _, acc), ys = _scan(body, (belief0, state0, acc0), (inputs, extra), options.checkpoint)
+    return final, observe.finish(acc, ys)
+
+
+_drive_jit = jax.jit(_drive, static_argnames=("options", "observe"))
 
 
 def _cast(x, kind, dtype, name):
@@ -1030,16 +1114,21 @@ def run_filter(
     params: FilterParams,
     belief0: Belief,
     inputs: StepInputs,
+    options: FilterOptions | None = None,
     *,
-    association: str = _A["method"],
+    detector: loop_closure.DetectorParams | None = None,
+    observe: Observe = OUTPUTS,
+    extra=None,
+    checkpoint: int | None = None,
     throw: bool = False,
-    loop_gate: loop_closure.DetectorParams | None = None,
-    anchor: str = _D["anchor"],
-    buffer: int = _D["buffer"],
-    jacobians: str = _F["jacobians"],
-    max_nodes: int = MAX_NODES,
-    nav_gate_streak: int = NAV_GATE_STREAK,
-) -> tuple[Belief, StepOutputs]:
+    association: str | None = None,
+    jacobians: str | None = None,
+    anchor: str | None = None,
+    buffer: int | None = None,
+    max_nodes: int | None = None,
+    nav_gate_streak: int | None = None,
+    loop_gate: loop_closure.DetectorParams | bool | None = None,
+) -> tuple[Belief, Any]:
     """Run the EKF-SLAM over a whole mission: ``lax.scan(partial(step, params), belief0, inputs)``.
 
     ``inputs`` carries a leading time axis. Returns the final belief and per-step outputs.
@@ -1050,18 +1139,37 @@ def run_filter(
     ``belief0.mean`` (JAX's default float if that is not floating), counts to int32 and masks to
     bool, so the caller picks float32 or float64 through ``init_belief``. Types, shapes and
     the gate probabilities are checked at trace time (TypeError / ValueError naming the
-    argument). Compiled once per shape, dtype and static setting; jit, vmap and grad (with
+    argument). Compiled once per shape, dtype and ``options``; jit, vmap and grad (with
     respect to ``params``, a pytree of floats) compose with it.
 
-    ``loop_gate`` (loop-detector thresholds) switches on the detector's ``gate`` mode (see
-    :func:`gated_step`; ``anchor`` and ``buffer`` as in :func:`jaxslam.loop_closure.detect`);
-    by default the filter fuses every association and loops are detected afterwards from the
-    outputs (``monitor`` mode). ``jacobians="fej"`` selects the first-estimates EKF;
-    ``max_nodes`` and ``nav_gate_streak`` are static settings (see :func:`step`).
+    ``options`` (:class:`FilterOptions`, the compiled program's single static argument) holds
+    the association method, the ``jacobians`` (``"fej"``: the first-estimates EKF),
+    ``max_nodes``, ``nav_gate_streak`` (see :func:`step`), the loop gate with its ``anchor``
+    and ``buffer`` and the ``checkpoint`` segment length; the keywords of the same names
+    replace its fields (the older way to pass them). ``options.loop_gate`` switches on the
+    detector's ``gate`` mode (see :func:`gated_step`) with the traced thresholds ``detector``
+    (default :func:`jaxslam.loop_closure.default_detector`); ``loop_gate=thresholds`` sets
+    both. Without the gate the filter fuses every association and a ``detector`` given runs
+    beside it on each step's outputs (monitor mode; its flags in ``out.loop_detected``).
+    ``observe`` (an :class:`Observe`) chooses what is kept per step (default every
+    :class:`StepOutputs`), with ``extra``, per-step data of the same leading length handed
+    to it.
     """
-    if jacobians not in JACOBIANS:
-        raise ValueError(f"jacobians must be one of {JACOBIANS}, got {jacobians!r}")
-    max_nodes, nav_gate_streak = _check_static(max_nodes, nav_gate_streak)
+    if isinstance(loop_gate, loop_closure.DetectorParams):
+        detector, loop_gate = loop_gate, True
+    options = _with(
+        options,
+        association=association,
+        jacobians=jacobians,
+        anchor=anchor,
+        buffer=buffer,
+        max_nodes=max_nodes,
+        nav_gate_streak=nav_gate_streak,
+        loop_gate=loop_gate,
+        checkpoint=checkpoint,
+    )
+    if not isinstance(observe, Observe):
+        raise TypeError(f"observe must be a jaxslam.ekf.Observe, got {type(observe).__name__}")
     _check_type("params", params, FilterParams)
     _check_type("belief0", belief0, Belief)
     _check_type("belief0.counts", belief0.counts, Counters)
@@ -1074,20 +1182,11 @@ def run_filter(
     params = _as_dtype(params, dtype)
     _check_shapes(belief0, inputs)
     _check_params(params)
-    if loop_gate is not None:
-        loop_gate = loop_closure.cast_params(loop_gate, dtype)
-    final, out = _run_filter_jit(
-        params,
-        belief0,
-        inputs,
-        association,
-        loop_gate,
-        anchor,
-        buffer,
-        jacobians,
-        max_nodes=max_nodes,
-        nav_gate_streak=nav_gate_streak,
-    )
+    if options.loop_gate and detector is None:
+        detector = loop_closure.default_detector(dtype)
+    if detector is not None:
+        detector = loop_closure.cast_params(detector, dtype)
+    final, out = _drive_jit(params, belief0, inputs, detector, extra, options, observe)
     if throw:
         status = _concrete(final.status)
         if status is None:  # run_filter is itself traced: a runtime check

@@ -40,10 +40,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from jaxslam.contracts import Assoc
+from jaxslam.contracts import ANCHORS, Assoc
 from jaxslam.defaults import DETECTOR as _D
 
-ANCHORS = ("first", "nearest")
 RULES = 5
 TIME_SCALE = 10.0  # [s] per unit of temperature, for the smooth time margins
 DIST_SCALE = 1.0  # [m] per unit of temperature, for the smooth distance margin

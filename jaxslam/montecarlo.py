@@ -9,6 +9,7 @@ within a chunk the mission axis can be sharded over a ``jax.sharding.Mesh`` of d
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import os
@@ -26,7 +27,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxslam import batching, ekf, loop_closure, memory, models, outputs, sim
 from jaxslam.contracts import Assoc
-from jaxslam.defaults import DETECTOR as _D
 from jaxslam.io import read_npz_arrays
 from jaxslam.stats import chi2_ppf
 
@@ -102,78 +102,28 @@ class MonteCarloResult(NamedTuple):
     compile_seconds: float
 
 
-def _scored_scan(
-    params,
-    belief0,
-    inputs,
-    true_pose,
-    association,
-    loop_gate=None,
-    anchor=_D["anchor"],
-    jacobians="standard",
-    max_nodes=ekf.MAX_NODES,
-    nav_gate_streak=ekf.NAV_GATE_STREAK,
-    monitor=None,
-    buffer=_D["buffer"],
-    progress_every=0,
-):
-    """The filter's scan keeping only what the statistics need.
+@dataclasses.dataclass(frozen=True)
+class Scores(ekf.Observe):
+    """Monte-Carlo's observe hook for :func:`jaxslam.ekf.run_filter`: per step only what the
+    statistics need (NEES, NIS, squared error, pairings against the true identities, JCBB
+    nodes, loop flags), scored against ``extra = (true pose (T, 5), step index (T,))``.
+    Every ``progress_every`` steps (0: never) a host callback reports the step reached (see
+    :func:`_progress_tick`)."""
 
-    ``loop_gate``: detector thresholds of gate mode (the filter fuses old landmarks only at
-    loops). ``monitor``: detector thresholds run beside the filter on each step's outputs
-    (monitor mode, as :func:`jaxslam.loop_closure.detect` does afterwards), so every mission's
-    detections are scored; its flags come back in ``out.loop_detected``. ``progress_every``
-    steps (0: never) a host callback reports the step reached (see :func:`_progress_tick`).
-    """
-    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
-    detector_buffer = buffer if anchor == "nearest" else 0
-    if loop_gate is None:
+    progress_every: int = 0
 
-        def step(belief, inp):
-            return ekf.step(params, belief, inp, association=association, **static)
-
-        if monitor is None:
-            carry0, kernel = belief0, step
-        else:
-            carry0 = (
-                belief0,
-                loop_closure.init_detector(belief0.n_max, detector_buffer, belief0.mean.dtype),
-            )
-
-            def kernel(carry, inp):
-                belief, out = step(carry[0], inp)
-                state, det = loop_closure.detector_step(
-                    monitor, carry[1], loop_closure.inputs_from_outputs(out), anchor=anchor
-                )
-                return (belief, state), out._replace(loop_detected=det.detected)
-    else:
-        state0 = loop_closure.init_detector(belief0.n_max, detector_buffer, belief0.mean.dtype)
-        carry0 = (belief0, state0)
-        kernel = partial(
-            ekf.gated_step,
-            params,
-            loop_gate,
-            association=association,
-            anchor=anchor,
-            **static,
-        )
-    single = loop_gate is None and monitor is None
-
-    def scored(carry, xs):
-        inp, truth, k = xs
-        if progress_every:
+    def hook(self, acc, prior, inputs, belief, out, extra):
+        truth, k = extra
+        if self.progress_every:
             jax.lax.cond(
-                k % progress_every == 0,
+                k % self.progress_every == 0,
                 lambda: jax.debug.callback(_progress_tick, k, ordered=False),
                 lambda: None,
             )
-        belief = carry if single else carry[0]
-        ids = inp.sonar_id
-        real = inp.sonar_valid & (ids >= 0)
-        seen = belief.active[None, :] & (belief.label[None, :] == ids[:, None])
+        ids = inputs.sonar_id
+        real = inputs.sonar_valid & (ids >= 0)
+        seen = prior.active[None, :] & (prior.label[None, :] == ids[:, None])
         mapped = real & jnp.any(seen, axis=1)
-        carry, out = kernel(carry, inp)
-        belief = carry if single else carry[0]
         e = out.pose[:3] - truth[:3]
         e = e.at[2].set(models.wrap_angle(e[2]))
         c = out.pose_cov[:3, :3]
@@ -201,11 +151,26 @@ def _scored_scan(
             jnp.stack([out.nis_compass, out.nis_dvl]),
             jnp.stack([out.dof_compass, out.dof_dvl]),
         )
-        return carry, ys
+        return acc, ys
 
+
+def _scored_run(params, belief0, inputs, true_pose, options, detector=None, progress_every=0):
+    """The filter (:func:`jaxslam.ekf.run_filter`) keeping only the :class:`Scores`.
+
+    ``detector``: the thresholds of gate mode with ``options.loop_gate``, else of the detector
+    run beside the filter on each step's outputs (monitor mode, as
+    :func:`jaxslam.loop_closure.detect` does afterwards), so every mission's detections are
+    scored; its flags come back in the loop column. None: no detector."""
     steps = jnp.arange(inputs.dt.shape[0])  # unbatched under vmap: the cond stays a branch
-    final, ys = jax.lax.scan(scored, carry0, (inputs, true_pose, steps))
-    return (final if single else final[0]), ys
+    return ekf.run_filter(
+        params,
+        belief0,
+        inputs,
+        options,
+        detector=detector,
+        observe=Scores(progress_every),
+        extra=(true_pose, steps),
+    )
 
 
 def _one_mission(
@@ -214,20 +179,15 @@ def _one_mission(
     scenario,
     sim_config,
     n_max,
-    association,
+    options,
     initial_std,
-    anchor,
-    jacobians="standard",
     compass=True,
     initial_error=False,
-    max_nodes=ekf.MAX_NODES,
-    nav_gate_streak=ekf.NAV_GATE_STREAK,
-    buffer=_D["buffer"],
     progress_every=0,
 ):
-    # loop_gate: detector thresholds of gate mode, or None; monitor: thresholds of the
-    # detector run beside the filter in monitor mode (scored per mission), or None
-    params, loop_gate, monitor = packed
+    # detector: thresholds of gate mode (options.loop_gate) or of the detector run beside the
+    # filter in monitor mode (scored per mission), or None
+    params, detector = packed
     mission = sim.simulate(key, scenario, sim_config)
     inputs = mission.inputs
     if not compass:
@@ -239,26 +199,14 @@ def _one_mission(
         noise = jax.random.normal(jax.random.fold_in(key, 0x1E), (5,), dtype)
         pose0 = pose0 + std * noise
     belief0 = ekf.init_belief(pose0, std, n_max, dtype)
-    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
-    final, ys = _scored_scan(
-        params,
-        belief0,
-        inputs,
-        mission.true_pose,
-        association,
-        loop_gate,
-        anchor,
-        monitor=monitor if loop_gate is None else None,
-        buffer=buffer,
-        progress_every=progress_every,
-        **static,
+    final, ys = _scored_run(
+        params, belief0, inputs, mission.true_pose, options, detector, progress_every
     )
     nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
     dr0 = ekf.init_belief(pose0, std, 1, dtype)
-    _, dr = _scored_scan(
-        params, dr0, ekf.no_sonar(inputs), mission.true_pose, association, **static
-    )
+    dr_options = options.replace(loop_gate=False)
+    _, dr = _scored_run(params, dr0, ekf.no_sonar(inputs), mission.true_pose, dr_options)
     dr_sq = dr[5]
     c = final.counts
     scalars = {
@@ -317,16 +265,11 @@ def _one_mission(
         "scenario",
         "sim_config",
         "n_max",
-        "association",
+        "options",
         "mode",
         "mesh",
-        "anchor",
-        "jacobians",
         "compass",
         "initial_error",
-        "max_nodes",
-        "nav_gate_streak",
-        "buffer",
         "progress_every",
     ),
 )
@@ -340,21 +283,18 @@ def run_chunk(
     scenario,
     sim_config,
     n_max,
-    association,
+    options,
     mode,
     mesh,
-    anchor=_D["anchor"],
-    jacobians="standard",
     compass=True,
     initial_error=False,
-    max_nodes=ekf.MAX_NODES,
-    nav_gate_streak=ekf.NAV_GATE_STREAK,
-    buffer=_D["buffer"],
     progress_every=0,
 ):
     """Score the missions ``indices`` (mission i uses ``fold_in(key(seed), i)``); returns
     (per-mission scalars, Series summed over the missions with index below ``n_real``; the
-    others are padding; per-mission, per-step loop detections).
+    others are padding; per-mission, per-step loop detections). ``params`` packs the
+    :class:`jaxslam.ekf.FilterParams` and the detector thresholds (or None); ``options``: the
+    filter's :class:`jaxslam.ekf.FilterOptions`.
 
     The mission axis is split over ``mesh`` with ``shard_map``; each device maps its share
     (``mode``: ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) and the sums are
@@ -370,15 +310,10 @@ def run_chunk(
             scenario=scenario,
             sim_config=sim_config,
             n_max=n_max,
-            association=association,
+            options=options,
             initial_std=initial_std,
-            anchor=anchor,
-            jacobians=jacobians,
             compass=compass,
             initial_error=initial_error,
-            max_nodes=max_nodes,
-            nav_gate_streak=nav_gate_streak,
-            buffer=buffer,
             progress_every=progress_every,
         )
         scalars, series, detected = batching.over_missions(one, mode)(keys)
@@ -442,42 +377,37 @@ def run_montecarlo(
     seed: int = 0,
     sim_config: sim.SimConfig | None = None,
     n_max: int = 128,
-    association: str = "icnn",
+    options: ekf.FilterOptions | None = None,
     initial_std=_INITIAL_STD,
     memory_gb: float = 2.0,
     chunk: int | None = None,
     devices: int | None = 1,
     batch: str = "auto",
     progress: Callable[[int, int, float], None] | None = None,
-    loop_gate: loop_closure.DetectorParams | None = None,
-    anchor: str = _D["anchor"],
-    jacobians: str = "standard",
     compass: bool = True,
     initial_error: bool = False,
     checkpoint: str | Path | None = None,
-    max_nodes: int = ekf.MAX_NODES,
-    nav_gate_streak: int = ekf.NAV_GATE_STREAK,
     detector: loop_closure.DetectorParams | None = None,
     score_loops: bool = True,
     tol: float = 15.0,
-    buffer: int = _D["buffer"],
     progress_seconds: float = 2.0,
 ) -> MonteCarloResult:
     """Simulate, filter and score ``missions`` missions of ``scenario``.
 
-    ``loop_gate`` runs the filter with the loop detector in gate mode
-    (:func:`jaxslam.ekf.gated_step`, with ``anchor``). ``jacobians`` as in
-    :func:`jaxslam.ekf.step`; ``compass=False`` drops every compass reading;
-    ``initial_error=True`` starts each filter from a draw of ``N(true pose, initial_std^2)``
-    instead of the true pose (what a consistency test assumes of the prior). ``max_nodes``
-    and ``nav_gate_streak``: the filter's static settings (see :func:`jaxslam.ekf.step`).
+    ``options``: the filter's :class:`jaxslam.ekf.FilterOptions` (association, Jacobians,
+    ``max_nodes``, ``nav_gate_streak``, loop gate, anchor, buffer; default
+    ``FilterOptions()``). ``options.loop_gate`` runs the filter with the loop detector in gate
+    mode (:func:`jaxslam.ekf.gated_step`) with thresholds ``detector`` (default
+    :func:`jaxslam.loop_closure.default_detector`). ``compass=False`` drops every compass
+    reading; ``initial_error=True`` starts each filter from a draw of
+    ``N(true pose, initial_std^2)`` instead of the true pose (what a consistency test assumes
+    of the prior).
 
     Loop detection is scored per mission (``loop_*`` columns) against the simulator's true
     loop events with tolerance ``tol`` [s]: the detector of gate mode, or else the five rules
-    with thresholds ``detector`` (default :func:`jaxslam.loop_closure.default_detector`) run
-    beside the filter in monitor mode with ``anchor`` (``buffer`` entries per landmark for
-    ``"nearest"``). ``score_loops=False`` skips it (NaN columns; monitor mode then runs no
-    detector).
+    with thresholds ``detector`` run beside the filter in monitor mode with ``options.anchor``
+    (``options.buffer`` entries per landmark for ``"nearest"``). ``score_loops=False`` skips
+    it (NaN columns; monitor mode then runs no detector).
 
     ``progress(done, total, seconds)`` is called every ``progress_seconds`` while a chunk runs
     (``done`` then counts the missions of the chunk by the fraction of their steps done, a
@@ -502,34 +432,41 @@ def run_montecarlo(
         chunk = chunk_size(missions, scenario, sim_config, n_max, itemsize, memory_gb * 2**30, d)
     chunk = max(d, (chunk // d) * d)
     sharding = NamedSharding(mesh, PartitionSpec("missions"))
+    options = ekf.FilterOptions() if options is None else options
+    if not isinstance(options, ekf.FilterOptions):
+        raise TypeError(f"options must be a jaxslam.FilterOptions, got {type(options).__name__}")
+    steps = sim.path_of(scenario, sim_config).control.shape[0]
+    every = max(1, -(-steps // PROGRESS_TICKS)) if progress is not None else 0
     kwargs = dict(
         scenario=scenario,
         sim_config=sim_config,
         n_max=n_max,
-        association=association,
+        options=options,
         mode=batching.resolve(batch, n_max),
         mesh=mesh,
-        anchor=anchor,
+        compass=compass,
+        initial_error=initial_error,
+        progress_every=every,
     )
-    steps = sim.path_of(scenario, sim_config).control.shape[0]
-    every = max(1, -(-steps // PROGRESS_TICKS)) if progress is not None else 0
-    kwargs.update(jacobians=jacobians, compass=compass, initial_error=initial_error)
-    kwargs.update(max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
-    kwargs.update(buffer=buffer, progress_every=every)
     std = jnp.asarray(initial_std, dtype)
-    gate = None if loop_gate is None else loop_closure.cast_params(loop_gate, dtype)
-    monitor = None
-    if loop_gate is None and score_loops:
-        monitor = loop_closure.cast_params(
+    thresholds = None
+    if options.loop_gate or score_loops:
+        thresholds = loop_closure.cast_params(
             loop_closure.default_detector(dtype) if detector is None else detector, dtype
         )
+    gate, monitor = (thresholds, None) if options.loop_gate else (None, thresholds)
     scalars_all: list[dict] = []
     total: Series | None = None
     start = time.perf_counter()
     compile_s = 0.0
     done = 0
-    static = {k: v for k, v in kwargs.items() if k not in ("mesh", "progress_every")}
-    static.update(score_loops=score_loops, tol=float(tol))
+    # the settings as named before FilterOptions, so that older checkpoints still resume
+    static = {k: kwargs[k] for k in ("scenario", "sim_config", "n_max", "mode", "compass")}
+    static.update({k: getattr(options, k) for k in ("association", "anchor", "jacobians")})
+    static.update({k: getattr(options, k) for k in ("max_nodes", "nav_gate_streak", "buffer")})
+    static.update(initial_error=initial_error, score_loops=score_loops, tol=float(tol))
+    if options.loop_gate:  # (the thresholds alone do not tell gate from monitor mode)
+        static["loop_gate"] = True
     fingerprint = _fingerprint((params, gate, monitor), std, missions, seed, chunk, static)
     local = len(mesh.local_devices)
     if checkpoint is not None and Path(checkpoint).exists():
@@ -542,7 +479,7 @@ def run_montecarlo(
         host_idx = np.arange(done, done + padded, dtype=np.int32)
         # Each process fills only its own devices' shards (works across hosts too).
         idx = jax.make_array_from_callback((padded,), sharding, host_idx.__getitem__)
-        args = ((params, gate, monitor), idx, np.int32(done + n), np.int32(seed), std)
+        args = ((params, thresholds), idx, np.int32(done + n), np.int32(seed), std)
         if first:
             t0 = time.perf_counter()
             run_chunk.lower(*args, **kwargs).compile()

@@ -127,13 +127,7 @@ def simulate_and_filter(
     std = jnp.asarray(cfg.filter.initial_std, dtype)
     b0 = jax.vmap(lambda p: init_belief(p, std, n_max, dtype=dtype))(missions.initial_pose)
     final, out = runner.run_batch(
-        cfg.filter_params(dtype),
-        b0,
-        missions.inputs,
-        cfg.association.method,
-        batching.resolve(batch, n_max),
-        cfg.filter.jacobians,
-        **cfg.static_settings(),
+        cfg.filter_params(dtype), b0, missions.inputs, cfg.options(), batching.resolve(batch, n_max)
     )
     return missions, final, out
 
@@ -214,17 +208,9 @@ def run_logs(
         progress.total = float(steps)
     start = time.perf_counter()
     mode = batching.resolve(batch, f.n_max)
-    static = cfg.static_settings()
+    options = cfg.options()
     final, out = runner.run_segments(
-        params,
-        beliefs(f.n_max),
-        inputs,
-        cfg.association.method,
-        mode,
-        f.jacobians,
-        segment,
-        progress,
-        **static,
+        params, beliefs(f.n_max), inputs, options, mode, segment, progress
     )
     jax.block_until_ready(final)
     elapsed = time.perf_counter() - start
@@ -232,14 +218,9 @@ def run_logs(
         progress.phase("dead reckoning")
     # Dead reckoning: the same filter without sonar. Landmark slots never open then, so one
     # slot gives exactly the same pose track at a fraction of the cost.
+    dr_options = options.replace(association="nn")
     _, dr = runner.run_batch(
-        params,
-        beliefs(1),
-        no_sonar(inputs),
-        "nn",
-        batching.resolve(batch, 1),
-        f.jacobians,
-        **static,
+        params, beliefs(1), no_sonar(inputs), dr_options, batching.resolve(batch, 1)
     )
     final = jax.tree.map(np.asarray, final)
     dr = jax.tree.map(np.asarray, dr)

@@ -10,28 +10,16 @@ import jax
 import numpy as np
 
 from jaxslam import batching
-from jaxslam.ekf import MAX_NODES, NAV_GATE_STREAK, run_filter
+from jaxslam.ekf import FilterOptions, run_filter
 
 
-@partial(
-    jax.jit, static_argnames=("association", "mode", "jacobians", "max_nodes", "nav_gate_streak")
-)
-def run_batch(
-    params,
-    belief0,
-    inputs,
-    association,
-    mode,
-    jacobians="standard",
-    max_nodes=MAX_NODES,
-    nav_gate_streak=NAV_GATE_STREAK,
-):
-    """``run_filter`` over a leading mission axis (``mode``: see :mod:`jaxslam.batching`);
-    ``max_nodes`` and ``nav_gate_streak``: the static settings of ``run_filter``."""
-    static = dict(jacobians=jacobians, max_nodes=max_nodes, nav_gate_streak=nav_gate_streak)
+@partial(jax.jit, static_argnames=("options", "mode"))
+def run_batch(params, belief0, inputs, options: FilterOptions, mode: str):
+    """``run_filter(params, belief, inputs, options)`` over a leading mission axis (``mode``:
+    see :mod:`jaxslam.batching`)."""
 
     def one(belief, inp):
-        return run_filter(params, belief, inp, association=association, **static)
+        return run_filter(params, belief, inp, options)
 
     return batching.over_missions(one, mode)(belief0, inputs)
 
@@ -47,15 +35,12 @@ def segment_length(steps: int) -> int:
     return max(MIN_SEGMENT, -(-steps // SEGMENTS))
 
 
-def run_segments(
-    params, belief0, inputs, association, mode, jacobians, segment, progress=None, **static
-):
+def run_segments(params, belief0, inputs, options, mode, segment, progress=None):
     """:func:`run_batch` over the time axis (axis 1 of ``inputs``) in segments of ``segment``
     steps, the belief carried from one to the next; the outputs concatenated. The number of
     steps must be a multiple of ``segment`` (pad with no-op steps, :func:`grid.pad_inputs`).
     Equal to one :func:`run_batch` over the whole axis (padding steps leave the belief
-    unchanged). ``progress``: a :class:`jaxslam.progress.Progress` (units: steps);
-    ``static``: ``max_nodes`` and ``nav_gate_streak`` of :func:`run_batch`."""
+    unchanged). ``progress``: a :class:`jaxslam.progress.Progress` (units: steps)."""
     steps = inputs.dt.shape[1]
     if steps % segment:
         raise ValueError(f"{steps} steps are not a multiple of the segment length {segment}")
@@ -69,7 +54,7 @@ def run_segments(
     belief, outs = belief0, []
     for k in range(steps // segment):
         # the first call compiles (or finds the compiled function in JAX's cache)
-        belief, out = run_batch(params, belief, piece(k), association, mode, jacobians, **static)
+        belief, out = run_batch(params, belief, piece(k), options=options, mode=mode)
         outs.append(jax.tree.map(np.asarray, out))  # waits for the segment
         if progress is not None:
             if k == 0:  # the time left from the segments after the compile

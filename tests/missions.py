@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam.ekf import StepInputs
+from jaxslam.contracts import StepInputs, step_inputs
 
 
 def random_mission(seed=0, steps=60, m=3, n_landmarks=8, dt=0.2, clutter=0.1, nav_every=2):
@@ -72,18 +72,14 @@ def random_mission(seed=0, steps=60, m=3, n_landmarks=8, dt=0.2, clutter=0.1, na
 
 
 def to_inputs(mission, dtype=jnp.float64) -> StepInputs:
-    f = lambda a: jnp.asarray(a, dtype)  # noqa: E731
-    i = lambda a: jnp.asarray(a, jnp.int32)  # noqa: E731
-    steps = mission["dt"].shape[0]
-    return StepInputs(
-        dt=f(mission["dt"]),
-        control=f(mission["u"]),
-        compass=f(mission["compass"]),
-        compass_count=i(mission["compass_count"]),
-        dvl=f(mission["dvl"]),
-        dvl_count=i(mission["dvl_count"]),
-        sonar=f(np.stack([mission["sonar_range"], mission["sonar_bearing"]], axis=-1)),
-        sonar_valid=jnp.asarray(mission["sonar_valid"]),
-        sonar_id=i(mission["sonar_id"]),
-        sonar_overflow=jnp.zeros(steps, jnp.int32),
+    return step_inputs(
+        jnp.asarray(mission["dt"], dtype),
+        mission["u"],
+        compass=mission["compass"],
+        compass_count=mission["compass_count"],
+        dvl=mission["dvl"],
+        dvl_count=mission["dvl_count"],
+        sonar=np.stack([mission["sonar_range"], mission["sonar_bearing"]], axis=-1),
+        sonar_valid=mission["sonar_valid"],
+        sonar_id=mission["sonar_id"],
     )

@@ -16,7 +16,7 @@ import pytest
 
 from jaxslam import ekf as F
 from jaxslam import models
-from jaxslam.contracts import Assoc
+from jaxslam.contracts import Assoc, step_inputs
 from jaxslam.ekf import RESULTS
 from tests import missions
 from tests import reference_ekf as ref
@@ -189,17 +189,15 @@ def test_run_filter_matches_reference_with_other_noise():
 
 def nav_only_inputs(rng, compass, dvl, count=2):
     steps = compass.shape[0]
-    return F.StepInputs(
-        dt=jnp.full(steps, 0.2, jnp.float64),
-        control=jnp.zeros((steps, 3)),
-        compass=jnp.asarray(compass),
-        compass_count=jnp.full(steps, count, jnp.int32),
-        dvl=jnp.asarray(dvl),
-        dvl_count=jnp.full(steps, count, jnp.int32),
-        sonar=jnp.asarray(rng.uniform(1, 5, (steps, M, 2))),
-        sonar_valid=jnp.zeros((steps, M), bool),
-        sonar_id=jnp.full((steps, M), -1, jnp.int32),
-        sonar_overflow=jnp.zeros(steps, jnp.int32),
+    return step_inputs(
+        jnp.full(steps, 0.2, jnp.float64),
+        np.zeros((steps, 3)),
+        compass=compass,
+        compass_count=np.full(steps, count),
+        dvl=dvl,
+        dvl_count=np.full(steps, count),
+        sonar=rng.uniform(1, 5, (steps, M, 2)),
+        sonar_valid=np.zeros((steps, M), bool),
     )
 
 

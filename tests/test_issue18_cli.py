@@ -30,7 +30,7 @@ def test_issue18_segmented_run_equals_one_scan(log_dir):
     import jax.numpy as jnp
 
     from jaxslam import grid
-    from jaxslam.ekf import init_belief
+    from jaxslam.ekf import FilterOptions, init_belief
 
     jax.config.update("jax_enable_x64", True)
     cfg = config.merge(SMALL)
@@ -42,7 +42,7 @@ def test_issue18_segmented_run_equals_one_scan(log_dir):
     batch = jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[None]), padded)
     b0 = jax.tree.map(lambda a: a[None], init_belief(np.zeros(5), np.full(5, 0.1), 4))
     params = cfg.filter_params(jnp.float64)
-    args = ("icnn", "vmap", "standard")
+    args = (FilterOptions(association="icnn"), "vmap")
     final1, out1 = runner.run_batch(params, b0, jax.tree.map(lambda a: a[:, :n], batch), *args)
     final2, out2 = runner.run_segments(params, b0, batch, *args, segment=seg)
     for name, a, b in (

@@ -350,7 +350,7 @@ def test_item2_config_static_settings_reach_run_logs_and_montecarlo(tmp_path, mo
     log = io.MissionLog("m", {}, np.zeros(3), imu, None, None, None, None, None, None)
     with pytest.raises(_Stop):
         pipeline.run_logs([log], cfg)
-    assert {k: seen["run_batch"][k] for k in settings} == settings
+    assert {k: getattr(seen["run_batch"]["options"], k) for k in settings} == settings
 
     monkeypatch.setattr(montecarlo, "run_montecarlo", record("run_montecarlo"))
     path = tmp_path / "c.json"
@@ -359,4 +359,4 @@ def test_item2_config_static_settings_reach_run_logs_and_montecarlo(tmp_path, mo
     with pytest.raises(_Stop):
         cli.main(["montecarlo", "--scenario", "no_loop", "--missions", "1", "--out", str(out),
                   "--config", str(path)])  # fmt: skip
-    assert {k: seen["run_montecarlo"][k] for k in settings} == settings
+    assert {k: getattr(seen["run_montecarlo"]["options"], k) for k in settings} == settings

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from jaxslam import cli, metrics, montecarlo, sim
-from jaxslam.ekf import default_params, init_belief, no_sonar, run_filter
+from jaxslam.ekf import FilterOptions, default_params, init_belief, no_sonar, run_filter
 
 ROOT = Path(__file__).resolve().parents[1]
 CFG = sim.SimConfig(max_duration=60.0)
@@ -101,7 +101,7 @@ def test_without_compass_and_with_fej(result):
     drawn = sweep(chunk=3, initial_error=True)  # filters start from a draw of the prior
     assert np.all(np.isfinite(drawn.missions["ate"]))
     assert not np.allclose(drawn.missions["dr_ate"], result.missions["dr_ate"])
-    fej = sweep(chunk=3, jacobians="fej")
+    fej = sweep(chunk=3, options=FilterOptions(jacobians="fej"))
     assert np.all(np.isfinite(fej.missions["ate"])) and np.all(fej.missions["status"] == 0)
     assert not np.allclose(fej.series.nees, result.series.nees)
 
@@ -271,7 +271,13 @@ def test_gate_mode_with_nothing_old_equals_monitor_mode():
     monitor = montecarlo.run_montecarlo(default_params(), "no_loop", 2, sim_config=cfg, n_max=16)
     gate = loop_closure.default_detector()._replace(dt2=1e9)  # Python float: cast inside
     gated = montecarlo.run_montecarlo(
-        default_params(), "no_loop", 2, sim_config=cfg, n_max=16, loop_gate=gate
+        default_params(),
+        "no_loop",
+        2,
+        sim_config=cfg,
+        n_max=16,
+        options=FilterOptions(loop_gate=True),
+        detector=gate,
     )
     for key in ("ate", "fused", "new", "pairings_wrong"):
         np.testing.assert_allclose(gated.missions[key], monitor.missions[key], err_msg=key)
@@ -303,7 +309,7 @@ def test_montecarlo_scores_the_loop_detector_of_every_mission_against_a_referenc
         initial_std=STD,
         chunk=3,
         detector=det,
-        anchor="first",
+        options=FilterOptions(anchor="first"),
         tol=tol,
         progress=lambda done, total, s: ticks.append(done),
     )

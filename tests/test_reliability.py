@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from jaxslam import ekf as F
-from jaxslam.contracts import Assoc
+from jaxslam.contracts import Assoc, step_inputs
 from jaxslam.ekf import RESULTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,18 +42,7 @@ def sonar_step(returns, m=None, ids=None):
     z[: len(returns)] = returns
     valid = np.arange(m) < len(returns)
     sid = np.full(m, -1) if ids is None else np.asarray(ids)
-    return F.StepInputs(
-        dt=jnp.asarray(0.0),
-        control=jnp.zeros(3),
-        compass=jnp.asarray(0.0),
-        compass_count=jnp.asarray(0, jnp.int32),
-        dvl=jnp.zeros(2),
-        dvl_count=jnp.asarray(0, jnp.int32),
-        sonar=jnp.asarray(z),
-        sonar_valid=jnp.asarray(valid),
-        sonar_id=jnp.asarray(sid, jnp.int32),
-        sonar_overflow=jnp.asarray(0, jnp.int32),
-    )
+    return step_inputs(jnp.asarray(0.0), None, sonar=z, sonar_valid=valid, sonar_id=sid)
 
 
 def mahalanobis_reference(belief, z):

@@ -191,7 +191,7 @@ def test_checkpointed_reverse_gradient_equals_forward_mode_through_run_filter():
 
     def plain(th):
         p = params._replace(noise=noise_mod.noise_of(th, params.noise))
-        out = noise_mod._filter_logs(p, inputs, pose0, std0, n_max, "known")
+        out = noise_mod._filter_logs(p, inputs, pose0, std0, n_max, noise_mod.KNOWN)
         return -jax.numpy.sum(out.loglik)
 
     value, grad = noise_mod._value_and_grad(theta, params, inputs, pose0, std0, n_max)

@@ -36,7 +36,7 @@ import optimistix as optx
 from jaxslam import grid
 from jaxslam.config import Config
 from jaxslam.contracts import Assoc
-from jaxslam.ekf import NoiseParams, StepInputs, init_belief, run_filter, step
+from jaxslam.ekf import LOGLIK, FilterOptions, NoiseParams, StepInputs, init_belief, run_filter
 from jaxslam.io import MissionLog
 from jaxslam.pipeline import initial_state
 from jaxslam.stats import chi2_interval
@@ -97,20 +97,30 @@ def _dtype(cfg: Config):
     return cfg.dtype
 
 
-def _filter_logs(params, inputs, pose0, std0, n_max, association, static=()):
-    """Per-step outputs of every log (leading log axis), each from its own initial state
-    (``static``: ``run_filter``'s static settings as (name, value) pairs)."""
+# The filter of the fit: known association (the labels held fixed); fit_noise takes the
+# other settings (Jacobians) from the config, see known_options
+KNOWN = FilterOptions(association="known")
+
+
+def known_options(cfg: Config) -> FilterOptions:
+    """The config's filter options with known association: the filter whose likelihood the fit
+    maximizes (:func:`associate` labels the returns with the config's own method)."""
+    return cfg.options(association="known")
+
+
+def _filter_logs(params, inputs, pose0, std0, n_max, options: FilterOptions):
+    """Per-step outputs of every log (leading log axis), each from its own initial state."""
 
     def one(inp, p0, s0):
         b0 = init_belief(p0, s0, n_max, dtype=p0.dtype)
-        return run_filter(params, b0, inp, association=association, **dict(static))[1]
+        return run_filter(params, b0, inp, options)[1]
 
     return jax.vmap(one)(inputs, pose0, std0)
 
 
-@partial(jax.jit, static_argnames=("association", "n_max", "static"))
-def _associate_pass(params, inputs, pose0, std0, association, n_max, static=()):
-    out = _filter_logs(params, inputs, pose0, std0, n_max, association, static)
+@partial(jax.jit, static_argnames=("options", "n_max"))
+def _associate_pass(params, inputs, pose0, std0, options, n_max):
+    out = _filter_logs(params, inputs, pose0, std0, n_max, options)
     return out.assoc_kind, out.assoc_uid
 
 
@@ -125,9 +135,8 @@ def associate(prep: Prepared, cfg: Config, noise: NoiseParams) -> np.ndarray:
         prep.inputs,
         jnp.asarray(prep.pose0, dtype),
         jnp.asarray(prep.std0, dtype),
-        cfg.association.method,
+        cfg.options(),
         cfg.filter.n_max,
-        tuple(cfg.static_settings().items()),
     )
     kind, uid = np.asarray(kind), np.asarray(uid)
     labels = np.where((kind == Assoc.FUSED) | (kind == Assoc.NEW), uid, -1)
@@ -170,36 +179,20 @@ def labelled_inputs(prep: Prepared, labels: np.ndarray) -> StepInputs:
 CHUNK = 64
 
 
-def _loglik_checkpointed(params, inputs, pose0, std0, n_max, chunk=CHUNK):
-    """Per-log total innovation log-likelihood (known association), by a scan over segments
-    of ``chunk`` steps each under ``jax.checkpoint``: reverse mode through it costs a few
-    filter passes whatever the number of parameters (forward mode cost one per parameter)."""
+def _loglik_checkpointed(params, inputs, pose0, std0, n_max, options=KNOWN, chunk=CHUNK):
+    """Per-log total innovation log-likelihood (``options``: known association), by
+    :func:`jaxslam.ekf.run_filter` in ``jax.checkpoint`` segments of ``chunk`` steps keeping
+    each step's log-likelihood only: reverse mode through it costs a few filter passes
+    whatever the number of parameters (forward mode cost one per parameter)."""
 
     def one(inp, p0, s0):
-        steps = inp.dt.shape[0]
-        pad = (-steps) % chunk
-        # zero-length padding steps (dt = 0, no readings) leave the belief unchanged
-        inp = jax.tree.map(
-            lambda a: jnp.concatenate([a, jnp.zeros((pad, *a.shape[1:]), a.dtype)]), inp
-        )
-        inp = jax.tree.map(lambda a: a.reshape(-1, chunk, *a.shape[1:]), inp)
         b0 = init_belief(p0, s0, n_max, dtype=p0.dtype)
-
-        def inner(b, x):
-            b, out = step(params, b, x, association="known")
-            return b, out.loglik
-
-        @jax.checkpoint
-        def segment(b, xs):
-            b, ll = jax.lax.scan(inner, b, xs)
-            return b, jnp.sum(ll)
-
-        return jnp.sum(jax.lax.scan(segment, b0, inp)[1])
+        return jnp.sum(run_filter(params, b0, inp, options, observe=LOGLIK, checkpoint=chunk)[1])
 
     return jax.vmap(one)(inputs, pose0, std0)
 
 
-def _nll(theta, params, inputs, pose0, std0, n_max):
+def _nll(theta, params, inputs, pose0, std0, n_max, options=KNOWN):
     """Total negative log-likelihood over the logs (known association, no tentative drops, no
     compass/DVL outlier gate: a gate would truncate the likelihood it maximizes)."""
     p = params._replace(
@@ -207,15 +200,15 @@ def _nll(theta, params, inputs, pose0, std0, n_max):
         tentative_window=jnp.zeros((), theta.dtype),
         nav_gate_prob=jnp.ones((), theta.dtype),
     )
-    return -jnp.sum(_loglik_checkpointed(p, inputs, pose0, std0, n_max))
+    return -jnp.sum(_loglik_checkpointed(p, inputs, pose0, std0, n_max, options))
 
 
-@partial(jax.jit, static_argnames=("n_max",))
-def _value_and_grad(theta, params, inputs, pose0, std0, n_max):
-    return jax.value_and_grad(_nll)(theta, params, inputs, pose0, std0, n_max)
+@partial(jax.jit, static_argnames=("n_max", "options"))
+def _value_and_grad(theta, params, inputs, pose0, std0, n_max, options=KNOWN):
+    return jax.value_and_grad(_nll)(theta, params, inputs, pose0, std0, n_max, options)
 
 
-def _fd_hessian(theta, args, n_max, free, step: float = 1e-4) -> np.ndarray:
+def _fd_hessian(theta, args, n_max, free, options=KNOWN, step: float = 1e-4) -> np.ndarray:
     """Hessian of the negative log-likelihood by central differences of its exact
     (reverse-mode) gradient, in the free coordinates. It reuses the compiled gradient: compiling a
     second-order program through the filter took minutes and aborted XLA under memory
@@ -224,15 +217,27 @@ def _fd_hessian(theta, args, n_max, free, step: float = 1e-4) -> np.ndarray:
     hess = np.zeros((n, n))
     for j in np.flatnonzero(free):
         e = jnp.zeros(n, theta.dtype).at[j].set(step)
-        g_plus = np.asarray(_value_and_grad(theta + e, *args, n_max)[1])
-        g_minus = np.asarray(_value_and_grad(theta - e, *args, n_max)[1])
+        g_plus = np.asarray(_value_and_grad(theta + e, *args, n_max, options)[1])
+        g_minus = np.asarray(_value_and_grad(theta - e, *args, n_max, options)[1])
         hess[:, j] = (g_plus - g_minus) / (2 * step)
     return 0.5 * (hess + hess.T)
 
 
-@partial(jax.jit, static_argnames=("n_max", "max_steps", "rtol", "verbose"))
+@partial(jax.jit, static_argnames=("n_max", "max_steps", "rtol", "verbose", "options"))
 def _fit_round(
-    theta0, free, floor, scale, params, inputs, pose0, std0, n_max, max_steps, rtol, verbose=False
+    theta0,
+    free,
+    floor,
+    scale,
+    params,
+    inputs,
+    pose0,
+    std0,
+    n_max,
+    max_steps,
+    rtol,
+    verbose=False,
+    options=KNOWN,
 ):
     """BFGS on the free log standard deviations (the others held at ``theta0``), each kept
     above its ``floor`` by ``theta = floor + softplus(u - floor)``: where the likelihood keeps
@@ -244,7 +249,7 @@ def _fit_round(
         return floor + jax.nn.softplus(u - floor)
 
     def nll_theta(theta):
-        return _nll(jnp.where(free, theta, theta0), params, inputs, pose0, std0, n_max)
+        return _nll(jnp.where(free, theta, theta0), params, inputs, pose0, std0, n_max, options)
 
     def objective(u):
         return nll_theta(theta_of_u(u))
@@ -293,9 +298,9 @@ class NoiseFit(NamedTuple):
     nis: dict  # NIS check of the refitted filter per sensor group
 
 
-@partial(jax.jit, static_argnames=("n_max",))
-def _nis_pass(params, inputs, pose0, std0, n_max):
-    out = _filter_logs(params, inputs, pose0, std0, n_max, "known")
+@partial(jax.jit, static_argnames=("n_max", "options"))
+def _nis_pass(params, inputs, pose0, std0, n_max, options=KNOWN):
+    out = _filter_logs(params, inputs, pose0, std0, n_max, options)
     return out.nis_nav, out.dof_nav, out.nis_sonar, out.dof_sonar
 
 
@@ -313,6 +318,7 @@ def nis_check(prep: Prepared, labels, cfg: Config, noise: NoiseParams) -> dict:
             jnp.asarray(prep.pose0, dtype),
             jnp.asarray(prep.std0, dtype),
             labelled_slots(labels),
+            known_options(cfg),
         )
     )
     out = {}
@@ -354,6 +360,7 @@ def fit_noise(
     theta = jnp.asarray(theta_of(params.noise), dtype)
     floor = theta - math.log(FLOOR_RATIO)
     labels = canonical(associate(prep, cfg, params.noise))
+    known = known_options(cfg)
     start_nll = None
     converged = False
     rounds = 0
@@ -364,14 +371,14 @@ def fit_noise(
     for rounds in range(1, max_rounds + 1):
         args = (params, labelled_inputs(prep, labels), pose0, std0)
         n_max = labelled_slots(labels)
-        value, grad = _value_and_grad(theta, *args, n_max)
+        value, grad = _value_and_grad(theta, *args, n_max, known)
         if start_nll is None:
             start_nll = float(value)
             # exactly zero at the start: no reading depends on the parameter
             free = np.abs(np.asarray(grad)) > 1e-12 * (1.0 + abs(float(value)))
         scale = jnp.asarray(1.0 / max(abs(float(value)), 1.0), dtype)  # well-scaled for BFGS
         theta, final, n_steps, code = _fit_round(
-            theta, jnp.asarray(free), floor, scale, *args, n_max, max_steps, rtol, verbose
+            theta, jnp.asarray(free), floor, scale, *args, n_max, max_steps, rtol, verbose, known
         )
         steps = int(n_steps)
         outcomes.append(bfgs_outcome(code, steps, max_steps))
@@ -391,7 +398,7 @@ def fit_noise(
     if args is None:  # the labels changed in the last round: score them
         args = (params, labelled_inputs(prep, labels), pose0, std0)
         n_max = labelled_slots(labels)
-    final = float(_value_and_grad(theta, *args, n_max)[0])
+    final = float(_value_and_grad(theta, *args, n_max, known)[0])
     at_floor = free & (np.asarray(theta) < np.asarray(floor) + math.log(2.0))
     if at_floor.any():
         say(
@@ -399,7 +406,7 @@ def fit_noise(
             + ", ".join(n for n, f in zip(NAMES, at_floor, strict=True) if f)
         )
     free = free & ~at_floor  # the Hessian there says nothing about a standard error
-    hess = _fd_hessian(theta, args, n_max, free)
+    hess = _fd_hessian(theta, args, n_max, free, known)
     se_theta = np.full(len(NAMES), np.nan)
     sub = hess[np.ix_(free, free)]
     try:

@@ -21,6 +21,8 @@ from jaxtyping import Array, Bool, Float
 from jaxslam import loop_closure as lc
 from jaxslam import pipeline, sim
 from jaxslam.config import Config
+from jaxslam.contracts import FilterOptions
+from jaxslam.defaults import DETECTOR as _D
 from jaxslam.io import read_npz_arrays
 from jaxslam.outputs import atomic_file
 
@@ -92,12 +94,12 @@ def from_outputs(
     events: list[np.ndarray],
     *,
     n_max: int,
-    anchor: str,
-    buffer: int = 8,
-    anchor_spacing: float = 5.0,
-    tol: float = 15.0,
+    options: FilterOptions,
+    anchor_spacing: float = _D["anchor_spacing"],
+    tol: float = _D["tol"],
 ) -> LoopProblem:
-    """A problem from filter outputs with a leading mission axis (``StepOutputs``)."""
+    """A problem from filter outputs with a leading mission axis (``StepOutputs``); the
+    detector's anchor and buffer are those of ``options``."""
     inputs = lc.inputs_from_outputs(outputs)
     capacity = lc.table_capacity(inputs)
     build = jax.vmap(
@@ -105,8 +107,8 @@ def from_outputs(
             lc.build_table,
             capacity=capacity,
             n_max=n_max,
-            anchor=anchor,
-            buffer=buffer,
+            anchor=options.anchor,
+            buffer=options.buffer,
             anchor_spacing=anchor_spacing,
         )
     )
@@ -148,8 +150,7 @@ def simulate(
             out,
             events[-idx.size :],
             n_max=n_max,
-            anchor=det.anchor,
-            buffer=det.buffer,
+            options=cfg.options(),
             anchor_spacing=det.anchor_spacing,
             tol=det.tol,
         )
