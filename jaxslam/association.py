@@ -318,7 +318,7 @@ def _jcbb_search(gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, 
     return slot.astype(jnp.int32), end.nodes, (end.depth >= 0) | cand_truncated
 
 
-def _known(gating: Gating, usable, ids, active, labels) -> Association:
+def _known(gating: Gating, usable, ids, active, labels) -> tuple[Array, Array, Array]:
     m = ids.shape[0]
     match = active[None, :] & (labels[None, :] == ids[:, None]) & (ids[:, None] >= 0)
     found = jnp.any(match, axis=1)
