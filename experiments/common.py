@@ -56,7 +56,7 @@ def write_json(path: Path | str, obj, indent: int | None = None) -> Path:
 
 def write_text(path: Path | str, text: str) -> Path:
     """``text`` into ``path`` atomically (markdown, reports); returns the path."""
-    from jaxslam.io import write_text_atomic
+    from jaxslam.logs import write_text_atomic
 
     write_text_atomic(path, text)
     return Path(path)

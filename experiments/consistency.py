@@ -35,7 +35,7 @@ from common import RESULTS, ROOT
 from jaxslam import montecarlo, sim
 from jaxslam.argtypes import count, finite_float
 from jaxslam.ekf import FilterOptions, default_params
-from jaxslam.io import replace_marked_block
+from jaxslam.logs import replace_marked_block
 
 # (sensors, compass, jacobians): the four sensor settings with the standard EKF first, for
 # every scenario; then FEJ where the heading is unobservable (no compass), which is where the

@@ -51,7 +51,7 @@ from jaxslam import batching, ekf, runner, sim
 from jaxslam import config as config_mod
 from jaxslam import loop_closure as lc
 from jaxslam.argtypes import count
-from jaxslam.io import replace_marked_block
+from jaxslam.logs import replace_marked_block
 from tuning.problem import auto_n_max
 
 SIZES = {

@@ -34,7 +34,7 @@ import common
 import numpy as np
 from common import CONFIGS, RESULTS, ROOT, SHARED
 
-from jaxslam import cli, io, metrics
+from jaxslam import cli, logs, metrics
 from jaxslam.argtypes import finite_float
 
 
@@ -46,7 +46,7 @@ def jaxslam(*args: str) -> None:
 
 def head(src: Path, dst: Path, seconds: float) -> Path:
     """The first ``seconds`` of a mission log (every stream cut at t0 + seconds)."""
-    log = io.read_log(src)
+    log = logs.read_log(src)
     t_end = log.imu["t"][0] + seconds
 
     def cut(table):
@@ -59,7 +59,7 @@ def head(src: Path, dst: Path, seconds: float) -> Path:
     if loops is not None:
         keep = loops["end"] <= t_end
         loops = {k: v[keep] for k, v in loops.items()}
-    short = io.MissionLog(
+    short = logs.MissionLog(
         name=log.name + f"-first{seconds:g}s",
         meta=log.meta,
         initial_pose=log.initial_pose,
@@ -71,7 +71,7 @@ def head(src: Path, dst: Path, seconds: float) -> Path:
         landmarks=log.landmarks,
         loops_gt=loops,
     )
-    return io.write_log(dst, short, overwrite=True)
+    return logs.write_log(dst, short, overwrite=True)
 
 
 def fitted(log_dirs: list[Path], start: Path, out: Path, refit: bool) -> dict:
@@ -101,7 +101,7 @@ def association_scores(log_dir: Path, run_dir: Path) -> dict:
     """Pairings against the barcode subjects: a map landmark is labelled by the subject of the
     return that started it; a fused return is right when its subject is that label.
     Precision = right / fused; recall = right / returns of subjects already in the map."""
-    truth = io.read_log(log_dir).sonar["landmark_id"]
+    truth = logs.read_log(log_dir).sonar["landmark_id"]
     with open(run_dir / "associations.csv") as fh:
         rows = list(csv.DictReader(fh))
     label: dict[int, int] = {}
@@ -132,7 +132,7 @@ def association_scores(log_dir: Path, run_dir: Path) -> dict:
 
 def track_errors(log_dir: Path, run_dir: Path) -> dict:
     """ATE, final error and drift (final error / distance travelled) against the truth."""
-    log = io.read_log(log_dir)
+    log = logs.read_log(log_dir)
     est = np.loadtxt(run_dir / "trajectory.tum", ndmin=2)
     truth, inside = metrics.interpolate_truth(log.groundtruth, est[:, 0])
     err = np.hypot(*(est[inside, 1:3] - truth[inside, :2]).T)
@@ -186,7 +186,7 @@ def mrclam(work: Path, fit_seconds: float, refit: bool) -> dict:
         print(name, json.dumps(rows[name]), flush=True)
     shutil.copy(work / "mrclam_2.png", RESULTS / "mrclam.png")  # the fitted ICNN run
     out["runs"] = rows
-    out["loop_truth"] = io.read_log(log_dir).meta["loops_gt"]
+    out["loop_truth"] = logs.read_log(log_dir).meta["loops_gt"]
     out["true_landmarks"] = 15
     return out
 
@@ -242,7 +242,7 @@ def stpere(work: Path, refit: bool) -> dict:
     print(name, json.dumps(runs[name]), flush=True)
     out["raw_evidence"] = raw_evidence(src)
     out["heading_offset_fitted_deg"] = best
-    _stpere_figure(io.read_log(log_dir), tracks, RESULTS / "stpere.png")
+    _stpere_figure(logs.read_log(log_dir), tracks, RESULTS / "stpere.png")
     return out
 
 
@@ -307,7 +307,7 @@ def _best_heading_offset(log_dir: Path) -> float:
     pings, rotated by the compass heading) is closest to DGPS: golden-section search over
     -180..180 after a 1-degree scan. Uses the truth: evidence for the mounting, not an input to
     the filter."""
-    log = io.read_log(log_dir)
+    log = logs.read_log(log_dir)
     meta = log.meta["frames"]
     t, vx, vy = log.dvl["t"], log.dvl["vx"], log.dvl["vy"]
     heading = np.interp(t, log.compass["t"], np.unwrap(log.compass["heading"]))
@@ -477,8 +477,8 @@ def write_tables(res: dict) -> str:
     """The tables into real_data.md and between docs/real-data.md's ``<!-- real_data -->`` markers,
     so that no table there predates the code that made it."""
     md = table(res)
-    io.write_text_atomic(RESULTS / "real_data.md", md + "\n")
-    if io.replace_marked_block(ROOT / "docs" / "real-data.md", "real_data", md):
+    logs.write_text_atomic(RESULTS / "real_data.md", md + "\n")
+    if logs.replace_marked_block(ROOT / "docs" / "real-data.md", "real_data", md):
         print(f"[real_data] wrote {ROOT / 'docs' / 'real-data.md'}", flush=True)
     return md
 

@@ -10,7 +10,7 @@ The public API (see README.md):
 - association: :mod:`jaxslam.association` (gating, NN, ICNN, JCBB)
 - loop closure: :mod:`jaxslam.loop_closure` (the five rules, hard and smooth, event scoring);
   :func:`gated_step` runs the filter with the detector in gate mode
-- simulation: :mod:`jaxslam.sim`; logs: :mod:`jaxslam.io`, :mod:`jaxslam.grid`
+- simulation: :mod:`jaxslam.sim`; logs: :mod:`jaxslam.logs`, :mod:`jaxslam.grid`
 - evaluation: :mod:`jaxslam.metrics`
 
 Importing jaxslam never changes JAX's global configuration: enable float64 yourself with
@@ -22,7 +22,7 @@ import importlib as _importlib
 # Everything below is imported on first use (PEP 562), so that ``python -m jaxslam`` and the
 # ``jaxslam`` command can handle Ctrl-C before JAX is imported: ``jaxslam.run_filter`` and
 # ``from jaxslam import run_filter`` work as if these lines were plain imports.
-_SUBMODULES = ("association", "grid", "io", "loop_closure", "metrics", "models", "sim")
+_SUBMODULES = ("association", "grid", "logs", "loop_closure", "metrics", "models", "sim")
 _FROM_FILTER = (
     "RESULTS",
     "Belief",

@@ -23,7 +23,7 @@ import jax
 from jaxslam import argtypes, commands, outputs
 from jaxslam import config as config_mod
 from jaxslam.argtypes import SEED, CliError, HelpFormatter, Parser, count, finite_float
-from jaxslam.io import LogFormatError
+from jaxslam.logs import LogFormatError
 
 # `jaxslam run` exit status when sonar returns were lost because the map was full (all
 # filter.n_max landmark slots used): the outputs are written, but the result is incomplete.

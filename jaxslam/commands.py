@@ -123,7 +123,7 @@ def simulate(args):
     """``jaxslam simulate``: the log written to ``args.out``; returns ``(out, log)``."""
     import jax
 
-    from jaxslam import io, pipeline, sim
+    from jaxslam import logs, pipeline, sim
 
     cfg = config_mod.load(args.config)
     out = Path(args.out)
@@ -133,13 +133,13 @@ def simulate(args):
     sc = cfg.sim_config(realistic=args.realistic or cfg.sim.realistic)
     mission = sim.simulate_jit(jax.random.key(args.seed), args.scenario, sc)
     log = pipeline.mission_to_log(mission, args.scenario, args.seed, sc)
-    io.write_log(out, log, overwrite=True, marker="jaxslam simulate")
+    logs.write_log(out, log, overwrite=True, marker="jaxslam simulate")
     return out, log
 
 
 def convert(args):
     """``jaxslam convert``: the converted log written to ``args.out``; returns ``(out, log)``."""
-    from jaxslam import convert, io
+    from jaxslam import convert, logs
 
     out = Path(args.out)
     command = f"jaxslam convert {args.dataset}"
@@ -159,7 +159,7 @@ def convert(args):
             dvl_yaw_deg=args.dvl_yaw,
             dvl_roll_deg=args.dvl_roll,
         )
-    io.write_log(out, log, overwrite=True, marker=command)
+    logs.write_log(out, log, overwrite=True, marker=command)
     return out, log
 
 
@@ -180,10 +180,10 @@ class RunPlan:
 
 def plan_run(args) -> RunPlan:
     """Load the config and the logs, name each log's output folder (all before any work)."""
-    from jaxslam import io
+    from jaxslam import logs
 
     cfg = config_mod.load(args.config)
-    logs = [io.read_log(p) for p in args.logs]
+    logs = [logs.read_log(p) for p in args.logs]
     folders = [Path(p).resolve().name for p in args.logs]
     names = [safe_name(log.name, f) for log, f in zip(logs, folders, strict=True)]
     if len(set(names)) != len(names):

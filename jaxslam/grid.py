@@ -34,7 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxslam.contracts import StepInputs, step_inputs
-from jaxslam.io import LogFormatError, MissionLog
+from jaxslam.logs import LogFormatError, MissionLog
 
 _TOL = 1e-6  # fraction of dt within which a stamp counts as lying on a grid line
 MAX_STEPS = 10_000_000  # longest grid (steps); e.g. 11.6 days at dt = 0.1 s

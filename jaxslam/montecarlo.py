@@ -27,7 +27,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxslam import batching, ekf, loop_closure, memory, models, outputs, sim
 from jaxslam.contracts import Assoc
-from jaxslam.io import read_npz_arrays
+from jaxslam.logs import read_npz_arrays
 from jaxslam.stats import chi2_ppf
 
 SCALARS = (

@@ -29,7 +29,7 @@ from jaxslam import batching, grid, runner, sim
 from jaxslam.config import Config
 from jaxslam.contracts import Assoc, StepOutputs
 from jaxslam.ekf import Belief, init_belief, is_tentative, no_sonar
-from jaxslam.io import MissionLog
+from jaxslam.logs import MissionLog
 
 
 def mission_to_log(

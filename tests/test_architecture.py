@@ -5,7 +5,7 @@ a lazy import cannot hide an edge. The layers, lowest first:
 
 1. ``defaults`` (plain values) and ``contracts`` (StepInputs, StepOutputs, FilterOptions,
    status codes): nothing else of the package;
-2. the models and the log format: ``models``, ``io``, ``outputs``, ``progress``, ...;
+2. the models and the log format: ``models``, ``logs``, ``outputs``, ``progress``, ...;
 3. the simulator, the gridder, the converters: never the filter or the detector;
 4. association, loop detector, the filter (``ekf``);
 5. drivers and the pipeline (``montecarlo``, ``runner``, ``pipeline``, ``writers``, ...);
@@ -45,13 +45,13 @@ ONLY = {
     "jaxslam.progress": set(),
 }
 RULES = {
-    "jaxslam.io": FILTER | ABOVE_FILTER | {"jaxslam.sim", "jaxslam.grid"},
-    "jaxslam.sim": FILTER | ABOVE_FILTER | {"jaxslam.io", "jaxslam.grid"},
+    "jaxslam.logs": FILTER | ABOVE_FILTER | {"jaxslam.sim", "jaxslam.grid"},
+    "jaxslam.sim": FILTER | ABOVE_FILTER | {"jaxslam.logs", "jaxslam.grid"},
     "jaxslam.grid": FILTER | ABOVE_FILTER | {"jaxslam.sim"},
     "jaxslam.convert": FILTER | ABOVE_FILTER | {"jaxslam.grid"},
     "jaxslam.association": ABOVE_FILTER | {"jaxslam.ekf", "jaxslam.loop_closure", "jaxslam.sim"},
     "jaxslam.loop_closure": ABOVE_FILTER | {"jaxslam.ekf", "jaxslam.sim", "jaxslam.grid"},
-    "jaxslam.ekf": ABOVE_FILTER | {"jaxslam.sim", "jaxslam.grid", "jaxslam.io"},
+    "jaxslam.ekf": ABOVE_FILTER | {"jaxslam.sim", "jaxslam.grid", "jaxslam.logs"},
     "jaxslam.metrics": FILTER | ABOVE_FILTER,
     "jaxslam.plotting": FILTER | ABOVE_FILTER,
 }

@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import cli, io, pipeline, sim
+from jaxslam import cli, logs, pipeline, sim
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,17 +25,17 @@ def short_log(path: Path, seconds=120.0) -> Path:
         keep = table["t"] <= seconds
         return {k: v[keep] for k, v in table.items()}
 
-    io.write_log(path, derived_log(log, "short", cut, {"start": np.zeros(0), "end": np.zeros(0)}))
+    logs.write_log(path, derived_log(log, "short", cut, {"start": np.zeros(0), "end": np.zeros(0)}))
     return path
 
 
-def derived_log(log: io.MissionLog, name: str, change, loops_gt) -> io.MissionLog:
+def derived_log(log: logs.MissionLog, name: str, change, loops_gt) -> logs.MissionLog:
     """``log`` renamed, with ``change`` applied to each time-stamped sensor and truth table."""
 
     def apply(table):
         return None if table is None else change(table)
 
-    return io.MissionLog(
+    return logs.MissionLog(
         name=name,
         meta={**log.meta, "name": name},
         initial_pose=log.initial_pose,
@@ -88,7 +88,7 @@ def test_run_writes_every_output_with_the_logs_own_time_stamps(run_dir):
     log_dir, out = run_dir
     for name in OUTPUTS:
         assert (out / name).stat().st_size > 0, name
-    log = io.read_log(log_dir)
+    log = logs.read_log(log_dir)
     tum = np.loadtxt(out / "trajectory.tum")
     assert tum.shape[1] == 8
     # Grid times are the log's own: first IMU stamp, then every dt.
@@ -102,7 +102,7 @@ def test_run_writes_every_output_with_the_logs_own_time_stamps(run_dir):
 
 def test_report_ate_matches_an_independent_computation(run_dir):
     log_dir, out = run_dir
-    log = io.read_log(log_dir)
+    log = logs.read_log(log_dir)
     report = json.loads((out / "report.json").read_text())
     tum = np.loadtxt(out / "trajectory.tum")[1:]  # row 0 is the given initial pose
     gt = log.groundtruth
@@ -119,7 +119,7 @@ def test_report_ate_matches_an_independent_computation(run_dir):
 
 def test_associations_cover_every_return_and_agree_with_the_map(run_dir):
     log_dir, out = run_dir
-    log = io.read_log(log_dir)
+    log = logs.read_log(log_dir)
     report = json.loads((out / "report.json").read_text())
     rows = (out / "associations.csv").read_text().splitlines()
     assert rows[0] == "t,range,bearing,landmark,map_id,status"
@@ -328,7 +328,7 @@ def test_run_detects_the_loop_of_a_one_loop_log_in_the_logs_own_time(tmp_path):
         lambda table: {**table, "t": table["t"] + shift},
         {"start": log.loops_gt["start"] + shift, "end": log.loops_gt["end"] + shift},
     )
-    io.write_log(tmp_path / "loop", log)
+    logs.write_log(tmp_path / "loop", log)
     assert cli.main(["run", str(tmp_path / "loop"), "--out", str(tmp_path / "out")]) == 0
     out = tmp_path / "out" / "loop"
     loops = np.atleast_2d(np.loadtxt(out / "loops.csv", delimiter=",", skiprows=1))

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxslam import cli, io
+from jaxslam import cli, logs
 from jaxslam.convert import convert_mrclam, convert_stpere, revisit_truth
-from jaxslam.io import LogFormatError
+from jaxslam.logs import LogFormatError
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 HEAD = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# comment\n"
@@ -90,8 +90,8 @@ def test_mrclam_units_and_dropped_subjects(tmp_path):
     # stamp gaps 0.5, 0.5, (0), 1.0 s: the median of the positive ones is 0.5 s
     assert log.meta["sensors"]["imu"]["rate_hz"] == pytest.approx(2.0)
     # the written log reads back unchanged
-    out = io.write_log(tmp_path / "out", log)
-    back = io.read_log(out)
+    out = logs.write_log(tmp_path / "out", log)
+    back = logs.read_log(out)
     np.testing.assert_array_equal(back.sonar["landmark_id"], [6, 7])
     np.testing.assert_array_equal(back.imu["ax"], log.imu["ax"])
 
@@ -143,7 +143,7 @@ def test_cli_convert_writes_a_log_and_fails_in_one_line(tmp_path, capsys):
     root = mrclam_dir(tmp_path)
     out = tmp_path / "log"
     assert cli.main(["convert", "mrclam", str(root), "--robot", "1", "--out", str(out)]) == 0
-    assert io.read_log(out).sonar["landmark_id"].tolist() == [6, 7]
+    assert logs.read_log(out).sonar["landmark_id"].tolist() == [6, 7]
     assert "dropped 1 detections of other robots" in capsys.readouterr().out
     _write(root / "Robot1_Odometry.dat", ["100.0 0.0 0.1", "oops 0.1 0.1"])
     bad = tmp_path / "bad"
@@ -235,7 +235,7 @@ def test_stpere_frames_and_units(tmp_path, id_col):
     assert gt["x"][2] == pytest.approx(1.852 * math.cos(lat), rel=6e-3)
     assert gt["y"][2] == pytest.approx(gt["y"][1])
     np.testing.assert_allclose(log.initial_pose, [0.0, 0.0, math.radians(60.0)], atol=1e-9)
-    io.read_log(io.write_log(tmp_path / "out", log))
+    logs.read_log(logs.write_log(tmp_path / "out", log))
 
 
 def test_stpere_mounting_options_change_the_frames(tmp_path):

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import grid, io, pipeline, sim
+from jaxslam import grid, logs, pipeline, sim
 from jaxslam.models import wrap_angle
 
 
@@ -13,7 +13,7 @@ def make_log(imu_t, compass=None, dvl=None, sonar=None):
     imu = {"t": np.asarray(imu_t, float)}
     for j, c in enumerate(("ax", "ay", "wz")):
         imu[c] = np.arange(n, dtype=float) + 10 * j
-    return io.MissionLog(
+    return logs.MissionLog(
         name="hand",
         meta={},
         initial_pose=np.zeros(3),
@@ -101,8 +101,8 @@ def test_simulated_log_round_trip_grids_back_to_the_simulator_inputs(tmp_path):
     cfg = sim.SimConfig()
     m = sim.simulate_jit(jax.random.key(3), "no_loop", cfg)
     log = pipeline.mission_to_log(m, "no_loop", 3, cfg)
-    io.write_log(tmp_path / "log", log)
-    inp, info = grid.grid_log(io.read_log(tmp_path / "log"), dt=cfg.dt, m_max=cfg.m_max)
+    logs.write_log(tmp_path / "log", log)
+    inp, info = grid.grid_log(logs.read_log(tmp_path / "log"), dt=cfg.dt, m_max=cfg.m_max)
     ref = jax.tree.map(np.asarray, m.inputs)
     np.testing.assert_allclose(info.t, ref.dt.cumsum(), atol=1e-9)
     np.testing.assert_array_equal(inp.control, ref.control)

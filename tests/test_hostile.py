@@ -4,18 +4,18 @@ Every case either runs with the documented behaviour (docs/log-format.md, "How t
 uses the readings") or fails with exit status 2 and exactly one line on stderr that names the
 file and the problem; none gives a traceback, hangs, or creates or changes an output folder.
 
-Audit of the issue's list against the tests (``io`` = tests/test_io.py, ``cli`` =
+Audit of the issue's list against the tests (``logs`` = tests/test_logs.py, ``cli`` =
 tests/test_cli.py, ``here`` = this file):
 
-- truncated files: io ``test_random_truncation_and_corruption`` (imu, sonar, mission.json);
+- truncated files: logs ``test_random_truncation_and_corruption`` (imu, sonar, mission.json);
   here ``test_config_bytes_property`` (config files)
-- empty files: io ``test_empty_file_is_an_error``, ``test_imu_needs_a_row``; here
+- empty files: logs ``test_empty_file_is_an_error``, ``test_imu_needs_a_row``; here
   ``test_config_bytes_property`` (empty config)
-- wrong headers: io ``test_csv_errors`` (missing, unknown, duplicate, empty column names)
-- NaN/inf cells: io ``test_nan_and_inf_values_pass_through``, test_grid
+- wrong headers: logs ``test_csv_errors`` (missing, unknown, duplicate, empty column names)
+- NaN/inf cells: logs ``test_nan_and_inf_values_pass_through``, test_grid
   ``test_nonfinite_readings_are_skipped_and_counted``; here ``test_nonfinite_cells_through_run``
   (every file through ``jaxslam run``, truth files included), ``test_config_property``
-- duplicate and backwards time stamps: io ``test_equal_time_stamps_allowed`` (dvl),
+- duplicate and backwards time stamps: logs ``test_equal_time_stamps_allowed`` (dvl),
   ``test_csv_errors`` (imu, dvl, groundtruth backwards); here
   ``test_duplicate_time_stamps_in_every_file_run``, ``test_backwards_time_in_every_file_run``,
   ``test_grid_property`` (random stamps)
@@ -24,9 +24,9 @@ tests/test_cli.py, ``here`` = this file):
 - sensors that start after the IMU or stop early, readings outside the IMU span: test_grid
   (one compass reading before t0); here ``test_late_and_early_sensors_run``,
   ``test_readings_long_before_the_imu_are_skipped_and_counted``, ``test_one_hour_gaps_run``
-- non-UTF-8 bytes: io ``test_non_utf8_bytes``, ``test_json_not_utf8``, ``test_random_garbage``;
+- non-UTF-8 bytes: logs ``test_non_utf8_bytes``, ``test_json_not_utf8``, ``test_random_garbage``;
   here ``test_config_bytes_property`` (config)
-- a 10**7-row file: io ``test_read_large_file_bit_exact`` (2e5 rows); here
+- a 10**7-row file: logs ``test_read_large_file_bit_exact`` (2e5 rows); here
   ``test_ten_million_row_compass`` (read in about 1 s; an error in the last row of 10**6 rows)
 - config (random values, wrong types, unknown keys, NaN/negative/infinite noise and
   thresholds): cli ``test_bad_configs_fail_with_one_line`` (fixed cases); here
@@ -49,9 +49,9 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from jaxslam import cli, grid, io
+from jaxslam import cli, grid, logs
 from jaxslam import config as config_mod
-from jaxslam.io import LogFormatError, MissionLog
+from jaxslam.logs import LogFormatError, MissionLog
 
 CFG = {"filter": {"n_max": 4, "m_max": 2}}
 T0 = 1000.0
@@ -86,7 +86,7 @@ def copy_log(log: MissionLog, **tables) -> MissionLog:
     def copy(t):
         return None if t is None else {k: np.array(v, copy=True) for k, v in t.items()}
 
-    fields = {f: copy(getattr(log, f)) for f in io.FILES}
+    fields = {f: copy(getattr(log, f)) for f in logs.FILES}
     fields.update(tables)
     return dataclasses.replace(log, **fields)
 
@@ -108,7 +108,7 @@ def strict_json(text: str):
 def base(tmp_path_factory):
     """A folder with the tiny log, the small config and one earlier run output (compiled)."""
     b = tmp_path_factory.mktemp("hostile")
-    io.write_log(b / "log", tiny_log())
+    logs.write_log(b / "log", tiny_log())
     (b / "cfg.json").write_text(json.dumps(CFG))
     assert (
         cli.main(["run", str(b / "log"), "--out", str(b / "out"), "--config", str(b / "cfg.json")])
@@ -366,7 +366,7 @@ def test_config_tiny_filter_dt_is_one_line_about_the_grid(base, capsys):
 
 
 def run_log(capsys, base: Path, name: str, log: MissionLog, expect_rc: int = 0):
-    io.write_log(base / name, log, overwrite=True)
+    logs.write_log(base / name, log, overwrite=True)
     out = base / f"out_{name}"
     rc, stdout, err = run(capsys, base / name, out, base / "cfg.json")
     if expect_rc == 0:
@@ -666,10 +666,10 @@ def test_ten_million_row_compass(tmp_path):
     the last row of a 10**6-row file is named by its row (the row-by-row rescan: ~1 s)."""
     n = 10_000_000
     d = tmp_path / "m"
-    io.write_log(d, dataclasses.replace(tiny_log(), compass=None, sonar=None, dvl=None))
+    logs.write_log(d, dataclasses.replace(tiny_log(), compass=None, sonar=None, dvl=None))
     (d / "compass.csv").write_bytes(_compass_bytes(n))
     start = time.perf_counter()
-    log = io.read_log(d)
+    log = logs.read_log(d)
     seconds = time.perf_counter() - start
     c = log.compass
     assert len(c["t"]) == n
@@ -682,8 +682,8 @@ def test_ten_million_row_compass(tmp_path):
     data = _compass_bytes(n)
     (d / "compass.csv").write_bytes(data[:-2] + b"x\n")
     with pytest.raises(LogFormatError) as e:
-        io.read_log(d)
+        logs.read_log(d)
     assert str(e.value).endswith(f"compass.csv: row {n + 1}: column 'heading': not a number: 'x'")
     (d / "compass.csv").write_bytes(data[:-11] + b"00000001,0\n")
     with pytest.raises(LogFormatError, match=rf"row {n + 1}: column 't': time goes backwards"):
-        io.read_log(d)
+        logs.read_log(d)

@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import cli, commands, config, io, runner
+from jaxslam import cli, commands, config, logs, runner
 from jaxslam.argtypes import CliError
 from tests.test_hostile import tiny_log
 
@@ -19,7 +19,7 @@ SMALL = {"filter": {"n_max": 32, "m_max": 2}}
 @pytest.fixture(scope="module")
 def log_dir(tmp_path_factory):
     path = tmp_path_factory.mktemp("i18") / "short"
-    io.write_log(path, dataclasses.replace(tiny_log(seconds=30.0), name="short"))
+    logs.write_log(path, dataclasses.replace(tiny_log(seconds=30.0), name="short"))
     return path
 
 
@@ -34,7 +34,7 @@ def test_issue18_segmented_run_equals_one_scan(log_dir):
 
     jax.config.update("jax_enable_x64", True)
     cfg = config.merge(SMALL)
-    inp, _ = grid.grid_log(io.read_log(log_dir))
+    inp, _ = grid.grid_log(logs.read_log(log_dir))
     n = inp.dt.shape[0]
     seg = 7 if n % 7 else 8
     assert n > 10 * seg and n % seg  # several segments, the last one padded
@@ -118,10 +118,10 @@ def test_issue18_check_same_config_refuses_unreadable_or_foreign_records(tmp_pat
 # issue 18 item 9
 def test_issue18_warnings_go_to_stderr_and_stdout_has_only_results(first_run, log_dir, capsys):
     base, _ = first_run
-    log = io.read_log(log_dir)
+    log = logs.read_log(log_dir)
     gt = {k: v.copy() for k, v in log.groundtruth.items()}
     gt["x"][3] = np.nan  # a truth row that cannot be scored: a warning
-    io.write_log(base / "nan_truth", dataclasses.replace(log, groundtruth=gt))
+    logs.write_log(base / "nan_truth", dataclasses.replace(log, groundtruth=gt))
     capsys.readouterr()
     cfg = base / "a.json"
     assert (
@@ -164,7 +164,7 @@ def test_issue18_groundtruth_tum_matches_the_truth_and_report_says_ate_is_unalig
     first_run, log_dir
 ):
     _, out = first_run
-    truth = io.read_log(log_dir).groundtruth
+    truth = logs.read_log(log_dir).groundtruth
     tum = np.loadtxt(out / "groundtruth.tum")
     assert tum.shape == (len(truth["t"]), 8)
     np.testing.assert_array_equal(tum[:, 0], truth["t"])

@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxslam import cli, commands, grid, io, montecarlo
+from jaxslam import cli, commands, grid, logs, montecarlo
 from jaxslam import config as config_mod
-from jaxslam.io import LogFormatError
+from jaxslam.logs import LogFormatError
 from tests.test_hostile import (
     CFG,
     assert_one_line_error,
@@ -56,8 +56,8 @@ def test_item15_huge_reading_writes_every_log_and_says_what_was_not_finite(
     warning says so (it used to end in a matplotlib error, exit 1, the second log lost)."""
     huge = copy_log(tiny_log())
     huge.imu["ax"][10:20] = 1e308
-    io.write_log(tmp_path / "huge", huge)
-    io.write_log(tmp_path / "good", tiny_log())
+    logs.write_log(tmp_path / "huge", huge)
+    logs.write_log(tmp_path / "good", tiny_log())
     out = tmp_path / "out"
     rc, stdout, err = run_cli(
         capsys, "run", tmp_path / "huge", tmp_path / "good", "--out", out, "--config", cfg_path
@@ -85,7 +85,7 @@ def test_item15_huge_reading_writes_every_log_and_says_what_was_not_finite(
 def test_item15_a_run_without_landmarks_still_writes_its_figure(tmp_path, capsys, cfg_path):
     """The finite-part selection of the figure copes with an empty map."""
     log = dataclasses.replace(tiny_log(), sonar=None)
-    io.write_log(tmp_path / "m", log)
+    logs.write_log(tmp_path / "m", log)
     rc, _, err = run_cli(
         capsys, "run", tmp_path / "m", "--out", tmp_path / "o", "--config", cfg_path
     )
@@ -123,12 +123,12 @@ NOT_REGULAR = {
 @pytest.mark.parametrize("kind", list(NOT_REGULAR))
 def test_item16_a_log_file_that_is_not_a_regular_file_is_refused(tmp_path, fname, kind):
     log = tiny_log()
-    io.write_log(tmp_path / "m", log)
+    logs.write_log(tmp_path / "m", log)
     target = tmp_path / "m" / fname
     target.unlink()
     _make_not_regular(target, kind)
     with pytest.raises(LogFormatError) as e:
-        io.read_log(tmp_path / "m")  # a FIFO is never opened: this returns at once
+        logs.read_log(tmp_path / "m")  # a FIFO is never opened: this returns at once
     msg = str(e.value)
     assert len(msg.splitlines()) == 1
     assert msg.startswith(str(target) + ": ") and NOT_REGULAR[kind] in msg, msg
@@ -136,7 +136,7 @@ def test_item16_a_log_file_that_is_not_a_regular_file_is_refused(tmp_path, fname
 
 # issue 18 item 16
 def test_item16_looping_dvl_csv_through_run_is_one_line(tmp_path, capsys, cfg_path):
-    io.write_log(tmp_path / "m", tiny_log())
+    logs.write_log(tmp_path / "m", tiny_log())
     (tmp_path / "m" / "dvl.csv").unlink()
     (tmp_path / "m" / "dvl.csv").symlink_to("dvl.csv")
     rc, _, err = run_cli(
@@ -149,8 +149,8 @@ def test_item16_looping_dvl_csv_through_run_is_one_line(tmp_path, capsys, cfg_pa
 # issue 18 item 16
 def test_item16_absent_optional_files_are_still_fine(tmp_path):
     log = dataclasses.replace(tiny_log(), dvl=None, compass=None, landmarks=None)
-    io.write_log(tmp_path / "m", log)
-    back = io.read_log(tmp_path / "m")
+    logs.write_log(tmp_path / "m", log)
+    back = logs.read_log(tmp_path / "m")
     assert back.dvl is None and back.compass is None and back.landmarks is None
 
 
@@ -161,7 +161,7 @@ def test_item16_absent_optional_files_are_still_fine(tmp_path):
 BIG_IDS = np.array([2**31 + 7, 2**32 + 7, 2**33 + 7, 2**40 + 7, 2**53 - 1], np.int64)
 
 
-def _landmark_log() -> io.MissionLog:
+def _landmark_log() -> logs.MissionLog:
     """The tiny log seeing five landmarks with ids > 2**31 (int32 would fold several of them
     onto one), each return computed from the true pose."""
     log = copy_log(tiny_log())
@@ -198,7 +198,7 @@ def test_item17_grid_keeps_landmark_ids_beyond_int32_exact():
 
 # issue 18 item 17
 def test_item17_known_association_with_ids_beyond_int32_maps_five_landmarks(tmp_path, capsys):
-    io.write_log(tmp_path / "m", _landmark_log())
+    logs.write_log(tmp_path / "m", _landmark_log())
     cfg = tmp_path / "known.json"
     cfg.write_text(
         json.dumps({"filter": {"n_max": 8, "m_max": 2}, "association": {"method": "known"}})
@@ -221,17 +221,17 @@ def test_item17_known_association_with_ids_beyond_int32_maps_five_landmarks(tmp_
 
 # issue 18 item 18
 def test_item18_newline_free_file_is_refused_in_one_line_with_bounded_memory(tmp_path):
-    io.write_log(tmp_path / "m", tiny_log())
+    logs.write_log(tmp_path / "m", tiny_log())
     path = tmp_path / "m" / "compass.csv"
     path.write_bytes(b"t,heading\n" + b"1" * 2_000_000)  # 2 MB, no line break
     tracemalloc.start()
     try:
         with pytest.raises(LogFormatError) as e:
-            io.read_log(tmp_path / "m")
+            logs.read_log(tmp_path / "m")
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert str(e.value).startswith(f"{path}: row 2: line longer than {io.MAX_LINE_BYTES} bytes")
+    assert str(e.value).startswith(f"{path}: row 2: line longer than {logs.MAX_LINE_BYTES} bytes")
     assert len(str(e.value).splitlines()) == 1
     assert peak < 1_000_000, peak  # never the whole line in memory
 
@@ -239,17 +239,17 @@ def test_item18_newline_free_file_is_refused_in_one_line_with_bounded_memory(tmp
 # issue 18 item 18
 @pytest.mark.parametrize("newline", [b"\n", b"\r\n", b"\r"])
 def test_item18_long_line_names_its_row_with_a_lowered_limit(tmp_path, monkeypatch, newline):
-    monkeypatch.setattr(io, "MAX_LINE_BYTES", 100)
+    monkeypatch.setattr(logs, "MAX_LINE_BYTES", 100)
     path = tmp_path / "imu.csv"
     body = [b"t,ax,ay,wz", b"1,0,0,0", b"", b"2,0,0,0", b"3," + b"0" * 150 + b",0,0", b"4,0,0,0"]
     path.write_bytes(newline.join(body) + newline)
     with pytest.raises(LogFormatError, match=r"imu\.csv: row 5: line longer than 100 bytes"):
-        io.read_csv_table(path, ("t", "ax", "ay", "wz"))
+        logs.read_csv_table(path, ("t", "ax", "ay", "wz"))
     # a line of exactly the limit is fine, also across the reader's block boundaries
     for pad in range(0, 94, 3):
         ok = newline.join([b"t,ax,ay,wz"] + [b" " * pad + b"1,0,0,0"] * 3 + [b"2,0,0," + b"0" * 94])
         path.write_bytes(ok + newline)
-        table = io.read_csv_table(path, ("t", "ax", "ay", "wz"))
+        table = logs.read_csv_table(path, ("t", "ax", "ay", "wz"))
         assert len(table["t"]) == 4 and table["t"][-1] == 2.0
 
 
@@ -257,12 +257,12 @@ def test_item18_long_line_names_its_row_with_a_lowered_limit(tmp_path, monkeypat
 def test_item18_running_out_of_memory_reading_names_the_file_not_n_max(
     tmp_path, capsys, monkeypatch, cfg_path
 ):
-    io.write_log(tmp_path / "m", tiny_log())
+    logs.write_log(tmp_path / "m", tiny_log())
 
     def no_memory(*args, **kwargs):
         raise MemoryError
 
-    monkeypatch.setattr(io.np, "loadtxt", no_memory)
+    monkeypatch.setattr(logs.np, "loadtxt", no_memory)
     rc, _, err = run_cli(
         capsys, "run", tmp_path / "m", "--out", tmp_path / "o", "--config", cfg_path
     )
@@ -452,7 +452,7 @@ def test_item29_long_mission_name_gets_a_short_safe_folder(tmp_path, capsys, cfg
     log = dataclasses.replace(tiny_log(), name=long_name)
     # the log's folder name is long too, so neither can be used as it is
     log_dir = tmp_path / ("d" * 250)
-    io.write_log(tmp_path / "m", log)
+    logs.write_log(tmp_path / "m", log)
     (tmp_path / "m").rename(log_dir)
     out = tmp_path / "o"
     rc, stdout, err = run_cli(capsys, "run", log_dir, "--out", out, "--config", cfg_path)
@@ -477,9 +477,9 @@ def test_item29_initial_pose_std_out_of_the_config_range_is_refused_up_front(
     tmp_path, capsys, cfg_path, std
 ):
     log = dataclasses.replace(tiny_log(), meta={"initial_pose_std": std})
-    io.write_log(tmp_path / "m", log)
+    logs.write_log(tmp_path / "m", log)
     with pytest.raises(LogFormatError, match=r"mission\.json: 'initial_pose_std' must be"):
-        io.read_log(tmp_path / "m")
+        logs.read_log(tmp_path / "m")
     rc, _, err = run_cli(
         capsys, "run", tmp_path / "m", "--out", tmp_path / "o", "--config", cfg_path
     )
@@ -489,7 +489,7 @@ def test_item29_initial_pose_std_out_of_the_config_range_is_refused_up_front(
 
 # issue 18 item 29
 def test_item29_mission_std_range_is_the_configs(tmp_path):
-    assert (io._MIN_STD, io._MAX_STD) == (config_mod._MIN_STD, config_mod._MAX_STD)
+    assert (logs._MIN_STD, logs._MAX_STD) == (config_mod._MIN_STD, config_mod._MAX_STD)
     log = dataclasses.replace(tiny_log(), meta={"initial_pose_std": [1e-9, 1e3, 0.5]})
-    io.write_log(tmp_path / "m", log)  # the bounds themselves are accepted
-    assert io.read_log(tmp_path / "m").meta["initial_pose_std"] == [1e-9, 1e3, 0.5]
+    logs.write_log(tmp_path / "m", log)  # the bounds themselves are accepted
+    assert logs.read_log(tmp_path / "m").meta["initial_pose_std"] == [1e-9, 1e3, 0.5]

@@ -332,7 +332,7 @@ def test_item2_config_static_settings_reach_run_logs_and_montecarlo(tmp_path, mo
     """The config's association.max_nodes / nav_gate_streak are no longer in the params: the
     command line's two filter drivers must pass them as static arguments (stopped before any
     compile)."""
-    from jaxslam import cli, io, montecarlo, pipeline, runner
+    from jaxslam import cli, logs, montecarlo, pipeline, runner
 
     settings = {"max_nodes": 7, "nav_gate_streak": 2}
     cfg = config_mod.merge({"association": settings})
@@ -347,7 +347,7 @@ def test_item2_config_static_settings_reach_run_logs_and_montecarlo(tmp_path, mo
 
     monkeypatch.setattr(runner, "run_batch", record("run_batch"))
     imu = {"t": np.arange(5) * 0.1, "ax": np.zeros(5), "ay": np.zeros(5), "wz": np.zeros(5)}
-    log = io.MissionLog("m", {}, np.zeros(3), imu, None, None, None, None, None, None)
+    log = logs.MissionLog("m", {}, np.zeros(3), imu, None, None, None, None, None, None)
     with pytest.raises(_Stop):
         pipeline.run_logs([log], cfg)
     assert {k: getattr(seen["run_batch"]["options"], k) for k in settings} == settings

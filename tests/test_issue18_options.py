@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import cli, io, pipeline, sim
+from jaxslam import cli, logs, pipeline, sim
 from tests.test_cli import OUTPUTS
 
 
@@ -29,7 +29,7 @@ def _tiny_log(path, seconds: float, seed: int = 0):
     log = pipeline.mission_to_log(
         sim.simulate_jit(jax.random.key(seed), "one_loop", sc), "one_loop", seed, sc
     )
-    io.write_log(path, log)
+    logs.write_log(path, log)
     return path
 
 

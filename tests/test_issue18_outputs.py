@@ -16,7 +16,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from jaxslam import cli, io
+from jaxslam import cli, logs
 from tests.test_io import random_log
 from tests.test_paper import _paper
 
@@ -98,7 +98,7 @@ def test_item1_an_output_that_cannot_be_created_fails_in_one_line_before_any_wor
         (noise, "fit_noise"),
     ):
         monkeypatch.setattr(module, name, _no_compute)
-    log = io.write_log(tmp_path / "log", random_log(0, 20))
+    log = logs.write_log(tmp_path / "log", random_log(0, 20))
     bad = NOWHERE / "result"
     argv = {
         "montecarlo": ["montecarlo", "--missions", "2", "--out", str(bad)],
@@ -127,7 +127,7 @@ def test_item10_simulate_folders_follow_the_umask(tmp_path, umask_022):
 def test_item21_simulate_and_convert_replace_only_what_they_wrote(tmp_path, capsys):
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps(TINY_SIM))
-    hand = io.write_log(tmp_path / "real", random_log(0, 20))  # a log written by hand
+    hand = logs.write_log(tmp_path / "real", random_log(0, 20))  # a log written by hand
     (hand / "notes.txt").write_text("dive 3, keep")
     before = {p.name: p.read_bytes() for p in hand.iterdir()}
     rc = cli.main(["simulate", "--config", str(cfg), "--out", str(hand)])
@@ -145,7 +145,7 @@ def test_item21_simulate_and_convert_replace_only_what_they_wrote(tmp_path, caps
     assert json.loads((sim_out / "mission.json").read_text())["seed"] == 2  # replaced
     assert _hidden(tmp_path) == []
     # what simulate wrote is still a plain mission log
-    assert io.read_log(sim_out).name
+    assert logs.read_log(sim_out).name
 
 
 # issue 18 item 22
@@ -156,7 +156,7 @@ def test_item22_fit_noise_and_tune_never_overwrite_inputs_or_foreign_files(
 
     monkeypatch.setattr(noise, "fit_noise", _no_compute)
     monkeypatch.setattr(problem, "simulate", _no_compute)
-    log = io.write_log(tmp_path / "L", random_log(0, 20))
+    log = logs.write_log(tmp_path / "L", random_log(0, 20))
     mission = (log / "mission.json").read_bytes()
     rc = cli.main(["fit-noise", str(log), "--out", str(log / "mission.json")])
     _one_line_error(capsys, rc, "mission.json", "input")
@@ -228,7 +228,7 @@ def test_item24_a_non_utf8_out_name_prints_under_a_strict_utf8_stdout(tmp_path):
     assert proc.returncode == 0, proc.stderr.decode(errors="replace")
     assert b"wrote log-\\xff:" in proc.stdout
     assert b"Traceback" not in proc.stderr
-    assert io.read_log(tmp_path / name).imu["t"].size > 0
+    assert logs.read_log(tmp_path / name).imu["t"].size > 0
 
 
 # issue 18 item 27
@@ -297,12 +297,12 @@ def test_item28_temporaries_of_killed_runs_are_removed_by_the_next_run(tmp_path,
     cfg.write_text(json.dumps(TINY_SIM))
     assert cli.main(["simulate", "--config", str(cfg), "--out", str(out)]) == 0
     assert _hidden(tmp_path) == [mine.name]
-    assert io.read_log(out).imu["t"].size > 0
+    assert logs.read_log(out).imu["t"].size > 0
 
 
 # issue 18 item 28
 def test_item28_a_kill_between_the_renames_of_a_swap_keeps_the_old_output(tmp_path):
-    target = io.write_log(tmp_path / "m", random_log(0, 20))
+    target = logs.write_log(tmp_path / "m", random_log(0, 20))
     before = {p.name: p.read_bytes() for p in target.iterdir()}
     script = (
         "import os, signal, sys\n"

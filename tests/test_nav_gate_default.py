@@ -8,7 +8,7 @@ from pathlib import Path
 import jax
 import pytest
 
-from jaxslam import cli, io, pipeline, sim
+from jaxslam import cli, logs, pipeline, sim
 
 ROOT = Path(__file__).resolve().parents[1]
 STPERE = ROOT.parent / "shared" / "data" / "stpere_marina"
@@ -27,7 +27,7 @@ def test_a_dvl_noisier_than_its_setting_is_reported_not_gated(tmp_path, capsys):
     the DVL's NIS per dof (about 25, against 95 % bounds near 1) and a warning names it."""
     cfg = sim.SimConfig(sigma_dvl=0.1, max_duration=150.0)
     m = sim.simulate_jit(jax.random.key(3), "one_loop", cfg)
-    io.write_log(tmp_path / "log", pipeline.mission_to_log(m, "noisy_dvl", 3, cfg))
+    logs.write_log(tmp_path / "log", pipeline.mission_to_log(m, "noisy_dvl", 3, cfg))
     (tmp_path / "c.json").write_text(json.dumps({"filter": {"n_max": 32}}))
     args = ["run", str(tmp_path / "log"), "--out", str(tmp_path / "out")]
     assert cli.main([*args, "--config", str(tmp_path / "c.json")]) == 0

@@ -139,7 +139,7 @@ def test_a_burst_of_100_clutter_returns_stays_within_capacity_and_is_reported():
 
 def test_returns_beyond_the_step_capacity_are_counted_by_the_gridder():
     from jaxslam import grid
-    from jaxslam.io import MissionLog
+    from jaxslam.logs import MissionLog
 
     t = np.arange(0, 2.0, 0.1)
     burst = np.full(100, 1.0)

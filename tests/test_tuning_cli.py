@@ -12,9 +12,8 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import cli, pipeline, sim
+from jaxslam import cli, logs, pipeline, sim
 from jaxslam import config as config_mod
-from jaxslam import io as io_mod
 from tuning import noise as noise_mod
 
 TRUE_MEASUREMENT = {  # the simulator's nominal sensors (jaxslam.sim.SimConfig)
@@ -82,7 +81,7 @@ def test_tune_refuses_resume_with_other_settings_and_bad_options(tmp_path, capsy
     assert not out.exists()
 
 
-def _log(seed: int, duration: float, sonar: bool = True) -> io_mod.MissionLog:
+def _log(seed: int, duration: float, sonar: bool = True) -> logs.MissionLog:
     sc = sim.SimConfig(max_duration=duration)
     log = pipeline.mission_to_log(
         sim.simulate_jit(jax.random.key(seed), "one_loop", sc), "one_loop", seed, sc
@@ -96,7 +95,7 @@ def test_fit_noise_recovers_measurement_noise_within_its_standard_errors(tmp_pat
     logs = []
     for seed in (1,):
         d = tmp_path / f"log{seed}"
-        io_mod.write_log(d, _log(seed, 60.0))
+        logs.write_log(d, _log(seed, 60.0))
         logs.append(str(d))
     start = tmp_path / "start.json"
     start.write_text(json.dumps(START))

@@ -37,7 +37,7 @@ from jaxslam import grid
 from jaxslam.config import Config
 from jaxslam.contracts import Assoc
 from jaxslam.ekf import LOGLIK, FilterOptions, NoiseParams, StepInputs, init_belief, run_filter
-from jaxslam.io import MissionLog
+from jaxslam.logs import MissionLog
 from jaxslam.pipeline import initial_state
 from jaxslam.stats import chi2_interval
 

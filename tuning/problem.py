@@ -23,7 +23,7 @@ from jaxslam import pipeline, sim
 from jaxslam.config import Config
 from jaxslam.contracts import FilterOptions
 from jaxslam.defaults import DETECTOR as _D
-from jaxslam.io import read_npz_arrays
+from jaxslam.logs import read_npz_arrays
 from jaxslam.outputs import atomic_file
 
 

@@ -4,8 +4,8 @@
 - :func:`convert_stpere`: the Sant Pere Pescador marina logs (DVL, MTi AHRS, DGPS);
 - :func:`revisit_truth`: the simulator's loop-event truth on a real log's ground truth.
 
-Each returns a :class:`jaxslam.io.MissionLog`; write it with :func:`jaxslam.io.write_log`.
-Malformed input raises :class:`jaxslam.io.LogFormatError` naming the file and line.
+Each returns a :class:`jaxslam.logs.MissionLog`; write it with :func:`jaxslam.logs.write_log`.
+Malformed input raises :class:`jaxslam.logs.LogFormatError` naming the file and line.
 """
 
 from jaxslam.convert.mrclam import convert_mrclam

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxslam.io import LogFormatError
+from jaxslam.logs import LogFormatError
 
 
 def read_table(

@@ -25,7 +25,7 @@ import numpy as np
 
 from jaxslam.convert._text import check_time, rate_hz, read_table
 from jaxslam.convert.truth import revisit_truth
-from jaxslam.io import LogFormatError, MissionLog
+from jaxslam.logs import LogFormatError, MissionLog
 
 CITATION = (
     "K. Y. K. Leung, Y. Halpern, T. D. Barfoot, H. H. T. Liu, 'The UTIAS Multi-Robot "

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxslam.convert._text import check_time, rate_hz, read_table
-from jaxslam.io import LogFormatError, MissionLog
+from jaxslam.logs import LogFormatError, MissionLog
 
 CITATION = (
     "D. Ribas, P. Ridao, J. D. Tardos, J. Neira, 'Underwater SLAM in man-made structured "

@@ -1,4 +1,4 @@
-"""Tests for jaxslam.io: mission log reading/writing, validation errors, atomic writes."""
+"""Tests for jaxslam.logs: mission log reading/writing, validation errors, atomic writes."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import jaxslam.io as jio
-from jaxslam.io import FILES, LogFormatError, MissionLog, read_csv_table, read_log, write_log
+import jaxslam.logs as jio
+from jaxslam.logs import FILES, LogFormatError, MissionLog, read_csv_table, read_log, write_log
 
 MISSION = {"name": "m1", "initial_pose": [1.0, 2.0, 0.5]}
 IMU = "t,ax,ay,wz\n0.0,0.1,0.2,0.3\n0.1,0.4,0.5,0.6\n0.2,0.7,0.8,0.9\n"
