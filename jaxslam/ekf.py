@@ -110,6 +110,9 @@ class Counters(NamedTuple):
 
 
 class Belief(NamedTuple):
+    """The filter's state: mean and covariance of pose and landmark slots, the slots' masks,
+    ids and first sightings, its counters and status bits (see the module docstring)."""
+
     mean: Float[Array, " n"]
     cov: Float[Array, "n n"]
     active: Bool[Array, " N"]
@@ -129,14 +132,17 @@ class Belief(NamedTuple):
 
     @property
     def n_max(self) -> int:
+        """The landmark capacity N_max."""
         return self.active.shape[-1]
 
     @property
     def pose(self) -> Float[Array, " 5"]:
+        """The vehicle's state ``[x, y, phi, vx, vy]``."""
         return self.mean[..., : models.POSE_DIM]
 
     @property
     def landmarks(self) -> Float[Array, "N 2"]:
+        """The landmark slots' positions (inactive slots are zero)."""
         return self.mean[..., models.POSE_DIM :].reshape(*self.mean.shape[:-1], self.n_max, 2)
 
 
@@ -991,12 +997,15 @@ class Observe:
     reductions; a padding step of a checkpointed run leaves ``acc`` unchanged."""
 
     def init(self, belief0: Belief) -> Any:
+        """The accumulator before the first step."""
         return None
 
     def hook(self, acc, prior: Belief, inputs, belief: Belief, out: StepOutputs, extra):
+        """One step: the new accumulator and what to keep of this step."""
         raise NotImplementedError
 
     def finish(self, acc, ys):
+        """What the run returns beside the final belief."""
         return ys
 
 
@@ -1005,6 +1014,7 @@ class KeepOutputs(Observe):
     """The default: every step's :class:`StepOutputs`."""
 
     def hook(self, acc, prior, inputs, belief, out, extra):
+        """Keep every step's outputs."""
         return acc, out
 
 
@@ -1013,6 +1023,7 @@ class KeepLoglik(Observe):
     """Each step's innovation log-likelihood only (``(T,)``; what a noise fit differentiates)."""
 
     def hook(self, acc, prior, inputs, belief, out, extra):
+        """Keep each step's innovation log-likelihood."""
         return acc, out.loglik
 
 

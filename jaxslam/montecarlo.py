@@ -95,6 +95,8 @@ class Series(NamedTuple):
 
 
 class MonteCarloResult(NamedTuple):
+    """Per-mission scalars and per-step sums over the missions, with the timings."""
+
     missions: dict[str, np.ndarray]  # per-mission scalars, (B,)
     series: Series  # numpy sums over all B missions
     t: np.ndarray  # (T,) step end times
@@ -113,6 +115,7 @@ class Scores(ekf.Observe):
     progress_every: int = 0
 
     def hook(self, acc, prior, inputs, belief, out, extra):
+        """The step's statistics against the truth in ``extra``."""
         truth, k = extra
         if self.progress_every:
             jax.lax.cond(
@@ -353,6 +356,8 @@ def chunk_size(
     memory_bytes: float,
     devices: int = 1,
 ) -> int:
+    """Missions per chunk: as many as ``memory_bytes`` holds (at most ``missions``), a
+    multiple of the device count."""
     per = bytes_per_mission(scenario, config, n_max, itemsize)
     size = max(1, int(memory_bytes // per))
     size = min(size, missions)
@@ -740,6 +745,7 @@ def nis_per_dof(total_nis: float, total_dof: float) -> tuple[float, list]:
 
 
 def nees_bounds_series(result: MonteCarloResult) -> tuple[np.ndarray, float, float]:
+    """The ANEES per step and its two-sided 95 % chi-square bounds for the missions run."""
     b = len(result.missions["ate"])
     anees = result.series.nees / result.series.count
     return anees, chi2_ppf(0.025, 3 * b) / b, chi2_ppf(0.975, 3 * b) / b

@@ -32,6 +32,7 @@ MIN_SEGMENT = 64
 
 
 def segment_length(steps: int) -> int:
+    """Steps per segment of :func:`run_segments` (a progress report per segment)."""
     return max(MIN_SEGMENT, -(-steps // SEGMENTS))
 
 

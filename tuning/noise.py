@@ -73,6 +73,8 @@ def theta_of(noise: NoiseParams) -> np.ndarray:
 
 
 class Prepared(NamedTuple):
+    """Logs gridded and padded to one batch, with their initial states."""
+
     inputs: StepInputs  # (L, T, ...) gridded and padded logs
     pose0: np.ndarray  # (L, 5)
     std0: np.ndarray  # (L, 5)
@@ -169,6 +171,7 @@ def labelled_slots(labels: np.ndarray) -> int:
 
 
 def labelled_inputs(prep: Prepared, labels: np.ndarray) -> StepInputs:
+    """The inputs with each return's landmark label as its identity (-1: left out)."""
     valid = np.asarray(prep.inputs.sonar_valid) & (labels >= 0)
     return prep.inputs._replace(sonar_valid=valid, sonar_id=np.where(valid, labels, -1))
 
@@ -284,6 +287,8 @@ def bfgs_outcome(code: int, steps: int, max_steps: int) -> dict:
 
 
 class NoiseFit(NamedTuple):
+    """The fitted noise, its estimates and standard errors, and how the fit went."""
+
     noise: NoiseParams
     estimate: dict[str, float]  # standard deviation per name of NAMES
     std_error: dict[str, float | None]  # None: not identifiable from these logs
