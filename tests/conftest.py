@@ -103,7 +103,7 @@ SLOW_TESTS = frozenset(
         "test_cli.py::test_unsafe_mission_names_stay_inside_out",
         "test_docs.py::test_simulate_and_run_as_shown_write_their_outputs",
         "test_grid.py::test_simulated_log_round_trip_grids_back_to_the_simulator_inputs",
-        "test_io.py::test_read_large_file_bit_exact",
+        "test_logs.py::test_read_large_file_bit_exact",
         "test_loop_closure.py::test_detector_matches_reference_on_random_timelines",
         "test_loop_closure.py::test_event_scoring_matches_reference",
         "test_loop_closure.py::test_settings_sweep_compiles_once_and_equals_separate_runs",

@@ -17,7 +17,7 @@ import jax
 import pytest
 
 from jaxslam import cli, logs
-from tests.test_io import random_log
+from tests.test_logs import random_log
 from tests.test_paper import _paper
 
 ROOT = Path(__file__).resolve().parents[1]
