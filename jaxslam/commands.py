@@ -180,10 +180,10 @@ class RunPlan:
 
 def plan_run(args) -> RunPlan:
     """Load the config and the logs, name each log's output folder (all before any work)."""
-    from jaxslam import logs
+    from jaxslam.logs import read_log
 
     cfg = config_mod.load(args.config)
-    logs = [logs.read_log(p) for p in args.logs]
+    logs = [read_log(p) for p in args.logs]
     folders = [Path(p).resolve().name for p in args.logs]
     names = [safe_name(log.name, f) for log, f in zip(logs, folders, strict=True)]
     if len(set(names)) != len(names):

@@ -92,15 +92,15 @@ def _log(seed: int, duration: float, sonar: bool = True) -> logs.MissionLog:
 
 
 def test_fit_noise_recovers_measurement_noise_within_its_standard_errors(tmp_path, capsys):
-    logs = []
+    dirs = []
     for seed in (1,):
         d = tmp_path / f"log{seed}"
         logs.write_log(d, _log(seed, 60.0))
-        logs.append(str(d))
+        dirs.append(str(d))
     start = tmp_path / "start.json"
     start.write_text(json.dumps(START))
     out = tmp_path / "noise.json"
-    argv = ["fit-noise", *logs, "--out", str(out), "--config", str(start), "--max-rounds", "2"]
+    argv = ["fit-noise", *dirs, "--out", str(out), "--config", str(start), "--max-rounds", "2"]
     assert cli.main(argv) == 0
     written = json.loads(out.read_text())
     cfg = config_mod.load(out)  # `run --config` accepts it

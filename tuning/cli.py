@@ -397,7 +397,7 @@ def cmd_fit_noise(args) -> None:
     """``jaxslam fit-noise``: fit the noise sigmas to logs by maximum likelihood."""
     import jax
 
-    from jaxslam import logs
+    from jaxslam.logs import read_log
 
     out = Path(args.out)
     _check_out(out)
@@ -408,7 +408,7 @@ def cmd_fit_noise(args) -> None:
     cfg = config_mod.load(args.config)
     if cfg.filter.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    logs = [logs.read_log(p) for p in args.logs]
+    logs = [read_log(p) for p in args.logs]
     from tuning import noise as noise_mod
 
     t0 = time.perf_counter()
