@@ -23,11 +23,12 @@ paper: $(BIN)/.installed
 
 # The noise-fit and Monte-Carlo tests compile large programs: processes of their own keep
 # XLA's compiler within memory (it aborted when they shared one with the whole suite). They
-# run beside the rest of the suite (two lanes, one a core; their output is interleaved by
-# line). The test processes and the jaxslam processes they start share a persistent
-# compilation cache, one a lane (.pytest_cache/jax-compilation-cache*, see tests/conftest.py).
+# run after the rest of the suite: beside it (make -j2) both lanes took longer than the two
+# one after the other (measured on a clean clone, 2 cores). The test processes and the
+# jaxslam processes they start share a persistent compilation cache, one a lane
+# (.pytest_cache/jax-compilation-cache*, see tests/conftest.py).
 test: $(BIN)/.installed lint
-	@$(MAKE) --no-print-directory -j2 --output-sync=line test-suite test-mc-tuning
+	@$(MAKE) --no-print-directory test-suite test-mc-tuning
 
 test-suite: $(BIN)/.installed
 	$(BIN)/python -m pytest -q --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py

@@ -24,7 +24,6 @@ from jaxtyping import install_import_hook
 # The hook must be installed before anything imports the package.
 TYPECHECKED = (
     "jaxslam.association",
-    "jaxslam.contracts",
     "jaxslam.grid",
     "jaxslam.loop_closure",
     "jaxslam.metrics",

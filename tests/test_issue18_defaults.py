@@ -1,11 +1,12 @@
 """One set of defaults for the library and the command line (issue 18 item 6)."""
 
+import dataclasses
 import inspect
 
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import config, ekf, loop_closure, montecarlo
+from jaxslam import config, contracts, ekf, loop_closure, montecarlo
 
 # settings of the run config that the library has no default for (per-run capacities and grid)
 CLI_ONLY = {"filter": {"n_max", "m_max", "dt", "dtype", "initial_std"}}
@@ -63,9 +64,13 @@ def _library_defaults() -> dict[tuple[str, str], list]:
         "max_nodes": ("association", "max_nodes"),  # static keywords (issue 18 item 2)
         "nav_gate_streak": ("association", "nav_gate_streak"),
     }
+    for field in dataclasses.fields(contracts.FilterOptions):
+        if field.name in keyword_section:
+            add(*keyword_section[field.name], field.default, "FilterOptions field default")
     for fn in functions:
         for k, v in _keyword_defaults(fn).items():
-            if k in keyword_section:
+            # None: the keyword only overrides the options (whose defaults are checked above)
+            if k in keyword_section and v is not None:
                 add(*keyword_section[k], v, f"{fn.__name__}({k}=...)")
     return found
 
