@@ -92,6 +92,57 @@ class FilterError(RuntimeError):
 ASSOCIATION_METHODS = ("nn", "icnn", "jcbb", "known")
 JACOBIANS = ("standard", "fej")
 ANCHORS = ("first", "nearest")
+# The bias states, in the order they follow the pose in the state vector (when enabled).
+BIAS_STATES = ("gyro_bias", "compass_bias", "dvl_scale", "dvl_misalignment")
+
+
+@dataclasses.dataclass(frozen=True)
+class NavModel:
+    """Which bias states augment the navigation state (the config's ``"model"`` section).
+
+    The state vector is the pose ``[x, y, phi, vx, vy]``, then the enabled bias states in the
+    order of :data:`BIAS_STATES`, then the landmarks:
+
+    - ``gyro_bias`` ``b_w`` [rad/s]: the IMU's yaw rate is ``w - b_w`` in eq. (2);
+    - ``compass_bias`` ``b_c`` [rad]: the compass reads ``phi + b_c`` (eq. 4);
+    - ``dvl_scale`` ``s`` (unitless) and ``dvl_misalignment`` ``m`` [rad]: the DVL reads
+      ``(1 + s) R(m) [vx, vy]``.
+
+    Each is a random walk (its density a field of :class:`jaxslam.ekf.NoiseParams`;
+    ``dvl_misalignment`` is constant) with an initial standard deviation. All off (the
+    default) is the paper's eq. (2)-(4) model, bit for bit.
+    """
+
+    compass_bias: bool = False
+    dvl_scale: bool = False
+    gyro_bias: bool = False
+    dvl_misalignment: bool = False
+
+    def __post_init__(self):
+        for name in BIAS_STATES:
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"model.{name} must be true or false, got {getattr(self, name)!r}")
+
+    @property
+    def biases(self) -> tuple[str, ...]:
+        """The enabled bias states, in state order."""
+        return tuple(name for name in BIAS_STATES if getattr(self, name))
+
+    @property
+    def n_bias(self) -> int:
+        """The number of bias states."""
+        return len(self.biases)
+
+    @property
+    def nav_dim(self) -> int:
+        """Pose plus bias states: the index of the first landmark coordinate."""
+        return 5 + self.n_bias
+
+    def index(self, name: str) -> int:
+        """The state index of bias ``name`` (a ValueError if it is not enabled)."""
+        if name not in self.biases:
+            raise ValueError(f"bias state {name!r} is not enabled in this model {self.biases}")
+        return 5 + self.biases.index(name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +160,8 @@ class FilterOptions:
       loop; its thresholds are traced ``DetectorParams``); ``False``: monitor mode;
     - ``anchor``, ``buffer``: the detector's rule-4 anchor (``"first"``: the paper;
       ``"nearest"``) and the number of anchor positions kept per landmark;
+    - ``model``: the bias states of the navigation state (:class:`NavModel`; all off: the
+      paper's model);
     - ``checkpoint``: steps per ``jax.checkpoint`` segment of the scan (0: none), for reverse
       mode over long missions: the backward pass then keeps the belief at the segment
       boundaries and recomputes one segment at a time. The results do not depend on it.
@@ -125,6 +178,7 @@ class FilterOptions:
     anchor: str = _D["anchor"]
     buffer: int = _D["buffer"]
     checkpoint: int = 0
+    model: NavModel = NavModel()
 
     def __post_init__(self):
         for name, allowed in (
@@ -148,6 +202,8 @@ class FilterOptions:
             object.__setattr__(self, name, int(v))
         if not isinstance(self.loop_gate, bool):
             raise TypeError(f"loop_gate must be True or False, got {self.loop_gate!r}")
+        if not isinstance(self.model, NavModel):
+            raise TypeError(f"model must be a jaxslam.NavModel, got {self.model!r}")
 
     def replace(self, **changes) -> FilterOptions:
         """A copy with ``changes`` (checked like the constructor)."""
@@ -177,6 +233,11 @@ class StepInputs(NamedTuple):
     sonar_valid: Bool[Array, " M"]
     sonar_id: Int[Array, " M"]  # true identity, used only by association="known"; -1 unknown
     sonar_overflow: Int[Array, ""]  # returns of this step that did not fit into M slots
+    # A position fix (GPS at the surface, USBL) in the log's metric frame: the mean of
+    # fix_count fixes in the step, each with standard deviation fix_std [m] per axis.
+    fix: Float[Array, " 2"]
+    fix_std: Float[Array, ""]
+    fix_count: Int[Array, ""]
 
 
 class StepOutputs(NamedTuple):
@@ -201,6 +262,10 @@ class StepOutputs(NamedTuple):
     nis_dvl: Float[Array, ""]  # ... of the DVL reading (dof_dvl components)
     dof_compass: Int[Array, ""]
     dof_dvl: Int[Array, ""]
+    nis_fix: Float[Array, ""]  # NIS of the position fix fused (0 if none)
+    dof_fix: Int[Array, ""]
+    bias: Float[Array, " B"]  # the bias states of options.model (B = 0 when all are off)
+    bias_cov: Float[Array, "B B"]
     loglik: Float[Array, ""]  # innovation log-likelihood of this step's updates
     n_landmarks: Int[Array, ""]
     status: Int[Array, ""]
@@ -218,6 +283,9 @@ def step_inputs(
     sonar_valid=None,
     sonar_id=None,
     sonar_overflow=None,
+    fix=None,
+    fix_std=None,
+    fix_count=None,
     dtype=None,
 ) -> StepInputs:
     """The one constructor of :class:`StepInputs`, for one step or a leading time axis.
@@ -226,12 +294,14 @@ def step_inputs(
     readings default to none: a missing ``compass``/``dvl`` has count 0; a given one has count
     1 unless ``compass_count``/``dvl_count`` say otherwise. ``sonar`` (``(..., M, 2)`` range,
     bearing) defaults to no slots (``M = 0``); its ``sonar_valid`` to every slot, ``sonar_id``
-    to -1 (unknown) and ``sonar_overflow`` to 0. Floats are cast to ``dtype`` (default: that of
+    to -1 (unknown) and ``sonar_overflow`` to 0. A missing position ``fix`` (``(..., 2)``) has
+    count 0 and ``fix_std`` 1; a given one count 1 unless ``fix_count`` says otherwise. Floats are cast to ``dtype`` (default: that of
     ``dt`` if floating, else float64 for numpy and JAX's default for JAX inputs), counts and
     ids to int32, masks to bool. Numpy in, numpy out (the gridder works on the host); any JAX
     array (or tracer) among the inputs gives JAX arrays.
     """
     given = (dt, control, compass, compass_count, dvl, dvl_count, sonar, sonar_valid, sonar_id)
+    given = (*given, fix, fix_std, fix_count)
     xp = jax.numpy if any(isinstance(a, jax.Array) for a in given) else np
     dt = xp.asarray(dt)
     if dtype is None:
@@ -268,4 +338,7 @@ def step_inputs(
             else xp.asarray(sonar_id).astype(np.int32)
         ),
         sonar_overflow=ints(sonar_overflow, 0),
+        fix=floats(fix, (*lead, 2)),
+        fix_std=xp.ones(lead, dtype) if fix_std is None else xp.asarray(fix_std).astype(dtype),
+        fix_count=ints(fix_count, 0 if fix is None else 1),
     )

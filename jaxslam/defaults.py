@@ -31,6 +31,22 @@ NOISE = {  # standard deviations; process sigmas per sqrt(s); matches the simula
     "r_vel": [0.02, 0.02],
 }
 
+# The bias states' noise (used only where the config's "model" enables the state): initial
+# standard deviations and random-walk densities. Chosen for a generic AUV, not for the
+# simulator: a compass mounted within a few degrees (St Pere's fitted offset is 6.6 degrees
+# from the authors' mounting), a DVL scale within 2 %, a MEMS-class gyro bias.
+BIAS_NOISE = {
+    "gyro_bias_std": 0.005,  # [rad/s]
+    "gyro_bias_walk": 1e-4,  # [rad/s / sqrt(s)]
+    "compass_bias_std": 5 * _DEG,  # [rad]
+    "compass_bias_walk": 5e-4,  # [rad / sqrt(s)]
+    "dvl_scale_std": 0.02,  # [1]
+    "dvl_scale_walk": 1e-5,  # [1 / sqrt(s)]
+    "dvl_misalignment_std": 2 * _DEG,  # [rad] (constant)
+}
+
+MODEL = {"compass_bias": False, "dvl_scale": False, "gyro_bias": False, "dvl_misalignment": False}
+
 ASSOCIATION = {
     "method": "icnn",
     "gate_prob": 0.99,

@@ -45,6 +45,7 @@ from jaxslam.contracts import (
     StepOutputs,
 )
 from jaxslam.defaults import ASSOCIATION as _A
+from jaxslam.defaults import BIAS_NOISE as _BN
 from jaxslam.defaults import FILTER as _F
 from jaxslam.defaults import NOISE as _N
 
@@ -62,6 +63,15 @@ class NoiseParams(NamedTuple):
     r_bearing: Float[Array, ""]  # R^N [rad]
     r_heading: Float[Array, ""]  # R^L compass [rad]
     r_vel: Float[Array, " 2"]  # R^L DVL [m/s]
+    # The bias states' (FilterOptions.model; read only where enabled): initial standard
+    # deviations and random-walk densities (jaxslam.defaults.BIAS_NOISE).
+    gyro_bias_std: Float[Array, ""] = _BN["gyro_bias_std"]  # [rad/s]
+    gyro_bias_walk: Float[Array, ""] = _BN["gyro_bias_walk"]  # [rad/s / sqrt(s)]
+    compass_bias_std: Float[Array, ""] = _BN["compass_bias_std"]  # [rad]
+    compass_bias_walk: Float[Array, ""] = _BN["compass_bias_walk"]  # [rad / sqrt(s)]
+    dvl_scale_std: Float[Array, ""] = _BN["dvl_scale_std"]  # [1]
+    dvl_scale_walk: Float[Array, ""] = _BN["dvl_scale_walk"]  # [1 / sqrt(s)]
+    dvl_misalignment_std: Float[Array, ""] = _BN["dvl_misalignment_std"]  # [rad]
 
 
 class FilterParams(NamedTuple):
@@ -159,7 +169,7 @@ def default_noise(dtype=None) -> NoiseParams:
     """Noise levels matching the simulator's nominal sensors (see ``jaxslam.sim``); the values
     are :data:`jaxslam.defaults.NOISE`, as in the run config."""
     f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
-    return NoiseParams(**{k: f(v) for k, v in _N.items()})
+    return NoiseParams(**{k: f(v) for k, v in {**_N, **_BN}.items()})
 
 
 def default_params(dtype=None) -> FilterParams:
