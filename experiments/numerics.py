@@ -88,7 +88,7 @@ def chunk_inputs(
 
 def covariance_health(belief) -> dict:
     active = np.asarray(belief.active)
-    n = 5 + 2 * int(active.sum())  # slots fill in order here: the active block is leading
+    n = belief.nav_dim + 2 * int(active.sum())  # slots fill in order: the active block leads
     p = np.asarray(belief.cov, np.float64)[:n, :n]
     scale = float(np.abs(p).max())
     eig = np.linalg.eigvalsh(0.5 * (p + p.T))

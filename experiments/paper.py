@@ -140,7 +140,7 @@ class _LandmarkTrace(ekf.Observe):
     """Each step's outputs and the trace of each mapped landmark's covariance (NaN: none)."""
 
     def hook(self, acc, prior, inputs, belief, out, extra):
-        d = jnp.diagonal(belief.cov)[ekf.models.POSE_DIM :].reshape(-1, 2).sum(-1)
+        d = jnp.diagonal(belief.cov)[belief.nav_dim :].reshape(-1, 2).sum(-1)
         return acc, (out, jnp.where(belief.active, d, jnp.nan))
 
 

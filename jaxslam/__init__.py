@@ -3,10 +3,10 @@
 The public API (see README.md):
 
 - models: :mod:`jaxslam.models` (eqs. 2-4 of the paper and the inverse sonar model)
-- filter: :func:`init_belief`, :func:`predict`, :func:`update_nav`, :func:`step`,
-  :func:`run_filter`, pytrees :class:`Belief`, :class:`StepInputs`, :class:`StepOutputs`,
-  :class:`FilterParams`, :class:`NoiseParams`, the static settings :class:`FilterOptions`,
-  status bits :class:`RESULTS`
+- filter: :func:`init_belief`, :func:`predict`, :func:`update_nav`, :func:`update_fix`,
+  :func:`step`, :func:`run_filter`, pytrees :class:`Belief`, :class:`StepInputs`,
+  :class:`StepOutputs`, :class:`FilterParams`, :class:`NoiseParams`, the static settings
+  :class:`FilterOptions` (its bias states: :class:`NavModel`), status bits :class:`RESULTS`
 - association: :mod:`jaxslam.association` (gating, NN, ICNN, JCBB)
 - loop closure: :mod:`jaxslam.loop_closure` (the five rules, hard and smooth, event scoring);
   :func:`gated_step` runs the filter with the detector in gate mode
@@ -29,6 +29,7 @@ _FROM_FILTER = (
     "Counters",
     "FilterOptions",
     "FilterParams",
+    "NavModel",
     "NoiseParams",
     "StepInputs",
     "StepOutputs",
@@ -40,6 +41,7 @@ _FROM_FILTER = (
     "predict",
     "run_filter",
     "step",
+    "update_fix",
     "update_nav",
     "update_sonar",
 )

@@ -98,10 +98,21 @@ def chi2_even_quantiles(prob: Float[ArrayLike, ""], k_max: int) -> Float[Array, 
     return jnp.concatenate([jnp.zeros(1, dtype), x])
 
 
+def landmark_offset(n: int, n_max: int) -> int:
+    """The index of the first landmark coordinate in a state of ``n`` entries with ``n_max``
+    landmark slots: the navigation block's size (the pose, then any bias states)."""
+    offset = n - 2 * n_max
+    if offset < models.POSE_DIM:
+        raise ValueError(f"a state of {n} entries cannot hold a pose and {n_max} landmarks")
+    return offset
+
+
 def landmark_blocks(cov: Float[ArrayLike, "n n"], n_max: int):
-    """Pose-landmark cross blocks (N, 3, 2) and landmark diagonal blocks (N, 2, 2) of ``cov``."""
-    p_pl = cov[0:3, models.POSE_DIM :].reshape(3, n_max, 2).transpose(1, 0, 2)
-    idx = models.POSE_DIM + 2 * jnp.arange(n_max)[:, None] + jnp.arange(2)[None, :]
+    """Pose-landmark cross blocks (N, 3, 2) and landmark diagonal blocks (N, 2, 2) of ``cov``
+    (the landmarks after the navigation block, see :func:`landmark_offset`)."""
+    offset = landmark_offset(jnp.shape(cov)[-1], n_max)
+    p_pl = cov[0:3, offset:].reshape(3, n_max, 2).transpose(1, 0, 2)
+    idx = offset + 2 * jnp.arange(n_max)[:, None] + jnp.arange(2)[None, :]
     p_ll = cov[idx[:, :, None], idx[:, None, :]]
     return p_pl, p_ll
 
@@ -122,7 +133,7 @@ def gate(
     """
     n_max = active.shape[0]
     pose3 = mean[0:3]
-    landmarks = mean[models.POSE_DIM :].reshape(n_max, 2)
+    landmarks = mean[landmark_offset(jnp.shape(mean)[-1], n_max) :].reshape(n_max, 2)
     predicted = jax.vmap(models.sonar, (None, 0))(pose3, landmarks)
     jac_pose, jac_lm = (pose3, landmarks) if linearize_at is None else linearize_at
     h_pose, h_lm = jax.vmap(models.sonar_jacobians, (None, 0))(jac_pose, jac_lm)
@@ -232,7 +243,8 @@ def _jcbb_search(gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, 
     # S_ab = H_a P H_b' with H = [H_pose | H_landmark] touching 3 pose and 2 landmark columns.
     c = m * k
     flat = cand.reshape(c)
-    lm_cols = (models.POSE_DIM + 2 * flat[:, None] + jnp.arange(2)[None, :]).reshape(2 * c)
+    offset = landmark_offset(jnp.shape(cov)[-1], n_max)
+    lm_cols = (offset + 2 * flat[:, None] + jnp.arange(2)[None, :]).reshape(2 * c)
     hp, hl = gating.h_pose[flat], gating.h_landmark[flat]  # (C, 2, 3), (C, 2, 2)
     p_pp = cov[0:3, 0:3]
     p_pl = cov[0:3, lm_cols].reshape(3, c, 2)

@@ -295,10 +295,11 @@ def step_inputs(
     1 unless ``compass_count``/``dvl_count`` say otherwise. ``sonar`` (``(..., M, 2)`` range,
     bearing) defaults to no slots (``M = 0``); its ``sonar_valid`` to every slot, ``sonar_id``
     to -1 (unknown) and ``sonar_overflow`` to 0. A missing position ``fix`` (``(..., 2)``) has
-    count 0 and ``fix_std`` 1; a given one count 1 unless ``fix_count`` says otherwise. Floats are cast to ``dtype`` (default: that of
-    ``dt`` if floating, else float64 for numpy and JAX's default for JAX inputs), counts and
-    ids to int32, masks to bool. Numpy in, numpy out (the gridder works on the host); any JAX
-    array (or tracer) among the inputs gives JAX arrays.
+    count 0 and ``fix_std`` 1; a given one count 1 unless ``fix_count`` says otherwise. Floats
+    are cast to ``dtype`` (default: that of ``dt`` if floating, else float64 for numpy and
+    JAX's default for JAX inputs), counts and ids to int32, masks to bool. Numpy in, numpy out
+    (the gridder works on the host); any JAX array (or tracer) among the inputs gives JAX
+    arrays.
     """
     given = (dt, control, compass, compass_count, dvl, dvl_count, sonar, sonar_valid, sonar_id)
     given = (*given, fix, fix_std, fix_count)

@@ -1,12 +1,15 @@
 """Functional EKF-SLAM: pure step kernels and one ``lax.scan`` driver (:func:`run_filter`).
 
-Belief layout: ``mean = [x, y, phi, vx, vy, m1x, m1y, ..., mNx, mNy]`` of fixed capacity
-``n = 5 + 2 * N_max``, with an ``active`` mask over landmark slots. Rows and columns of inactive
-slots are kept exactly zero, which is what lets every update skip them at no extra cost.
+Belief layout: ``mean = [x, y, phi, vx, vy, b..., m1x, m1y, ..., mNx, mNy]``: the pose, the
+bias states that ``FilterOptions.model`` enables (:class:`jaxslam.contracts.NavModel`, in the
+order of ``BIAS_STATES``; none by default: the paper's model), together the navigation block of
+``nav_dim = 5 + n_bias`` entries, then the landmark slots, of fixed capacity
+``n = nav_dim + 2 * N_max``, with an ``active`` mask over landmark slots. Rows and columns of
+inactive slots are kept exactly zero, which is what lets every update skip them at no extra cost.
 
-Costs: :func:`predict` is O(n) (pose block and pose-map cross-covariances only); the
-navigation and sonar updates are O(n^2) (thin, sparse Jacobians; one write of P per update);
-landmark initialisation is O(n).
+Costs: :func:`predict` is O(n) (navigation block and its cross-covariances with the map only);
+the navigation, position-fix and sonar updates are O(n^2) (thin, sparse Jacobians; one write of
+P per update); landmark initialisation is O(n).
 
 Typical use::
 
@@ -41,6 +44,7 @@ from jaxslam.contracts import (
     Assoc,
     FilterError,
     FilterOptions,
+    NavModel,
     StepInputs,
     StepOutputs,
 )
@@ -110,7 +114,7 @@ class Counters(NamedTuple):
     fused: Int[Array, ""]
     new: Int[Array, ""]
     rejected: Int[Array, ""]
-    invalid: Int[Array, ""]  # non-finite readings skipped (sonar, compass, DVL)
+    invalid: Int[Array, ""]  # non-finite readings skipped (sonar, compass, DVL, fixes)
     landmark_overflow: Int[Array, ""]
     return_overflow: Int[Array, ""]
     failed_updates: Int[Array, ""]
@@ -120,8 +124,9 @@ class Counters(NamedTuple):
 
 
 class Belief(NamedTuple):
-    """The filter's state: mean and covariance of pose and landmark slots, the slots' masks,
-    ids and first sightings, its counters and status bits (see the module docstring)."""
+    """The filter's state: mean and covariance of the navigation block (pose and bias states)
+    and the landmark slots, the slots' masks, ids and first sightings, its counters and status
+    bits (see the module docstring)."""
 
     mean: Float[Array, " n"]
     cov: Float[Array, "n n"]
@@ -146,14 +151,25 @@ class Belief(NamedTuple):
         return self.active.shape[-1]
 
     @property
+    def nav_dim(self) -> int:
+        """The size of the navigation block (pose and bias states): the index of the first
+        landmark coordinate (static, from the shapes)."""
+        return self.mean.shape[-1] - 2 * self.n_max
+
+    @property
     def pose(self) -> Float[Array, " 5"]:
         """The vehicle's state ``[x, y, phi, vx, vy]``."""
         return self.mean[..., : models.POSE_DIM]
 
     @property
+    def bias(self) -> Float[Array, " B"]:
+        """The bias states (in the order of the model's ``biases``; empty when none)."""
+        return self.mean[..., models.POSE_DIM : self.nav_dim]
+
+    @property
     def landmarks(self) -> Float[Array, "N 2"]:
         """The landmark slots' positions (inactive slots are zero)."""
-        return self.mean[..., models.POSE_DIM :].reshape(*self.mean.shape[:-1], self.n_max, 2)
+        return self.mean[..., self.nav_dim :].reshape(*self.mean.shape[:-1], self.n_max, 2)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -185,18 +201,50 @@ def default_params(dtype=None) -> FilterParams:
     )
 
 
+PAPER_MODEL = NavModel()  # no bias states: the paper's eqs. (2)-(4)
+
+# NoiseParams fields of each bias state: (initial standard deviation, random-walk density or
+# None for a constant)
+BIAS_NOISE_FIELDS = {
+    "gyro_bias": ("gyro_bias_std", "gyro_bias_walk"),
+    "compass_bias": ("compass_bias_std", "compass_bias_walk"),
+    "dvl_scale": ("dvl_scale_std", "dvl_scale_walk"),
+    "dvl_misalignment": ("dvl_misalignment_std", None),
+}
+
+
+def bias_noise(noise: NoiseParams, model: NavModel, dtype) -> tuple[Array, Array]:
+    """The initial standard deviations and random-walk densities of ``model``'s bias states
+    (``(B,)`` each, in state order; a constant state's density is 0)."""
+
+    def value(field):
+        return jnp.zeros((), dtype) if field is None else jnp.asarray(getattr(noise, field), dtype)
+
+    std = [value(BIAS_NOISE_FIELDS[b][0]) for b in model.biases]
+    walk = [value(BIAS_NOISE_FIELDS[b][1]) for b in model.biases]
+    return jnp.stack(std) if std else jnp.zeros(0, dtype), (
+        jnp.stack(walk) if walk else jnp.zeros(0, dtype)
+    )
+
+
 def init_belief(
     initial_pose: Float[Array, " 5"],
     initial_std: Float[Array, " 5"],
     n_max: int,
     dtype=None,
+    *,
+    model: NavModel = PAPER_MODEL,
+    noise: NoiseParams | None = None,
 ) -> Belief:
     """A belief with no landmarks. ``initial_pose`` is ``[x, y, phi, vx, vy]`` (or the first 3).
 
     The belief is floating: ``dtype``, else that of ``initial_pose`` when it is floating, else
     JAX's default float (Python ints give a float belief). ``n_max`` (landmark slots) is a
-    positive Python int. One belief only: map over a batch of initial states with
-    ``jax.vmap``."""
+    positive Python int. ``model`` (a :class:`NavModel`, the run's ``FilterOptions.model``)
+    adds its bias states after the pose, each with mean 0 and the initial standard deviation
+    of ``noise`` (its ``*_std`` fields; default :func:`default_noise`), uncorrelated with the
+    pose: traced values, so a gradient reaches them. One belief only: map over a batch of
+    initial states with ``jax.vmap``."""
     if isinstance(n_max, bool) or not isinstance(n_max, int | np.integer):
         raise TypeError(f"n_max must be a positive int (landmark slots), got {n_max!r}")
     if n_max < 1:
@@ -215,9 +263,18 @@ def init_belief(
         pose = jnp.concatenate([pose, jnp.zeros(2, dtype)])
     if std.shape == (3,):
         std = jnp.concatenate([std, jnp.zeros(2, dtype)])
-    n = models.POSE_DIM + 2 * n_max
+    if not isinstance(model, NavModel):
+        raise TypeError(f"model must be a jaxslam.NavModel, got {model!r}")
+    nav_dim = model.nav_dim
+    n = nav_dim + 2 * n_max
     mean = jnp.zeros(n, dtype).at[:5].set(pose)
     cov = jnp.zeros((n, n), dtype).at[:5, :5].set(jnp.diag(std * std))
+    if model.n_bias:
+        if noise is None:
+            noise = default_noise(dtype)
+        _check_type("noise", noise, NoiseParams)
+        bias_std, _ = bias_noise(noise, model, dtype)
+        cov = cov.at[5:nav_dim, 5:nav_dim].set(jnp.diag(bias_std * bias_std))
     zero = jnp.zeros((), jnp.int32)
     return Belief(
         mean=mean,
@@ -245,6 +302,20 @@ def _wrap_heading(mean: Array) -> Array:
     return mean.at[2].set(models.wrap_angle(mean[2]))
 
 
+def _nav_dim(belief: Belief, model: NavModel) -> int:
+    """The belief's navigation block size, checked against ``model`` (static shapes)."""
+    if not isinstance(model, NavModel):
+        raise TypeError(f"model must be a jaxslam.NavModel, got {model!r}")
+    nd = belief.nav_dim
+    if nd != model.nav_dim:
+        raise ValueError(
+            f"the belief's navigation block has {nd} entries but the model "
+            f"{model.biases or '(no bias states)'} has {model.nav_dim}: build the belief with "
+            "init_belief(..., model=options.model)"
+        )
+    return nd
+
+
 def predict(
     noise: NoiseParams,
     belief: Belief,
@@ -252,32 +323,45 @@ def predict(
     dt: Array,
     *,
     jacobians: str = _F["jacobians"],
+    model: NavModel = PAPER_MODEL,
 ) -> Belief:
-    """Eq. (2): propagate the pose; touches the pose block and pose-map cross-covariances only.
+    """Eq. (2): propagate the navigation block (the pose, and the bias states of ``model``:
+    the gyro bias corrects the yaw rate, every bias is a random walk, see
+    :func:`jaxslam.models.nav_motion`); touches the navigation block and its
+    cross-covariances with the map only.
 
     ``jacobians="fej"`` takes the heading column of the position rows from the first
     estimates, ``J (p(k+1|k) - p(k|k-1))`` with J the 90-degree rotation, instead of
     ``J (p(k+1|k) - p(k|k))``: so the products of the Jacobians keep the direction of a
     global rotation unobservable, as it is (Huang, Mourikis and Roumeliotis 2008).
     """
-    pose = belief.mean[:5]
-    f = models.motion_jacobian(pose, control, dt)
-    new_pose = models.motion(pose, control, dt)
+    nd = _nav_dim(belief, model)
+    if model.n_bias:
+        nav = belief.mean[:nd]
+        f = models.nav_motion_jacobian(nav, control, dt, model)
+        new_nav = models.nav_motion(nav, control, dt, model)
+        new_pose = new_nav[:5]
+        _, walk = bias_noise(noise, model, belief.mean.dtype)
+    else:  # the paper's model: today's program
+        pose = belief.mean[:5]
+        f = models.motion_jacobian(pose, control, dt)
+        new_pose = new_nav = models.motion(pose, control, dt)
+        walk = None
     if jacobians == "fej":
         d = new_pose[0:2] - belief.prior_pose[0:2]
         fej_col = jnp.stack([-d[1], d[0]])
         # a padding step (dt = 0) stays the identity
         f = f.at[0:2, 2].set(jnp.where(dt > 0, fej_col, f[0:2, 2]))
-    q = models.process_noise_cov(noise.q_xy, noise.q_phi, noise.q_v, dt)
+    q = models.process_noise_cov(noise.q_xy, noise.q_phi, noise.q_v, dt, walk)
     cov = belief.cov
-    p_pp = f @ cov[:5, :5] @ f.T + q
-    p_pm = f @ cov[:5, 5:]
-    # The 5 pose rows in one write, then the pose columns below them: XLA keeps both in place
+    p_pp = f @ cov[:nd, :nd] @ f.T + q
+    p_pm = f @ cov[:nd, nd:]
+    # The nav rows in one write, then the nav columns below them: XLA keeps both in place
     # (O(n)). Writing the [:5, :5], [:5, 5:] and [5:, :5] blocks separately made it copy P
     # several times a step (measured 300 us against 6 us at n = 517).
     rows = jnp.concatenate([0.5 * (p_pp + p_pp.T), p_pm], axis=1)
-    cov = cov.at[:5, :].set(rows).at[5:, :5].set(p_pm.T)
-    mean = _wrap_heading(belief.mean.at[:5].set(new_pose))
+    cov = cov.at[:nd, :].set(rows).at[nd:, :nd].set(p_pm.T)
+    mean = _wrap_heading(belief.mean.at[:nd].set(new_nav))
     # padding steps (dt = 0) keep the last real prediction as the first estimate
     prior = jnp.where(dt > 0, mean[:5], belief.prior_pose)
     return belief._replace(mean=mean, cov=cov, t=belief.t + dt, prior_pose=prior)
@@ -398,8 +482,9 @@ def chi2_quantile_1_2(prob: Array, dof: Array) -> Array:
 def _nav_gate(cov_nav, r_diag, innovation, mask, prob):
     """Marginal NIS of the compass row and of the DVL rows, and which rows pass the gate.
 
-    H of eq. (4) selects ``[phi, vx, vy]``, so S is the 3 x 3 block of P plus R: each sensor's
-    NIS is a scalar or 2 x 2 solve. Absent rows are neutralised (unit S, zero innovation).
+    ``cov_nav`` is H P H' of eq. (4): with the paper's model H selects ``[phi, vx, vy]`` and it
+    is the 3 x 3 block of P; S adds R, and each sensor's NIS is a scalar or 2 x 2 solve.
+    Absent rows are neutralised (unit S, zero innovation).
     """
     s = cov_nav + jnp.diag(r_diag)
     nu = jnp.where(mask, innovation, 0.0)
@@ -425,10 +510,14 @@ def update_nav(
     dvl_count: Array,
     gate_prob: Array | float = 1.0,
     gate_streak: Array | int = 5,
+    model: NavModel = PAPER_MODEL,
 ) -> tuple[Belief, Array, Array, Array, Array]:
     """Eq. (4) with whatever parts are present and pass the outlier gate (``gate_prob`` and
     ``gate_streak``, see :class:`FilterParams`); returns (belief, nis, dof, loglik,
-    per-sensor (nis_compass, nis_dvl, dof_compass, dof_dvl) of the readings fused)."""
+    per-sensor (nis_compass, nis_dvl, dof_compass, dof_dvl) of the readings fused). With bias
+    states in ``model`` the readings are :func:`jaxslam.models.nav_measurement` of the
+    navigation block, H its Jacobian (``jax.jacfwd``, dense over the block)."""
+    nd = _nav_dim(belief, model)
     z = jnp.concatenate([compass[None], dvl])
     present = jnp.stack([compass_count > 0, dvl_count > 0, dvl_count > 0])
     finite = jnp.isfinite(z)
@@ -438,8 +527,19 @@ def update_nav(
     r = jnp.concatenate([noise.r_heading[None], noise.r_vel])
     r_diag = r * r / counts
     z = jnp.where(mask, z, 0.0)
-    innovation = models.nav_residual(z, models.nav(belief.mean[:5]))
-    passes, nis_c, nis_v = _nav_gate(belief.cov[2:5, 2:5], r_diag, innovation, mask, gate_prob)
+    if model.n_bias:
+        nav = belief.mean[:nd]
+        h = models.nav_measurement_jacobian(nav, model)  # (3, nav_dim)
+        innovation = models.nav_residual(z, models.nav_measurement(nav, model))
+        cov_nav = h @ belief.cov[:nd, :nd] @ h.T
+        h_idx = jnp.broadcast_to(jnp.arange(nd)[None, :], (3, nd))
+        h_val = h.astype(z.dtype)
+    else:  # the paper's model: H selects [phi, vx, vy]
+        innovation = models.nav_residual(z, models.nav(belief.mean[:5]))
+        cov_nav = belief.cov[2:5, 2:5]
+        h_idx = jnp.arange(2, 5)[:, None]
+        h_val = jnp.ones((3, 1), z.dtype)
+    passes, nis_c, nis_v = _nav_gate(cov_nav, r_diag, innovation, mask, gate_prob)
     # a sensor whose last gate_streak readings all failed is taken until one passes again
     taken = passes | (belief.nav_streak >= gate_streak)
     keep = mask & jnp.stack([taken[0], taken[1], taken[1]])
@@ -448,8 +548,6 @@ def update_nav(
     streak = jnp.where(seen, jnp.where(passes, 0, belief.nav_streak + 1), belief.nav_streak)
     belief = belief._replace(nav_streak=streak.astype(jnp.int32))
     mask = keep
-    h_idx = jnp.arange(2, 5)[:, None]
-    h_val = jnp.ones((3, 1), z.dtype)
     any_rows = jnp.any(mask)
     upd = _maybe_update(any_rows, belief, h_val, h_idx, innovation, r_diag, mask)
     belief, nis, logdet, applied = _apply(belief, upd, any_rows)
@@ -468,6 +566,32 @@ def update_nav(
     return belief, nis, dof, loglik, per_sensor
 
 
+def update_fix(
+    belief: Belief, fix: Array, fix_std: Array, fix_count: Array
+) -> tuple[Belief, Array, Array, Array]:
+    """A position fix (GPS at the surface, USBL): ``z = [x, y] + v``, ``R = fix_std**2 /
+    fix_count * I`` (the mean of ``fix_count`` fixes), in steps with ``fix_count > 0``; a
+    non-finite fix or standard deviation, or one not above 0, is skipped and counted in
+    ``counts.invalid``. Returns (belief, nis, dof, loglik) of the fix fused (zeros if none)."""
+    present = fix_count > 0
+    usable = jnp.all(jnp.isfinite(fix)) & jnp.isfinite(fix_std) & (fix_std > 0)
+    mask = jnp.broadcast_to(present & usable, (2,))
+    invalid = (present & ~usable).astype(jnp.int32)
+    n = jnp.maximum(fix_count, 1).astype(belief.mean.dtype)
+    std = jnp.where(usable, fix_std, 1.0)
+    r_diag = jnp.broadcast_to(std * std / n, (2,))
+    innovation = jnp.where(mask, fix, 0.0) - belief.mean[0:2]
+    h_idx = jnp.arange(2)[:, None]
+    h_val = jnp.ones((2, 1), belief.mean.dtype)
+    any_rows = mask[0]
+    upd = _maybe_update(any_rows, belief, h_val, h_idx, innovation, r_diag, mask)
+    belief, nis, logdet, applied = _apply(belief, upd, any_rows)
+    c = belief.counts
+    belief = belief._replace(counts=c._replace(invalid=c.invalid + invalid))
+    dof = jnp.where(applied, 2, 0).astype(jnp.int32)
+    return belief, nis, dof, jnp.where(applied, _gaussian_loglik(nis, logdet, dof), 0.0)
+
+
 def update_sonar(
     noise: NoiseParams, belief: Belief, gating, slot: Array, fuse: Array, z: Array
 ) -> tuple[Belief, Array, Array, Array]:
@@ -477,7 +601,7 @@ def update_sonar(
     h_pose = gating.h_pose[s]  # (M, 2, 3)
     h_lm = gating.h_landmark[s]  # (M, 2, 2)
     h_val = jnp.concatenate([h_pose, h_lm], axis=2).reshape(2 * m, 5)
-    lm_cols = models.POSE_DIM + 2 * s[:, None] + jnp.arange(2)[None, :]  # (M, 2)
+    lm_cols = belief.nav_dim + 2 * s[:, None] + jnp.arange(2)[None, :]  # (M, 2)
     cols = jnp.concatenate([jnp.broadcast_to(jnp.arange(3)[None, :], (m, 3)), lm_cols], axis=1)
     h_idx = jnp.repeat(cols, 2, axis=0)  # same columns for the range and the bearing row
     innovation = gating.innovation[jnp.arange(m), s].reshape(2 * m)
@@ -495,10 +619,11 @@ def add_landmarks(
 ) -> tuple[Belief, Array, Array, Array]:
     """Initialise a landmark for every return flagged ``new`` (inverse sonar model).
 
-    New landmarks take the lowest free slots in return order. Cross-covariances with the pose,
-    the map and the other landmarks started in the same step are ``Gx P[xy phi, :]``; the own
-    block adds ``Gz R Gz'``. Returns (belief, slot per return or -1, overflow mask, mask of
-    returns whose initialisation was not finite and was skipped).
+    New landmarks take the lowest free slots in return order. Cross-covariances with the
+    navigation block (pose and bias states), the map and the other landmarks started in the
+    same step are ``Gx P[xy phi, :]``; the own block adds ``Gz R Gz'``. Returns (belief, slot
+    per return or -1, overflow mask, mask of returns whose initialisation was not finite and
+    was skipped).
     """
     m = z.shape[0]
     n_max = belief.n_max
@@ -526,7 +651,7 @@ def add_landmarks(
     placed = new & ~overflow
     slot = jnp.where(placed, slot, n_max)  # n_max = out of range: scatters drop it
     rows = jnp.where(
-        placed[:, None], models.POSE_DIM + 2 * slot[:, None] + jnp.arange(2)[None, :], n
+        placed[:, None], belief.nav_dim + 2 * slot[:, None] + jnp.arange(2)[None, :], n
     ).reshape(2 * m)
     block = block + jnp.eye(m, dtype=z.dtype)[:, None, :, None] * own[:, :, None, :]
     block = block.reshape(2 * m, 2 * m)
@@ -579,7 +704,7 @@ def remove_tentative(belief: Belief, window: Float[Array, ""]) -> tuple[Belief, 
     )
 
     def drop(b: Belief) -> Belief:
-        keep = jnp.concatenate([jnp.ones(models.POSE_DIM, bool), jnp.repeat(~stale, 2)])
+        keep = jnp.concatenate([jnp.ones(b.nav_dim, bool), jnp.repeat(~stale, 2)])
         return b._replace(
             mean=jnp.where(keep, b.mean, 0.0),
             cov=jnp.where(keep[:, None] & keep[None, :], b.cov, 0.0),
@@ -618,7 +743,8 @@ def step(
     max_nodes: int | None = None,
     nav_gate_streak: int | None = None,
 ) -> tuple[Belief, StepOutputs]:
-    """One grid step: predict, compass/DVL update, associate, joint sonar update, new landmarks.
+    """One grid step: predict, compass/DVL update, position fix, associate, joint sonar update,
+    new landmarks.
 
     ``options`` (:class:`FilterOptions`; the keywords replace its fields) selects the
     association method, the ``jacobians``: ``"standard"`` (EKF, at the current estimate) or
@@ -687,7 +813,9 @@ def _step(params, belief, inputs, options: FilterOptions, loop):
         return belief, _drop_sonar_slots(out), state
     noise = params.noise
     jacobians = options.jacobians
-    belief = predict(noise, belief, inputs.control, inputs.dt, jacobians=jacobians)
+    model = options.model
+    nd = _nav_dim(belief, model)
+    belief = predict(noise, belief, inputs.control, inputs.dt, jacobians=jacobians, model=model)
     belief, nis_nav, dof_nav, ll_nav, per_sensor = update_nav(
         noise,
         belief,
@@ -697,6 +825,10 @@ def _step(params, belief, inputs, options: FilterOptions, loop):
         inputs.dvl_count,
         params.nav_gate_prob,
         options.nav_gate_streak,
+        model,
+    )
+    belief, nis_fix, dof_fix, ll_fix = update_fix(
+        belief, inputs.fix, inputs.fix_std, inputs.fix_count
     )
     detect_xy = belief.mean[0:2]
     z = inputs.sonar
@@ -785,7 +917,11 @@ def _step(params, belief, inputs, options: FilterOptions, loop):
         nis_dvl=per_sensor[1],
         dof_compass=per_sensor[2],
         dof_dvl=per_sensor[3],
-        loglik=ll_nav + ll_sonar,
+        nis_fix=nis_fix,
+        dof_fix=dof_fix,
+        bias=belief.mean[5:nd],
+        bias_cov=belief.cov[5:nd, 5:nd],
+        loglik=ll_nav + ll_fix + ll_sonar,
         n_landmarks=jnp.sum(belief.active).astype(jnp.int32),
         status=belief.status,
     )
@@ -825,6 +961,7 @@ _NOISE_SHAPES = {
     "r_bearing": (),
     "r_heading": (),
     "r_vel": (2,),
+    **{name: () for name in NoiseParams._fields[7:]},  # the bias states' (scalars)
 }
 # Probabilities of FilterParams: (name, whether 1 is allowed)
 _PROBABILITIES = (("gate_prob", False), ("new_landmark_prob", False), ("nav_gate_prob", True))
@@ -840,6 +977,9 @@ _INPUT_KINDS = {
     "sonar_valid": "b",
     "sonar_id": "i",
     "sonar_overflow": "i",
+    "fix": "f",
+    "fix_std": "f",
+    "fix_count": "i",
 }
 _BELIEF_KINDS = {
     "mean": "f",
@@ -926,7 +1066,7 @@ def _drop_sonar_slots(out: StepOutputs) -> StepOutputs:
     )
 
 
-def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
+def _check_shapes(belief: Belief, inputs: StepInputs, model: NavModel = PAPER_MODEL) -> None:
     mean_shape = jnp.shape(belief.mean)
     if len(mean_shape) != 1:
         raise ValueError(
@@ -939,7 +1079,13 @@ def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
             f"belief0 has {max(n_max, 0)} landmark slots (active {jnp.shape(belief.active)}); "
             "init_belief(..., n_max) needs n_max >= 1"
         )
-    n = models.POSE_DIM + 2 * n_max
+    n = model.nav_dim + 2 * n_max
+    if mean_shape[0] != n and mean_shape[0] - 2 * n_max >= models.POSE_DIM:
+        raise ValueError(
+            f"belief0 has a navigation block of {mean_shape[0] - 2 * n_max} entries but "
+            f"options.model {model.biases or '(no bias states)'} has {model.nav_dim}: build "
+            "it with init_belief(..., model=options.model)"
+        )
     expect_belief = {
         "mean": (n,),
         "cov": (n, n),
@@ -984,6 +1130,9 @@ def _check_shapes(belief: Belief, inputs: StepInputs) -> None:
         "sonar_valid": t + m,
         "sonar_id": t + m,
         "sonar_overflow": t,
+        "fix": t + (2,),
+        "fix_std": t,
+        "fix_count": t,
     }
     for name, shape in expect.items():
         got = jnp.shape(getattr(inputs, name))
@@ -1201,7 +1350,7 @@ def run_filter(
     belief0 = _cast_fields(belief0, _BELIEF_KINDS, dtype, "belief0")
     inputs = _cast_fields(inputs, _INPUT_KINDS, dtype, "inputs")
     params = _as_dtype(params, dtype)
-    _check_shapes(belief0, inputs)
+    _check_shapes(belief0, inputs, options.model)
     _check_params(params)
     if options.loop_gate and detector is None:
         detector = loop_closure.default_detector(dtype)

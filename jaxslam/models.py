@@ -1,13 +1,17 @@
-"""The paper's AUV models: motion (eq. 2), sonar (eq. 3), compass + DVL (eq. 4).
+"""The paper's AUV models: motion (eq. 2), sonar (eq. 3), compass + DVL (eq. 4), and their
+augmentation by bias states (:class:`jaxslam.contracts.NavModel`).
 
 Pure functions of single (unbatched) arrays; vmap them for batches. Jacobians come from
-``jax.jacfwd`` (see :func:`motion_jacobian`, :func:`sonar_jacobians`,
-:func:`inverse_sonar_jacobians`).
+``jax.jacfwd`` (see :func:`motion_jacobian`, :func:`nav_motion_jacobian`,
+:func:`nav_measurement_jacobian`, :func:`sonar_jacobians`, :func:`inverse_sonar_jacobians`).
 
 Conventions: pose ``[x, y, phi, vx, vy]`` with ``(vx, vy)`` in the body frame and ``phi``
 counter-clockwise from the world x axis; controls ``[ax, ay, w]`` (body accelerations and yaw
 rate from the IMU); sonar ``[range, bearing]`` with bearing relative to the heading,
-counter-clockwise positive.
+counter-clockwise positive. The navigation block ``nav`` is the pose followed by the bias
+states a :class:`~jaxslam.contracts.NavModel` enables, in the order of
+:data:`~jaxslam.contracts.BIAS_STATES` (``model.nav_dim`` entries); with every bias off it is
+the pose and the functions below are the paper's.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
+
+from jaxslam.contracts import NavModel
 
 POSE_DIM = 5
 LANDMARK_DIM = 2
@@ -61,18 +67,46 @@ def motion_jacobian(pose: ArrayLike, control: ArrayLike, dt: ArrayLike) -> Float
     return jax.jacfwd(motion)(pose, control, dt)
 
 
+def nav_motion(
+    nav: Float[ArrayLike, " D"],
+    control: Float[ArrayLike, " 3"],
+    dt: Float[ArrayLike, ""],
+    model: NavModel,
+) -> Float[Array, " D"]:
+    """Eq. (2) on the navigation block: the pose moves with the IMU's yaw rate corrected by the
+    gyro bias, ``w - b_w`` (when ``model.gyro_bias``); the bias states are random walks, so
+    their mean stays (``model`` is static)."""
+    nav = jnp.asarray(nav)
+    control = jnp.asarray(control)
+    if model.gyro_bias:
+        control = control.at[2].add(-nav[model.index("gyro_bias")])
+    return jnp.concatenate([motion(nav[:POSE_DIM], control, dt), nav[POSE_DIM:]])
+
+
+def nav_motion_jacobian(
+    nav: ArrayLike, control: ArrayLike, dt: ArrayLike, model: NavModel
+) -> Float[Array, "D D"]:
+    """d nav_motion / d nav (``model`` static)."""
+    return jax.jacfwd(nav_motion)(nav, control, dt, model)
+
+
 def process_noise_cov(
     q_xy: Float[ArrayLike, " 2"],
     q_phi: Float[ArrayLike, ""],
     q_v: Float[ArrayLike, " 2"],
     dt: ArrayLike,
+    walk: Float[ArrayLike, " B"] | None = None,
 ) -> Float[Array, " ..."]:
-    """Q = blockdiag(Q^N, Q^L) for one step of ``dt`` seconds.
+    """Q = blockdiag(Q^N, Q^L) for one step of ``dt`` seconds, followed by the bias states'
+    random-walk densities ``walk`` (one per bias state, 0 for a constant one) when given.
 
     The sigmas are densities per sqrt(second), so the per-step covariance of eq. (2) is
     ``sigma**2 * dt`` and a setting means the same thing on any time grid.
     """
-    sig = jnp.concatenate([q_xy, q_phi[None], q_v])
+    parts = [q_xy, q_phi[None], q_v]
+    if walk is not None:
+        parts.append(jnp.asarray(walk, jnp.result_type(q_phi)).reshape(-1))
+    sig = jnp.concatenate(parts)
     return jnp.diag(sig * sig * dt)
 
 
@@ -107,6 +141,31 @@ def inverse_sonar_jacobians(
 def nav(pose: Float[ArrayLike, " 5"]) -> Float[Array, " 3"]:
     """Eq. (4): compass heading and DVL body velocities ``[phi, vx, vy]``."""
     return pose[2:5]
+
+
+def nav_measurement(nav: Float[ArrayLike, " D"], model: NavModel) -> Float[Array, " 3"]:
+    """Eq. (4) with the bias states of ``model`` (static): the compass reads ``phi + b_c``,
+    the DVL ``(1 + s) R(m) [vx, vy]`` (``R(m)`` the rotation by the misalignment ``m``); with
+    every bias off it is :func:`nav`."""
+    nav = jnp.asarray(nav)
+    heading = nav[2]
+    v = nav[3:5]
+    if model.compass_bias:
+        heading = heading + nav[model.index("compass_bias")]
+    if model.dvl_misalignment:
+        m = nav[model.index("dvl_misalignment")]
+        c, s = jnp.cos(m), jnp.sin(m)
+        v = jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1]])
+    if model.dvl_scale:
+        v = (1.0 + nav[model.index("dvl_scale")]) * v
+    if model.n_bias == 0:
+        return nav[2:5]
+    return jnp.concatenate([heading[None], v])
+
+
+def nav_measurement_jacobian(nav: ArrayLike, model: NavModel) -> Float[Array, "3 D"]:
+    """d nav_measurement / d nav (``model`` static)."""
+    return jax.jacfwd(nav_measurement)(nav, model)
 
 
 def nav_residual(

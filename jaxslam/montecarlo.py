@@ -201,13 +201,14 @@ def _one_mission(
     if initial_error:  # the filter starts from a draw of N(truth, diag(std^2))
         noise = jax.random.normal(jax.random.fold_in(key, 0x1E), (5,), dtype)
         pose0 = pose0 + std * noise
-    belief0 = ekf.init_belief(pose0, std, n_max, dtype)
+    model = dict(model=options.model, noise=params.noise)
+    belief0 = ekf.init_belief(pose0, std, n_max, dtype, **model)
     final, ys = _scored_run(
         params, belief0, inputs, mission.true_pose, options, detector, progress_every
     )
     nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
-    dr0 = ekf.init_belief(pose0, std, 1, dtype)
+    dr0 = ekf.init_belief(pose0, std, 1, dtype, **model)
     dr_options = options.replace(loop_gate=False)
     _, dr = _scored_run(params, dr0, ekf.no_sonar(inputs), mission.true_pose, dr_options)
     dr_sq = dr[5]

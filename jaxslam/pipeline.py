@@ -125,9 +125,11 @@ def simulate_and_filter(
     sim_config = cfg.sim if sim_config is None else sim_config
     missions = sim.simulate_batch(mission_keys(seed, indices), scenario, sim_config)
     std = jnp.asarray(cfg.filter.initial_std, dtype)
-    b0 = jax.vmap(lambda p: init_belief(p, std, n_max, dtype=dtype))(missions.initial_pose)
+    params, options = cfg.filter_params(dtype), cfg.options()
+    model = dict(model=options.model, noise=params.noise)
+    b0 = jax.vmap(lambda p: init_belief(p, std, n_max, dtype=dtype, **model))(missions.initial_pose)
     final, out = runner.run_batch(
-        cfg.filter_params(dtype), b0, missions.inputs, cfg.options(), batching.resolve(batch, n_max)
+        params, b0, missions.inputs, options, batching.resolve(batch, n_max)
     )
     return missions, final, out
 
@@ -199,16 +201,17 @@ def run_logs(
     )
     states = [initial_state(log, cfg) for log in logs]
 
+    params, options = cfg.filter_params(dtype), cfg.options()
+    model = dict(model=options.model, noise=params.noise)
+
     def beliefs(n_max):
-        b = [init_belief(*s, n_max=n_max, dtype=dtype) for s in states]
+        b = [init_belief(*s, n_max=n_max, dtype=dtype, **model) for s in states]
         return jax.tree.map(lambda *a: jnp.stack(a), *b)
 
-    params = cfg.filter_params(dtype)
     if progress is not None:
         progress.total = float(steps)
     start = time.perf_counter()
     mode = batching.resolve(batch, f.n_max)
-    options = cfg.options()
     final, out = runner.run_segments(
         params, beliefs(f.n_max), inputs, options, mode, segment, progress
     )
@@ -274,7 +277,7 @@ def detect_loops(result: LogResult, cfg: Config) -> Loops:
     offset = float(info.t[0]) - float(o.t[0]) if result.steps else 0.0  # filter t -> log t
     table["t"] = table["t"] + offset
     table["loop_start_t"] = table["loop_start_t"] + offset
-    landmarks = fin.mean[5:].reshape(-1, 2)
+    landmarks = fin.mean[fin.nav_dim :].reshape(-1, 2)
     loop_xy = landmarks[table["landmark"]].astype(float) if len(table["t"]) else None
     # map.csv and associations.csv name landmarks by their unique number, not their slot
     table["landmark"] = o.assoc_uid[table["step"], table["return_index"]]
@@ -375,8 +378,8 @@ def analyse(result: LogResult, cfg: Config) -> RunResult:
     pose_cov = np.concatenate([np.diag(std0 * std0)[None], o.pose_cov.astype(float)])
     dr_pose = np.concatenate([pose0[None], result.dead_reckoning.pose.astype(float)])
     active = np.flatnonzero(fin.active)
-    lm_xy = fin.mean[5:].reshape(-1, 2)[active].astype(float)
-    idx = 5 + 2 * active[:, None] + np.arange(2)[None, :]
+    lm_xy = fin.mean[fin.nav_dim :].reshape(-1, 2)[active].astype(float)
+    idx = fin.nav_dim + 2 * active[:, None] + np.arange(2)[None, :]
     lm_cov = fin.cov[idx[:, :, None], idx[:, None, :]].astype(float)
     observations = fin.obs_count[active].astype(int)
     lm_label = grid.original_ids(info, fin.label[active])

@@ -56,13 +56,14 @@ FLOOR_RATIO = 1e3  # no standard deviation is fitted below its start value / FLO
 
 
 def noise_of(theta: jnp.ndarray, template: NoiseParams) -> NoiseParams:
-    """NoiseParams from log standard deviations in the order of :data:`NAMES`."""
+    """NoiseParams from log standard deviations in the order of :data:`NAMES` (the fields not
+    fitted, such as the bias states', are the template's)."""
     sig = jnp.exp(theta)
     fields = {}
     for i, (_, (field, _)) in enumerate(PARAMETERS.items()):
         shape = jnp.shape(getattr(template, field))
         fields[field] = jnp.broadcast_to(sig[i], shape).astype(theta.dtype)
-    return NoiseParams(**fields)
+    return template._replace(**fields)
 
 
 def theta_of(noise: NoiseParams) -> np.ndarray:
@@ -114,7 +115,7 @@ def _filter_logs(params, inputs, pose0, std0, n_max, options: FilterOptions):
     """Per-step outputs of every log (leading log axis), each from its own initial state."""
 
     def one(inp, p0, s0):
-        b0 = init_belief(p0, s0, n_max, dtype=p0.dtype)
+        b0 = init_belief(p0, s0, n_max, dtype=p0.dtype, model=options.model, noise=params.noise)
         return run_filter(params, b0, inp, options)[1]
 
     return jax.vmap(one)(inputs, pose0, std0)
@@ -189,7 +190,7 @@ def _loglik_checkpointed(params, inputs, pose0, std0, n_max, options=KNOWN, chun
     whatever the number of parameters (forward mode cost one per parameter)."""
 
     def one(inp, p0, s0):
-        b0 = init_belief(p0, s0, n_max, dtype=p0.dtype)
+        b0 = init_belief(p0, s0, n_max, dtype=p0.dtype, model=options.model, noise=params.noise)
         return jnp.sum(run_filter(params, b0, inp, options, observe=LOGLIK, checkpoint=chunk)[1])
 
     return jax.vmap(one)(inputs, pose0, std0)
