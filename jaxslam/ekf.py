@@ -1203,7 +1203,7 @@ def _scan(body, carry, xs, segment: int):
 
     def padded(a):
         a = jnp.concatenate([a, jnp.zeros((pad, *a.shape[1:]), a.dtype)])
-        return a.reshape(-1, segment, *a.shape[1:])
+        return a.reshape(a.shape[0] // segment, segment, *a.shape[1:])
 
     def masked(c, x):  # a padding step must leave the accumulator (carry[-1]) unchanged
         new, y = body(c, x[0])
@@ -1213,7 +1213,10 @@ def _scan(body, carry, xs, segment: int):
     inner = masked if pad else (lambda c, x: body(c, x[0]))
     segments = jax.checkpoint(lambda c, x: _scan(inner, c, x, 0))
     carry, ys = _scan(segments, carry, jax.tree.map(padded, (xs, valid)), 0)
-    return carry, jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:])[:steps], ys)
+    # (not reshape(-1, ...): an output of size 0, such as bias with no bias states, is legal)
+    return carry, jax.tree.map(
+        lambda a: a.reshape(a.shape[0] * a.shape[1], *a.shape[2:])[:steps], ys
+    )
 
 
 def _drive(params, belief0, inputs, detector, extra, options: FilterOptions, observe: Observe):
