@@ -142,6 +142,14 @@ class SimConfig:
     compass_bias_deg: float = 2.0  # std of the initial bias
     compass_bias_walk_deg: float = 0.05  # bias random walk [deg / sqrt(s)]
     dvl_scale_std: float = 0.02  # std of the DVL scale error
+    gyro_bias_deg_s: float = 0.05  # std of the initial gyro (yaw-rate) bias [deg/s]
+    gyro_bias_walk_deg_s: float = 0.002  # gyro bias random walk [deg/s / sqrt(s)]
+    # position fixes (GPS at the surface, USBL), in any mode: one every fix_interval seconds
+    # (0: none) with standard deviation fix_std [m] per axis, up to fix_until seconds (None:
+    # the whole mission)
+    fix_interval: float = 0.0
+    fix_std: float = 1.0
+    fix_until: float | None = None
     # truth loop events
     r_gt: float = 8.0
     l_min: float = 120.0
@@ -180,6 +188,9 @@ class SimConfig:
             "compass_bias_deg",
             "compass_bias_walk_deg",
             "dvl_scale_std",
+            "gyro_bias_deg_s",
+            "gyro_bias_walk_deg_s",
+            "fix_interval",
         )
         for name in non_negative:
             if not getattr(self, name) >= 0:
@@ -194,6 +205,15 @@ class SimConfig:
             raise ValueError("need min_offset <= corridor and sonar_min_range < sonar_max_range")
         if self.max_duration is not None and not self.max_duration > 0:
             raise ValueError(f"'max_duration' must be positive, got {self.max_duration!r}")
+        if not (math.isfinite(self.fix_std) and self.fix_std > 0):
+            raise ValueError(f"'fix_std' must be positive, got {self.fix_std!r}")
+        if 0 < self.fix_interval < self.dt or not math.isfinite(self.fix_interval):
+            raise ValueError(
+                f"'fix_interval' must be 0 (no fixes) or at least 'dt' ({self.dt!r}) seconds, "
+                f"got {self.fix_interval!r}"
+            )
+        if self.fix_until is not None and not self.fix_until >= 0:
+            raise ValueError(f"'fix_until' must be non-negative or null, got {self.fix_until!r}")
 
     def replace(self, **kw) -> SimConfig:
         """A copy with the fields in ``kw`` changed."""
@@ -265,8 +285,10 @@ class SimMission(NamedTuple):
     true_pose: Float[Array, "T 5"]  # truth at the end of each step
     initial_pose: Float[Array, " 5"]
     landmarks: Float[Array, "L 2"]
-    compass_bias: Float[Array, " T"]  # realistic mode: the bias drawn (0 otherwise)
-    dvl_scale: Float[Array, ""]
+    # Realistic mode's sensor errors (nominal: 0, 0 and 1), each in effect during step k:
+    compass_bias: Float[Array, " T"]  # [rad] the compass reads phi + compass_bias[k]
+    dvl_scale: Float[Array, ""]  # the DVL reads dvl_scale * v (the filter's state 1 + s)
+    gyro_bias: Float[Array, " T"]  # [rad/s] the IMU reads w + gyro_bias[k] (its control)
 
 
 def n_landmarks(name: str, config: SimConfig) -> int:
@@ -309,7 +331,8 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
     half_beam = 0.5 * math.radians(config.sonar_beam_deg)
     dt = config.dt
 
-    # Realistic-mode sensor errors.
+    # Realistic-mode sensor errors. The gyro bias and the fixes draw from keys folded out of
+    # k_bias, so that the other draws (and nominal missions) stay what they were.
     bias_steps = jax.random.normal(k_bias, (n_steps + 1,), dtype)
     if config.realistic:
         walk = math.radians(config.compass_bias_walk_deg) * math.sqrt(dt)
@@ -317,9 +340,18 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
             [jnp.zeros(1, dtype), jnp.cumsum(bias_steps[1:-1])]
         )
         scale = 1.0 + config.dvl_scale_std * jax.random.normal(k_scale, (), dtype)
+        gyro = _random_walk(
+            jax.random.fold_in(k_bias, 1),
+            n_steps,
+            math.radians(config.gyro_bias_deg_s),
+            math.radians(config.gyro_bias_walk_deg_s) * math.sqrt(dt),
+            dtype,
+        )
     else:
         bias = jnp.zeros(n_steps, dtype)
         scale = jnp.ones((), dtype)
+        gyro = jnp.zeros(n_steps, dtype)
+    fixes = _fixes(jax.random.fold_in(k_bias, 2), pose[1:, :2], config)
 
     def one_step(k, key):
         """Readings of step k+1 (covering (t_k, t_{k+1}]), k = 0..T-1."""
@@ -334,6 +366,8 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
                 config.sigma_gyro * jax.random.normal(ks[2], (), dtype),
             ]
         )
+        if config.realistic:
+            imu = imu.at[2].add(gyro[k])
         # compass / DVL
         # A sensor at rate f fires in every step whose interval contains a tick j / f.
         has_compass = _ticks(k + 1, dt, config.compass_rate) > _ticks(k, dt, config.compass_rate)
@@ -401,6 +435,8 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
     inputs = jax.lax.map(
         lambda a: one_step(*a), (jnp.arange(n_steps), keys), batch_size=_STEP_BLOCK
     )
+    if fixes is not None:
+        inputs = inputs._replace(fix=fixes[0], fix_std=fixes[1], fix_count=fixes[2])
     return SimMission(
         inputs=inputs,
         t=jnp.asarray(path.t[1:], dtype),
@@ -409,6 +445,35 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
         landmarks=landmarks,
         compass_bias=bias,
         dvl_scale=scale,
+        gyro_bias=gyro,
+    )
+
+
+def _random_walk(key, n: int, std0: float, step: float, dtype) -> Array:
+    """``n`` values of a random walk: the first drawn with std ``std0``, then increments of
+    std ``step``."""
+    z = jax.random.normal(key, (n,), dtype)
+    return std0 * z[0] + step * jnp.concatenate([jnp.zeros(1, dtype), jnp.cumsum(z[1:])])
+
+
+def _fixes(key, position: Array, config: SimConfig):
+    """Position fixes of every step (``None`` when ``config.fix_interval`` is 0): the true
+    position plus white noise of ``fix_std`` per axis in every step whose interval holds a
+    tick ``j * fix_interval`` (j >= 1, up to ``fix_until``); fix, fix_std, fix_count."""
+    if config.fix_interval == 0:
+        return None
+    n = position.shape[0]
+    k = jnp.arange(n)
+    rate = 1.0 / config.fix_interval
+    has = _ticks(k + 1, config.dt, rate) > _ticks(k, config.dt, rate)
+    if config.fix_until is not None:
+        has &= (k + 1) * config.dt <= config.fix_until + 1e-9 * config.dt
+    dtype = position.dtype
+    fix = position + config.fix_std * jax.random.normal(key, position.shape, dtype)
+    return (
+        jnp.where(has[:, None], fix, 0.0).astype(dtype),
+        jnp.full(n, config.fix_std, dtype),
+        has.astype(jnp.int32),
     )
 
 

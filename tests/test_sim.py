@@ -385,8 +385,91 @@ def test_realistic_compass_bias(realistic):
     assert z2 > stats.chi2.ppf(SIDED, len(windows))
 
 
+def test_realistic_gyro_bias(realistic):
+    m, cfg = realistic, REALISTIC
+    gyro = m.gyro_bias
+    assert gyro.shape == m.t.shape
+    assert np.all(gyro != 0.0)
+    # a random walk of the configured density from an initial draw of the configured std
+    step = math.radians(cfg.gyro_bias_walk_deg_s) * math.sqrt(cfg.dt)
+    assert_gaussian(np.diff(gyro), step, "gyro bias increments")
+    assert abs(gyro[0]) < 5 * math.radians(cfg.gyro_bias_deg_s)
+    # the IMU's yaw rate carries it: reading - true control - bias is the white gyro noise
+    control = sim.scenario_path("no_loop").control
+    assert_gaussian(m.inputs.control[:, 2] - control[:, 2] - gyro, cfg.sigma_gyro, "w - bias")
+    # ... and it is visible: the mean error over 60 s windows is inconsistent with none
+    err = m.inputs.control[:, 2] - control[:, 2]
+    windows = np.array_split(np.arange(len(err)), len(err) // 600)
+    z2 = sum(len(w) * err[w].mean() ** 2 for w in windows) / cfg.sigma_gyro**2
+    assert z2 > stats.chi2.ppf(SIDED, len(windows))
+
+
+def test_the_gyro_bias_leaves_the_other_realistic_draws_as_they_were(realistic):
+    # with no gyro bias the realistic mission is the one drawn before the gyro bias existed
+    # (the same compass bias, DVL scale, noise and returns; the IMU without a bias)
+    cfg = REALISTIC.replace(gyro_bias_deg_s=0.0, gyro_bias_walk_deg_s=0.0)
+    flat = as_np(sim.simulate_jit(jax.random.key(3), scenario="no_loop", config=cfg))
+    np.testing.assert_array_equal(flat.gyro_bias, 0.0)
+    for name in ("compass_bias", "dvl_scale", "true_pose", "landmarks"):
+        np.testing.assert_array_equal(getattr(flat, name), getattr(realistic, name))
+    for name, a in flat.inputs._asdict().items():
+        b = getattr(realistic.inputs, name)
+        if name == "control":
+            np.testing.assert_array_equal(a[:, :2], b[:, :2])
+            np.testing.assert_allclose(b[:, 2] - a[:, 2], realistic.gyro_bias, atol=1e-15)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+FIXES = sim.SimConfig(fix_interval=5.0, fix_std=2.0)
+
+
+def test_position_fixes_every_interval_with_their_noise():
+    m = as_np(sim.simulate_jit(jax.random.key(4), scenario="no_loop", config=FIXES))
+    inp = m.inputs
+    expected = np.isclose(m.t / 5.0, np.round(m.t / 5.0), atol=1e-6)  # t a multiple of 5 s
+    np.testing.assert_array_equal(inp.fix_count, expected.astype(int))
+    on = inp.fix_count > 0
+    assert on.sum() == int(m.t[-1] // 5.0)
+    assert_gaussian((inp.fix - m.true_pose[:, :2])[on], FIXES.fix_std, "fix error")
+    np.testing.assert_array_equal(inp.fix_std, FIXES.fix_std)
+    np.testing.assert_array_equal(inp.fix[~on], 0.0)
+    # the fixes draw nothing the other sensors use: the rest is the mission without fixes
+    plain = as_np(sim.simulate_jit(jax.random.key(4), scenario="no_loop", config=sim.SimConfig()))
+    for name, a in plain.inputs._asdict().items():
+        if not name.startswith("fix"):
+            np.testing.assert_array_equal(a, getattr(inp, name), err_msg=name)
+    np.testing.assert_array_equal(plain.inputs.fix_count, 0)
+
+
+def test_position_fixes_stop_at_fix_until():
+    cfg = FIXES.replace(fix_until=100.0)
+    m = as_np(sim.simulate_jit(jax.random.key(4), scenario="no_loop", config=cfg))
+    t_fix = m.t[m.inputs.fix_count > 0]
+    np.testing.assert_allclose(t_fix, 5.0 * np.arange(1, 21), atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"gyro_bias_deg_s": -0.1}, "'gyro_bias_deg_s' must be non-negative"),
+        ({"gyro_bias_walk_deg_s": float("nan")}, "'gyro_bias_walk_deg_s' must be non-negative"),
+        ({"fix_interval": -1.0}, "'fix_interval' must be non-negative"),
+        ({"fix_interval": 0.05}, "'fix_interval' must be 0 \\(no fixes\\) or at least 'dt'"),
+        ({"fix_interval": float("inf")}, "'fix_interval' must be 0"),
+        ({"fix_std": 0.0}, "'fix_std' must be positive"),
+        ({"fix_until": -1.0}, "'fix_until' must be non-negative"),
+    ],
+)
+def test_bias_and_fix_settings_are_checked(change, message):
+    with pytest.raises(ValueError, match=message):
+        sim.SimConfig(**change)
+
+
 def test_nominal_has_no_bias_or_scale(batch):
     assert np.all(batch.compass_bias == 0.0)
+    assert np.all(batch.gyro_bias == 0.0)
+    assert np.all(batch.inputs.fix_count == 0)
     np.testing.assert_array_equal(batch.dvl_scale, 1.0)
     on = batch.inputs.dvl_count > 0
     v, z = batch.true_pose[..., 3][on], batch.inputs.dvl[..., 0][on]
