@@ -11,6 +11,10 @@ the last IMU control is held). Step ``k`` (1-based) covers ``(t_{k-1}, t_k]``:
   filter applies variance ``sigma**2 / count`` (the information of all readings, combined);
 - sonar: every return in ``(t_{k-1}, t_k]``, in file order, up to ``m_max`` slots; the surplus
   is counted per step (``sonar_overflow``) and reported, never silently lost;
+- position fixes: every fix in ``(t_{k-1}, t_k]`` is used: several in a step are combined by
+  their information (the mean weighted by ``1/std**2``) and passed on as ``fix_count`` fixes of
+  ``fix_std = sqrt(count / sum(1/std**2))`` each, so that the filter's ``fix_std**2 / count``
+  is the combined variance ``1 / sum(1/std**2)`` (equal stds: the plain mean, ``std`` each);
 - readings stamped at or before ``t0`` but no more than one step ``dt`` before it go to the
   first step; earlier ones are skipped and counted (``GridInfo.outside_imu[sensor]
   ['skipped']``): the initial pose is the state at ``t0``, and piling minutes of earlier
@@ -109,6 +113,7 @@ def _make_grid(log: MissionLog, dt: float) -> _Grid:
         ("compass.csv", log.compass),
         ("dvl.csv", log.dvl),
         ("sonar.csv", log.sonar),
+        ("fixes.csv", log.fixes),
     ):
         if table is not None and table["t"].size:
             last.append((fname, float(table["t"][-1])))
@@ -168,6 +173,28 @@ def _combine(table, cols, g: _Grid, circular=()):
     return values[1:], count[1:], int(np.sum(~finite & ~early))
 
 
+def _grid_fixes(table, g: _Grid):
+    """Position fixes per step, combined by information: (n, 2) means, (n,) per-fix stds
+    (1 where none), (n,) counts, and the number of non-finite fixes skipped."""
+    n = g.n
+    fix, std, count = np.zeros((n + 1, 2)), np.ones(n + 1), np.zeros(n + 1, np.int64)
+    if table is None or table["t"].size == 0:
+        return fix[1:], std[1:], count[1:], 0
+    xy = np.stack([table["x"], table["y"]], axis=1)
+    early = table["t"] < g.early_limit
+    finite = np.all(np.isfinite(xy), axis=1)
+    good = finite & ~early
+    k = _end_step(table["t"][good], g.t0, g.dt)
+    w = 1.0 / table["std"][good] ** 2  # the reader checked std > 0
+    count = np.bincount(k, minlength=n + 1)
+    info = np.bincount(k, w, minlength=n + 1)
+    have = count > 0
+    for j in range(2):
+        fix[have, j] = np.bincount(k, w * xy[good, j], minlength=n + 1)[have] / info[have]
+    std[have] = np.sqrt(count[have] / info[have])
+    return fix[1:], std[1:], count[1:], int(np.sum(~finite & ~early))
+
+
 class _Sonar(NamedTuple):
     sonar: np.ndarray  # (n, m, 2)
     row: np.ndarray  # (n, m) row of sonar.csv, -1 empty
@@ -225,7 +252,8 @@ def _outside(log: MissionLog, g: _Grid) -> dict:
     """Readings before the first or after the last IMU sample, per sensor."""
     outside = {}
     t_end = float(log.imu["t"][-1]) + g.dt
-    for name, table in (("compass", log.compass), ("dvl", log.dvl), ("sonar", log.sonar)):
+    tables = (("compass", log.compass), ("dvl", log.dvl), ("sonar", log.sonar))
+    for name, table in (*tables, ("fixes", log.fixes)):
         if table is not None and table["t"].size:
             before = int(np.sum(table["t"] < g.t0))
             after = int(np.sum(table["t"] > t_end))
@@ -254,6 +282,10 @@ def grid_log(
     dvl, dvl_count, nonfinite["dvl"] = _combine(log.dvl, ("vx", "vy"), g)
     so = _grid_sonar(log, g, m_max)
     nonfinite["sonar"] = int(so.nonfinite_rows.size)
+    fixes = None
+    if log.fixes is not None:  # a log without fixes.csv: the default (none) inputs, as before
+        fix, fix_std, fix_count, nonfinite["fixes"] = _grid_fixes(log.fixes, g)
+        fixes = {"fix": fix, "fix_std": fix_std, "fix_count": fix_count.astype(np.int32)}
 
     inputs = step_inputs(
         np.full(n, dt),
@@ -266,6 +298,7 @@ def grid_log(
         sonar_valid=so.row >= 0,
         sonar_id=so.landmark_id.astype(np.int32),
         sonar_overflow=so.overflow.astype(np.int32),
+        **(fixes or {}),
     )
     sonar_row = so.row
     t = g.t0 + dt * np.arange(1, n + 1)
@@ -311,4 +344,7 @@ def pad_inputs(inputs: StepInputs, steps: int, m: int | None = None) -> StepInpu
         sonar_valid=pad(inputs.sonar_valid, False, slots=True),
         sonar_id=pad(inputs.sonar_id, -1, slots=True),
         sonar_overflow=pad(inputs.sonar_overflow),
+        fix=pad(inputs.fix),
+        fix_std=pad(inputs.fix_std, 1),
+        fix_count=pad(inputs.fix_count),
     )

@@ -5,6 +5,7 @@ The format is described in ``docs/log-format.md``. In short, a mission directory
 * ``mission.json`` (required): ``name``, ``initial_pose`` and free-form metadata;
 * ``imu.csv`` (required, >= 1 row): ``t,ax,ay,wz``;
 * ``compass.csv``, ``dvl.csv``, ``sonar.csv`` (optional sensor streams);
+* ``fixes.csv`` (optional position fixes: GPS at the surface, USBL): ``t,x,y,std``;
 * ``groundtruth.csv``, ``landmarks.csv``, ``loops_gt.csv`` (optional truth, for scoring only).
 
 Every violation of the format raises :class:`LogFormatError` with a one-line message of the form
@@ -50,13 +51,18 @@ __all__ = [
 # Largest magnitude at which every integer is exactly representable as float64.
 _MAX_EXACT_INT = 2**53
 
+# The true sensor errors a simulated log's groundtruth.csv may hold (optional columns, for
+# scoring the bias states; jaxslam.contracts.BIAS_STATES less the constant misalignment).
+BIAS_TRUTH = ("gyro_bias", "compass_bias", "dvl_scale")
+
 # field name -> (file name, required columns, optional columns)
 FILES: dict[str, tuple[str, tuple[str, ...], tuple[str, ...]]] = {
     "imu": ("imu.csv", ("t", "ax", "ay", "wz"), ()),
     "compass": ("compass.csv", ("t", "heading"), ()),
     "dvl": ("dvl.csv", ("t", "vx", "vy"), ()),
     "sonar": ("sonar.csv", ("t", "range", "bearing"), ("landmark_id",)),
-    "groundtruth": ("groundtruth.csv", ("t", "x", "y", "heading"), ("vx", "vy")),
+    "fixes": ("fixes.csv", ("t", "x", "y", "std"), ()),
+    "groundtruth": ("groundtruth.csv", ("t", "x", "y", "heading"), ("vx", "vy", *BIAS_TRUTH)),
     "landmarks": ("landmarks.csv", ("id", "x", "y"), ()),
     "loops_gt": ("loops_gt.csv", ("start", "end"), ()),
 }
@@ -67,7 +73,7 @@ _MISSION_FILE = "mission.json"
 # breaks, say) is an error naming its row, found in one streaming pass of MAX_LINE_BYTES reads,
 # before a parser could hold it in memory.
 MAX_LINE_BYTES = 64 * 1024
-# mission.json 'initial_pose_std' entries lie in this range, as the config's
+# mission.json 'initial_pose_std' entries and fixes.csv 'std' lie in this range, as the config's
 # filter.initial_std does (jaxslam.config._MIN_STD, _MAX_STD): outside it, squares underflow
 # to 0 or overflow the covariance.
 _MIN_STD, _MAX_STD = 1e-9, 1e3
@@ -96,8 +102,9 @@ class LogFormatError(ValueError):
 class MissionLog:
     """An in-memory mission log. Arrays are 1-D; float columns are float64, ids int64.
 
-    ``compass``, ``dvl``, ``sonar``, ``groundtruth``, ``landmarks`` and ``loops_gt`` are ``None``
-    when the file is absent and hold zero-length arrays when the file has only a header.
+    ``compass``, ``dvl``, ``sonar``, ``fixes``, ``groundtruth``, ``landmarks`` and ``loops_gt``
+    are ``None`` when the file is absent and hold zero-length arrays when the file has only a
+    header (``fixes`` is a keyword: it came after the others).
     (``eq=False``: dicts of arrays have no meaningful ``==``; instances hash by identity.)
     """
 
@@ -108,10 +115,11 @@ class MissionLog:
     compass: dict | None  # 't', 'heading'
     dvl: dict | None  # 't', 'vx', 'vy'
     sonar: dict | None  # 't', 'range', 'bearing' (+ 'landmark_id' int64 if present)
-    groundtruth: dict | None  # 't', 'x', 'y', 'heading' (+ 'vx', 'vy' if present)
+    groundtruth: dict | None  # 't', 'x', 'y', 'heading' (+ 'vx', 'vy', BIAS_TRUTH if present)
     landmarks: dict | None  # 'id' (int64), 'x', 'y'
     loops_gt: dict | None  # 'start', 'end'
     path: Path | None = None
+    fixes: dict | None = None  # 't', 'x', 'y', 'std' (position fixes, log's metric frame)
 
 
 # --------------------------------------------------------------------------------------------
@@ -554,6 +562,7 @@ def read_log(path: str | os.PathLike) -> MissionLog:
         landmarks=tables["landmarks"],
         loops_gt=tables["loops_gt"],
         path=root,
+        fixes=tables["fixes"],
     )
 
 
@@ -579,7 +588,20 @@ def _read_tables(root: Path) -> dict[str, dict[str, np.ndarray] | None]:
 
 
 def _check_truth_tables(root: Path, tables: dict) -> None:
-    """Checks across rows of the truth files: paired velocities, loop intervals, unique ids."""
+    """Checks across rows of the truth files: paired velocities, loop intervals, unique ids;
+    and the fixes' standard deviations (positive and finite)."""
+    fixes = tables["fixes"]
+    if fixes is not None:
+        bad = ~((fixes["std"] >= _MIN_STD) & (fixes["std"] <= _MAX_STD))  # NaN fails too
+        if bad.any():
+            i = int(np.argmax(bad))
+            fpath = root / FILES["fixes"][0]
+            raise LogFormatError(
+                fpath,
+                f"column 'std': a fix's standard deviation [m] must lie in "
+                f"[{_MIN_STD:g}, {_MAX_STD:g}], got {float(fixes['std'][i])!r}",
+                int(_data_rows(fpath, i + 1)[i]),
+            )
     gt = tables["groundtruth"]
     if gt is not None and ("vx" in gt) != ("vy" in gt):
         have, lack = ("vx", "vy") if "vx" in gt else ("vy", "vx")

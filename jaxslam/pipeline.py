@@ -35,7 +35,11 @@ from jaxslam.logs import MissionLog
 def mission_to_log(
     mission: sim.SimMission, scenario: str, seed: int, config: sim.SimConfig | None = None
 ) -> MissionLog:
-    """A simulated mission as a mission log (sensor files plus truth), on the same grid."""
+    """A simulated mission as a mission log (sensor files plus truth), on the same grid: its
+    position fixes (if any) as ``fixes``; in realistic mode the true sensor errors as
+    ``groundtruth`` columns (:data:`jaxslam.logs.BIAS_TRUTH`, each row the error in effect
+    during the step that ends there; row 0 that of the first step; ``dvl_scale`` is the
+    filter's ``s``: the DVL reads ``(1 + s) v``)."""
     config = sim.SimConfig() if config is None else config
     inp = jax.tree.map(np.asarray, mission.inputs)
     t = np.asarray(mission.t, np.float64)
@@ -91,10 +95,41 @@ def mission_to_log(
             "heading": truth[:, 2],
             "vx": truth[:, 3],
             "vy": truth[:, 4],
+            **(_bias_truth(mission) if config.realistic else {}),
         },
         landmarks={"id": np.arange(lms.shape[0], dtype=np.int64), "x": lms[:, 0], "y": lms[:, 1]},
         loops_gt={"start": lt.events[:, 0], "end": lt.events[:, 1]},
+        fixes=_fixes_table(t, inp),
     )
+
+
+def _bias_truth(mission: sim.SimMission) -> dict:
+    """The true sensor errors per row of groundtruth.csv (the initial row: step 1's)."""
+    n = np.asarray(mission.t).shape[0]
+
+    def rows(a):
+        a = np.asarray(a, np.float64)
+        return np.concatenate([a[:1], a])
+
+    return {
+        "gyro_bias": rows(mission.gyro_bias),
+        "compass_bias": rows(mission.compass_bias),
+        "dvl_scale": np.full(n + 1, float(mission.dvl_scale) - 1.0),
+    }
+
+
+def _fixes_table(t: np.ndarray, inp) -> dict | None:
+    """fixes.csv of a simulated mission (None when it has no fix)."""
+    f = inp.fix_count > 0
+    if not f.any():
+        return None
+    # the simulator's fixes are single (fix_interval >= dt): one row per step with a fix
+    return {
+        "t": t[f],
+        "x": inp.fix[f, 0].astype(np.float64),
+        "y": inp.fix[f, 1].astype(np.float64),
+        "std": inp.fix_std[f].astype(np.float64),
+    }
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,5 +1,7 @@
 """Gridding of multi-rate logs: hand-built cases and the simulator round trip."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -73,6 +75,46 @@ def test_multirate_readings_each_land_in_their_interval():
     assert info.outside_imu == {"compass": {"before": 1, "after": 0, "skipped": 0}}
 
 
+def test_position_fixes_are_combined_by_their_information_in_each_step():
+    # dt = 1 from t0 = 0: step k covers (k-1, k]
+    log = make_log([0.0, 1.0, 2.0, 3.0])
+    log = dataclasses.replace(
+        log,
+        fixes={
+            "t": np.array([-5.0, 0.5, 1.5, 2.0, 2.5, 5.0]),
+            "x": np.array([9.0, 1.0, 0.0, 10.0, np.nan, 7.0]),
+            "y": np.array([9.0, 2.0, 0.0, 5.0, 1.0, 8.0]),
+            "std": np.array([1.0, 2.0, 1.0, 2.0, 1.0, 3.0]),
+        },
+    )
+    inp, info = grid.grid_log(log)
+    # the fix at t = 5 extends the grid to step 5 (like any sensor's last reading)
+    np.testing.assert_allclose(info.t, [1, 2, 3, 4, 5])
+    np.testing.assert_array_equal(inp.fix_count, [1, 2, 0, 0, 1])
+    # step 2: weights 1/1 and 1/4: x = (0 + 10/4) / 1.25 = 2, y = (0 + 5/4) / 1.25 = 1, and two
+    # fixes of std sqrt(2 / 1.25) each: the filter's std**2 / count = 1 / 1.25, their
+    # combined variance
+    np.testing.assert_allclose(inp.fix, [[1, 2], [2, 1], [0, 0], [0, 0], [7, 8]], rtol=1e-15)
+    np.testing.assert_allclose(inp.fix_std, [2, np.sqrt(1.6), 1, 1, 3], rtol=1e-15)
+    assert inp.fix_std[1] ** 2 / inp.fix_count[1] == pytest.approx(1 / (1 / 1 + 1 / 4))
+    # the NaN fix at 2.5 is skipped and counted; the one at -5 (before t0 - dt) skipped
+    assert info.nonfinite["fixes"] == 1
+    assert info.outside_imu["fixes"] == {"before": 1, "after": 1, "skipped": 1}
+    # padding keeps no fix in the padded steps
+    padded = grid.pad_inputs(inp, 7)
+    np.testing.assert_array_equal(padded.fix_count, [1, 2, 0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(padded.fix_std[5:], 1.0)
+    np.testing.assert_array_equal(padded.fix[:5], inp.fix)
+
+
+def test_a_log_without_fixes_grids_to_no_fix_as_before():
+    inp, info = grid.grid_log(make_log([0.0, 1.0, 2.0]))
+    np.testing.assert_array_equal(inp.fix_count, 0)
+    np.testing.assert_array_equal(inp.fix_std, 1.0)
+    np.testing.assert_array_equal(inp.fix, 0.0)
+    assert "fixes" not in info.nonfinite and "fixes" not in info.outside_imu
+
+
 def test_nonfinite_readings_are_skipped_and_counted():
     log = make_log(
         [0.0, 1.0, 2.0],
@@ -116,3 +158,27 @@ def test_simulated_log_round_trip_grids_back_to_the_simulator_inputs(tmp_path):
     v = ref.sonar_valid
     np.testing.assert_array_equal(inp.sonar[v], ref.sonar[v])
     np.testing.assert_array_equal(grid.original_ids(info, inp.sonar_id[v]), ref.sonar_id[v])
+
+
+def test_simulated_fixes_and_true_biases_round_trip_through_the_log(tmp_path):
+    cfg = sim.SimConfig(realistic=True, fix_interval=2.0, fix_std=1.5, max_duration=120.0)
+    m = sim.simulate_jit(jax.random.key(5), "one_loop", cfg)
+    log = pipeline.mission_to_log(m, "one_loop", 5, cfg)
+    logs.write_log(tmp_path / "log", log)
+    back = logs.read_log(tmp_path / "log")
+    inp, _ = grid.grid_log(back, dt=cfg.dt, m_max=cfg.m_max)
+    ref = jax.tree.map(np.asarray, m.inputs)
+    assert ref.fix_count.sum() == 60
+    np.testing.assert_array_equal(inp.fix_count, ref.fix_count)
+    f = ref.fix_count > 0
+    np.testing.assert_allclose(inp.fix[f], ref.fix[f], atol=1e-12)
+    np.testing.assert_array_equal(inp.fix_std[f], cfg.fix_std)
+    # the truth holds every bias: row k the one in effect during step k, row 0 step 1's
+    gt = back.groundtruth
+    np.testing.assert_array_equal(gt["compass_bias"][1:], np.asarray(m.compass_bias))
+    np.testing.assert_array_equal(gt["gyro_bias"][1:], np.asarray(m.gyro_bias))
+    assert gt["gyro_bias"][0] == gt["gyro_bias"][1]
+    np.testing.assert_allclose(gt["dvl_scale"], float(m.dvl_scale) - 1.0, rtol=0, atol=0)
+    # a nominal mission without fixes writes neither
+    plain = pipeline.mission_to_log(sim.simulate_jit(jax.random.key(5), "one_loop"), "one_loop", 5)
+    assert plain.fixes is None and not set(logs.BIAS_TRUTH) & set(plain.groundtruth)

@@ -71,7 +71,7 @@ def test_minimal_log(tmp_path):
     for v in log.imu.values():
         assert v.dtype == np.float64 and v.shape == (3,)
     np.testing.assert_array_equal(log.imu["wz"], [0.3, 0.6, 0.9])
-    assert log.compass is log.dvl is log.sonar is None
+    assert log.compass is log.dvl is log.sonar is log.fixes is None
     assert log.groundtruth is log.landmarks is log.loops_gt is None
 
 
@@ -123,6 +123,23 @@ def test_optional_columns(tmp_path):
     np.testing.assert_array_equal(log.landmarks["id"], [7, -3])
     assert log.landmarks["id"].dtype == np.int64
     np.testing.assert_array_equal(log.loops_gt["end"], [1.5, 9.0])
+
+
+def test_position_fixes_and_the_true_biases_are_read(tmp_path):
+    d = make_log_dir(
+        tmp_path / "m",
+        {
+            "fixes.csv": "std,t,x,y\n2.5,0.1,10.0,-3.0\n1e-3,0.1,nan,4.0\n",
+            "groundtruth.csv": "t,x,y,heading,compass_bias,gyro_bias,dvl_scale\n0,1,2,3,4,5,6\n",
+        },
+    )
+    log = read_log(d)
+    assert list(log.fixes) == ["std", "t", "x", "y"]  # header order, like every table
+    np.testing.assert_array_equal(log.fixes["t"], [0.1, 0.1])
+    np.testing.assert_array_equal(log.fixes["x"], [10.0, np.nan])  # the gridder skips NaN
+    np.testing.assert_array_equal(log.fixes["std"], [2.5, 1e-3])
+    assert log.groundtruth["compass_bias"][0] == 4.0 and log.groundtruth["dvl_scale"][0] == 6.0
+    assert jio.BIAS_TRUTH == ("gyro_bias", "compass_bias", "dvl_scale")
 
 
 def test_nan_and_inf_values_pass_through(tmp_path):
@@ -225,13 +242,14 @@ def random_log(seed: int, n: int = 200) -> MissionLog:
             **sensor(n // 3, "range", "bearing"),
             "landmark_id": rng.integers(-1, 2**40, n // 3),
         },
-        groundtruth=sensor(n, "x", "y", "heading", "vx", "vy"),
+        groundtruth=sensor(n, "x", "y", "heading", "vx", "vy", *jio.BIAS_TRUTH),
         landmarks={
             "id": rng.permutation(2**20)[:17].astype(np.int64),
             "x": random_floats(rng, 17),
             "y": random_floats(rng, 17),
         },
         loops_gt={"start": np.array([1.0, 5.0, -0.0]), "end": np.array([2.0, 5.0, 0.0])},
+        fixes={**sensor(n // 4, "x", "y"), "std": 10.0 ** rng.uniform(-9, 3, n // 4)},
     )
 
 
@@ -409,6 +427,15 @@ def test_bad_mission_fields(tmp_path, mission, problem):
         # loops
         ("loops_gt.csv", "start,end\n1,2\n\n5,4\n", 4, ["start must be <= end", "5.0", "4.0"]),
         ("loops_gt.csv", "start,end\nnan,4\n", 2, ["start must be <= end", "nan"]),
+        # position fixes: std a positive number of metres, time non-decreasing
+        ("fixes.csv", "t,x,y\n0,1,2\n", 1, ["missing required column 'std'"]),
+        ("fixes.csv", "t,x,y,std\n0,1,2,1\n\n1,1,2,0\n", 4, ["column 'std'", "got 0.0"]),
+        ("fixes.csv", "t,x,y,std\n0,1,2,-1\n", 2, ["column 'std'", "[1e-09, 1000]", "-1.0"]),
+        ("fixes.csv", "t,x,y,std\n0,1,2,nan\n", 2, ["column 'std'", "nan"]),
+        ("fixes.csv", "t,x,y,std\n0,1,2,inf\n", 2, ["column 'std'", "inf"]),
+        ("fixes.csv", "t,x,y,std\n0,1,2,1e4\n", 2, ["column 'std'", "10000.0"]),
+        ("fixes.csv", "t,x,y,std\n3,1,2,1\n2,1,2,1\n", 3, ["backwards", "2.0 after 3.0"]),
+        ("fixes.csv", "t,x,y,std\n0,1,abc,1\n", 2, ["column 'y'", "'abc'"]),
     ],
 )
 def test_csv_errors(tmp_path, fname, text, row, fragments):
