@@ -205,6 +205,10 @@ class SimConfig:
             raise ValueError("need min_offset <= corridor and sonar_min_range < sonar_max_range")
         if self.max_duration is not None and not self.max_duration > 0:
             raise ValueError(f"'max_duration' must be positive, got {self.max_duration!r}")
+        self._check_fixes()
+
+    def _check_fixes(self):
+        """The position-fix settings (at most one fix per step: the gridder's convention)."""
         if not (math.isfinite(self.fix_std) and self.fix_std > 0):
             raise ValueError(f"'fix_std' must be positive, got {self.fix_std!r}")
         if 0 < self.fix_interval < self.dt or not math.isfinite(self.fix_interval):
