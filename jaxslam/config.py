@@ -9,7 +9,13 @@ values live in :mod:`jaxslam.defaults`, which the library's defaults read too:
     {
       "noise": {"position_process_std": [0.01, 0.01], "heading_process_std": 0.001,
                 "velocity_process_std": [0.005, 0.005], "range_std": 0.5,
-                "bearing_std": 0.01745, "compass_std": 0.01745, "dvl_std": [0.02, 0.02]},
+                "bearing_std": 0.01745, "compass_std": 0.01745, "dvl_std": [0.02, 0.02],
+                "gyro_bias_std": 0.005, "gyro_bias_walk": 0.0001,
+                "compass_bias_std": 0.08727, "compass_bias_walk": 0.0005,
+                "dvl_scale_std": 0.02, "dvl_scale_walk": 1e-05,
+                "dvl_misalignment_std": 0.03491},
+      "model": {"compass_bias": false, "dvl_scale": false, "gyro_bias": false,
+                "dvl_misalignment": false},
       "association": {"method": "icnn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
                       "max_nodes": 1000, "tentative_window": 15.0,
                       "nav_gate_prob": 1.0, "nav_gate_streak": 5},
@@ -28,6 +34,13 @@ IMU period of each log. "Gate" means one thing: a chi-square test on innovations
 switches it off); ``nav_gate_streak`` readings of a sensor rejected in a row let its next one
 through; ``jacobians`` is ``"standard"`` (EKF) or ``"fej"`` (first-estimates Jacobians).
 
+``model`` switches the bias states of the navigation state on (:class:`jaxslam.NavModel`; all
+off: the paper's model, bit for bit); the noise section's ``*_bias_std``, ``dvl_scale_std``
+and ``dvl_misalignment_std`` are their initial standard deviations ([rad/s], [rad], [1],
+[rad]), the ``*_walk`` settings their random-walk densities ([rad/s/sqrt(s)],
+[rad/sqrt(s)], [1/sqrt(s)]; 0: a constant), read only where the state is on
+(``docs/model.md``).
+
 One name per noise number: the long names above (what ``jaxslam fit-noise`` writes; a scalar
 sets both components of a two-component setting). The filter's short names (``q_xy``,
 ``q_phi``, ``q_v``, ``r_range``, ``r_bearing``, ``r_heading``, ``r_vel``; :data:`NOISE_ALIASES`)
@@ -37,7 +50,8 @@ string or an object) is accepted and ignored at the top level and in every secti
 ``{"comment": "tuned for St Pere", "noise": {"comment": {"by": "fit-noise"}, ...}}``; an
 unknown key is an error that lists the accepted names.
 
-Limits (anything else is a :class:`ConfigError`): noise sigmas lie in [1e-9, 1e3] and
+Limits (anything else is a :class:`ConfigError`): noise sigmas lie in [1e-9, 1e3] (a bias
+random walk may also be 0) and
 ``initial_std`` entries are 0 or in that range (outside it squares underflow or the
 covariance overflows); ``filter.dt`` is at most 3600 s; ``n_max`` <= 16384, ``m_max`` <= 1024,
 ``detector.buffer`` <= 1024, other integers < 2**31; a gate probability below 1 must not round
@@ -63,7 +77,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxslam import defaults as _defaults
-from jaxslam.contracts import ANCHORS, JACOBIANS, FilterOptions
+from jaxslam.contracts import ANCHORS, JACOBIANS, FilterOptions, NavModel
 from jaxslam.contracts import ASSOCIATION_METHODS as METHODS
 from jaxslam.ekf import FilterParams, NoiseParams
 from jaxslam.loop_closure import DetectorParams
@@ -84,11 +98,20 @@ NOISE_ALIASES = {
     "dvl_std": "r_vel",
 }
 DEPRECATED_NOISE_KEYS = {short: long for long, short in NOISE_ALIASES.items()}
+# The bias states' noise settings (jaxslam.defaults.BIAS_NOISE): one name, the NoiseParams
+# field's, in the config and the filter.
+BIAS_NOISE_KEYS = tuple(_defaults.BIAS_NOISE)
+# ... of which the random-walk densities, which may be 0 (a constant state).
+_WALKS = tuple(k for k in BIAS_NOISE_KEYS if k.endswith("_walk"))
 
 # One set of defaults, shared with the library (jaxslam.defaults): default_params(),
 # default_detector() and the keywords of run_filter / loop_closure.detect read the same values.
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "noise": {long: copy.deepcopy(_defaults.NOISE[short]) for long, short in NOISE_ALIASES.items()},
+    "noise": {
+        **{long: copy.deepcopy(_defaults.NOISE[short]) for long, short in NOISE_ALIASES.items()},
+        **copy.deepcopy(_defaults.BIAS_NOISE),
+    },
+    "model": copy.deepcopy(_defaults.MODEL),
     "association": copy.deepcopy(_defaults.ASSOCIATION),
     "detector": copy.deepcopy(_defaults.DETECTOR),
     "filter": copy.deepcopy(_defaults.FILTER),
@@ -96,7 +119,14 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 HELP = {
-    "noise": "noise standard deviations (process per sqrt(s))",
+    "noise": (
+        "noise standard deviations (process per sqrt(s)); the bias states' initial stds and "
+        "random walks (read where 'model' enables the state)"
+    ),
+    "model": (
+        "bias states of the navigation state (true/false each): compass_bias, dvl_scale, "
+        "gyro_bias, dvl_misalignment; all false: the paper's model"
+    ),
     "association": (
         f"method one of {METHODS}; chi-square gate probabilities (2 dof); max_nodes: JCBB "
         "work bound per step; tentative_window [s]: drop landmarks not re-observed (0: off); "
@@ -264,7 +294,10 @@ def _known_keys(section: str) -> str:
     names beside the long ones)."""
     if section != "noise":
         return ", ".join([*DEFAULTS[section], COMMENT])
-    names = [f"{k} (or the deprecated {NOISE_ALIASES[k]})" for k in DEFAULTS["noise"]]
+    names = [
+        f"{k} (or the deprecated {NOISE_ALIASES[k]})" if k in NOISE_ALIASES else k
+        for k in DEFAULTS["noise"]
+    ]
     return ", ".join([*names, "standard_errors", COMMENT])
 
 
@@ -276,12 +309,12 @@ def _noise_aliases(values: dict, where: str, deprecated: list[str]) -> tuple[dic
     for key, value in values.items():
         if key == "standard_errors":
             if not isinstance(value, dict) or not all(
-                k in NOISE_ALIASES and (v is None or (_is_number(v) and v >= 0))
+                k in DEFAULTS["noise"] and (v is None or (_is_number(v) and v >= 0))
                 for k, v in value.items()
             ):
                 raise ConfigError(
                     f"{where}: 'noise.standard_errors' must map names of "
-                    f"{', '.join(NOISE_ALIASES)} to non-negative numbers or null"
+                    f"{', '.join(DEFAULTS['noise'])} to non-negative numbers or null"
                 )
             continue
         name = DEPRECATED_NOISE_KEYS.get(key, key)
@@ -316,6 +349,10 @@ def _validate(cfg: dict, where: str, spelled: dict) -> None:
 def _validate_noise(noise: dict, where: str, spelled: dict) -> None:
     for name, v in noise.items():
         key = spelled.get(name, name)
+        if name in _WALKS and v == 0:
+            continue  # a constant bias state
+        if name in _WALKS and v < 0:
+            raise ConfigError(f"{where}: 'noise.{key}' must be 0 or positive, got {v!r}")
         if any(x <= 0 for x in (v if isinstance(v, list) else [v])):
             raise ConfigError(f"{where}: 'noise.{key}' must be positive, got {v!r}")
         if any(not _MIN_STD <= x <= _MAX_STD for x in (v if isinstance(v, list) else [v])):
@@ -455,6 +492,27 @@ class NoiseConfig(_Section):
     bearing_std: float = _default("noise", "bearing_std")
     compass_std: float = _default("noise", "compass_std")
     dvl_std: tuple[float, float] = _default("noise", "dvl_std")
+    gyro_bias_std: float = _default("noise", "gyro_bias_std")  # [rad/s]
+    gyro_bias_walk: float = _default("noise", "gyro_bias_walk")  # [rad/s / sqrt(s)]
+    compass_bias_std: float = _default("noise", "compass_bias_std")  # [rad]
+    compass_bias_walk: float = _default("noise", "compass_bias_walk")  # [rad / sqrt(s)]
+    dvl_scale_std: float = _default("noise", "dvl_scale_std")  # [1]
+    dvl_scale_walk: float = _default("noise", "dvl_scale_walk")  # [1 / sqrt(s)]
+    dvl_misalignment_std: float = _default("noise", "dvl_misalignment_std")  # [rad]
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig(_Section):
+    """The ``model`` section: which bias states augment the navigation state."""
+
+    compass_bias: bool = _default("model", "compass_bias")
+    dvl_scale: bool = _default("model", "dvl_scale")
+    gyro_bias: bool = _default("model", "gyro_bias")
+    dvl_misalignment: bool = _default("model", "dvl_misalignment")
+
+    def nav_model(self) -> NavModel:
+        """The filter's :class:`jaxslam.contracts.NavModel` of this section."""
+        return NavModel(**self.to_dict())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -504,6 +562,7 @@ class FilterConfig(_Section):
 
 _SECTIONS = {
     "noise": NoiseConfig,
+    "model": ModelConfig,
     "association": AssociationConfig,
     "detector": DetectorConfig,
     "filter": FilterConfig,
@@ -516,6 +575,7 @@ class Config:
     build it with :func:`load` / :func:`merge` (never directly from unchecked values)."""
 
     noise: NoiseConfig = NoiseConfig()
+    model: ModelConfig = ModelConfig()
     association: AssociationConfig = AssociationConfig()
     detector: DetectorConfig = DetectorConfig()
     filter: FilterConfig = FilterConfig()
@@ -561,7 +621,10 @@ class Config:
             return jnp.asarray(v, dtype)
 
         n = self.noise
-        noise = NoiseParams(**{short: f(getattr(n, long)) for long, short in NOISE_ALIASES.items()})
+        noise = NoiseParams(
+            **{short: f(getattr(n, long)) for long, short in NOISE_ALIASES.items()},
+            **{name: f(getattr(n, name)) for name in BIAS_NOISE_KEYS},
+        )
         a = self.association
         return FilterParams(
             noise,
@@ -579,8 +642,8 @@ class Config:
 
     def options(self, **changes) -> FilterOptions:
         """The filter's static options (association method, Jacobians, JCBB bound, nav-gate
-        streak, the detector's anchor and buffer); ``changes`` override fields (e.g.
-        ``loop_gate=True``)."""
+        streak, the detector's anchor and buffer, the bias states of ``model``); ``changes``
+        override fields (e.g. ``loop_gate=True``)."""
         a, d = self.association, self.detector
         return FilterOptions(
             association=a.method,
@@ -589,6 +652,7 @@ class Config:
             nav_gate_streak=int(a.nav_gate_streak),
             anchor=d.anchor,
             buffer=int(d.buffer),
+            model=self.model.nav_model(),
         ).replace(**changes)
 
     def detector_params(self, dtype=None) -> DetectorParams:

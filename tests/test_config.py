@@ -9,9 +9,9 @@ import jax
 import numpy as np
 import pytest
 
-from jaxslam import cli
+from jaxslam import cli, defaults, ekf
 from jaxslam import config as config_mod
-from jaxslam.contracts import FilterOptions
+from jaxslam.contracts import FilterOptions, NavModel
 
 CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
 
@@ -41,7 +41,8 @@ def _leaves(params):
 
 
 def test_the_long_noise_names_are_canonical_and_the_short_ones_their_aliases():
-    assert list(config_mod.DEFAULTS["noise"]) == list(LONG)
+    # the seven of the paper's model, then the bias states' (one name each: the filter's)
+    assert list(config_mod.DEFAULTS["noise"]) == [*LONG, *defaults.BIAS_NOISE]
     assert dict(zip(SHORT, LONG, strict=True)) == config_mod.DEPRECATED_NOISE_KEYS
 
 
@@ -70,7 +71,7 @@ def test_all_short_keys_at_once_equal_all_long_keys():
     assert len(record) == len(SHORT)
     new = config_mod.merge({"noise": LONG})
     assert old == new
-    assert old.to_dict()["noise"] == LONG  # written with the long names
+    assert old.to_dict()["noise"] == {**LONG, **defaults.BIAS_NOISE}  # the long names
     params = new.filter_params()
     for long, short in config_mod.NOISE_ALIASES.items():
         np.testing.assert_array_equal(np.asarray(getattr(params.noise, short)), LONG[long])
@@ -105,6 +106,11 @@ def test_the_command_line_prints_the_deprecation_on_one_line(tmp_path, capsys):
             "detector": {"anchor": "first", "buffer": 3, "tol": 5.0},
             "filter": {"n_max": 12, "m_max": 3, "dt": 0.2, "dtype": "float32"},
             "sim": {"clutter_rate": 0.5, "realistic": True, "max_duration": 100.0},
+        },
+        {
+            "model": {"compass_bias": True, "gyro_bias": True},
+            "noise": {"compass_bias_walk": 0.0, "dvl_misalignment_std": 0.01},
+            "sim": {"gyro_bias_deg_s": 0.1, "fix_interval": 30.0, "fix_until": 600.0},
         },
     ],
 )
@@ -149,3 +155,73 @@ def test_options_and_params_come_from_the_typed_config():
     assert cfg.updated({"filter": {"n_max": 5}}).filter.n_max == 5
     with pytest.raises(config_mod.ConfigError, match="filter.n_max"):
         cfg.updated({"filter": {"n_max": 0}})
+
+
+# a value for every bias-state noise setting, none of them the default
+BIAS = {
+    "gyro_bias_std": 0.002,
+    "gyro_bias_walk": 3e-5,
+    "compass_bias_std": 0.05,
+    "compass_bias_walk": 2e-4,
+    "dvl_scale_std": 0.01,
+    "dvl_scale_walk": 2e-6,
+    "dvl_misalignment_std": 0.02,
+}
+
+
+def test_the_model_section_is_off_by_default_and_sets_the_filter_options():
+    cfg = config_mod.merge({})
+    assert cfg.to_dict()["model"] == defaults.MODEL
+    assert not any(defaults.MODEL.values())
+    assert cfg.options().model == NavModel() and cfg.options().model.n_bias == 0
+    assert cfg.options() == FilterOptions()  # the paper's model: the default options
+    for name in defaults.MODEL:
+        on = config_mod.merge({"model": {name: True}}).options().model
+        assert on.biases == (name,), name
+    every = config_mod.merge({"model": dict.fromkeys(defaults.MODEL, True)}).options().model
+    assert every.biases == ("gyro_bias", "compass_bias", "dvl_scale", "dvl_misalignment")
+    assert every.nav_dim == 9
+
+
+def test_the_bias_noise_reaches_the_filter_params_by_its_one_name():
+    params = config_mod.merge({"noise": BIAS}).filter_params("float64")
+    for name, value in BIAS.items():
+        assert float(getattr(params.noise, name)) == value, name
+    # the defaults are the library's (jaxslam.defaults.BIAS_NOISE, ekf.default_noise)
+    default = config_mod.merge({}).filter_params("float64").noise
+    library = ekf.default_noise(np.float64)
+    for name, value in defaults.BIAS_NOISE.items():
+        assert float(getattr(default, name)) == value == float(getattr(library, name)), name
+
+
+def test_a_bias_random_walk_may_be_zero_its_initial_std_may_not():
+    cfg = config_mod.merge({"noise": dict.fromkeys(config_mod._WALKS, 0)})
+    for name in ("gyro_bias_walk", "compass_bias_walk", "dvl_scale_walk"):
+        assert getattr(cfg.noise, name) == 0.0
+
+
+@pytest.mark.parametrize(
+    ("user", "message"),
+    [
+        ({"model": {"compass_bias": 1}}, "'model.compass_bias' must be true or false, got 1"),
+        ({"model": {"dvl_scale": "yes"}}, "'model.dvl_scale' must be true or false"),
+        ({"model": {"gyro": True}}, "unknown key 'model.gyro' (known: compass_bias, dvl_scale"),
+        ({"model": [True]}, "section 'model' must be an object"),
+        ({"noise": {"gyro_bias_walk": -1e-4}}, "'noise.gyro_bias_walk' must be 0 or positive"),
+        ({"noise": {"compass_bias_std": 0}}, "'noise.compass_bias_std' must be positive"),
+        ({"noise": {"dvl_scale_std": 1e4}}, "'noise.dvl_scale_std' must lie in [1e-09, 1000]"),
+        ({"noise": {"dvl_scale_walk": 1e-12}}, "'noise.dvl_scale_walk' must lie in [1e-09"),
+        ({"noise": {"dvl_misalignment_std": [0.1]}}, "'noise.dvl_misalignment_std' must be a"),
+        ({"noise": {"gyro_bias": 0.1}}, "unknown key 'noise.gyro_bias' (known: "),
+    ],
+)
+def test_bad_model_and_bias_noise_settings_are_one_line_errors(user, message):
+    with pytest.raises(config_mod.ConfigError) as e:
+        config_mod.merge(user, "c.json")
+    text = str(e.value)
+    assert message in text and text.startswith("c.json: ") and "\n" not in text, text
+
+
+def test_fit_noise_standard_errors_may_name_the_bias_noise():
+    cfg = config_mod.merge({"noise": {"standard_errors": {"compass_bias_walk": 1e-5}}})
+    assert cfg == config_mod.merge({})

@@ -29,7 +29,7 @@ def _library_defaults() -> dict[tuple[str, str], list]:
         found.setdefault((section, key), []).append((where, value))
 
     for k, v in ekf.default_noise(jnp.float64)._asdict().items():
-        add("noise", config.DEPRECATED_NOISE_KEYS[k], v, "default_noise()")  # by long name
+        add("noise", config.DEPRECATED_NOISE_KEYS.get(k, k), v, "default_noise()")  # long name
     params = ekf.default_params(jnp.float64)
     for k, v in params._asdict().items():
         if k != "noise":
