@@ -375,6 +375,9 @@ class RunResult:
     observations: np.ndarray  # (K,)
     landmark_label: np.ndarray  # (K,) the log's landmark_id that started it (-1: none)
     tentative: np.ndarray  # (K,) seen once, still inside the tentative window
+    bias_names: tuple[str, ...]  # the bias states of the config's model (state order)
+    bias: np.ndarray  # (T + 1, B) their initial value (0), then the filter's estimate
+    bias_std: np.ndarray  # (T + 1, B) ... and its standard deviation
     loops: Loops
     association_status: np.ndarray  # (returns,) one word per row of sonar.csv
     association_map_id: np.ndarray  # (returns,) -1 unless fused or new
@@ -412,6 +415,7 @@ def analyse(result: LogResult, cfg: Config) -> RunResult:
     pose = np.concatenate([pose0[None], o.pose.astype(float)])
     pose_cov = np.concatenate([np.diag(std0 * std0)[None], o.pose_cov.astype(float)])
     dr_pose = np.concatenate([pose0[None], result.dead_reckoning.pose.astype(float)])
+    model = cfg.options().model  # the bias states follow the pose, then the landmarks
     active = np.flatnonzero(fin.active)
     lm_xy = fin.mean[fin.nav_dim :].reshape(-1, 2)[active].astype(float)
     idx = fin.nav_dim + 2 * active[:, None] + np.arange(2)[None, :]
@@ -451,6 +455,7 @@ def analyse(result: LogResult, cfg: Config) -> RunResult:
         "grid": {"t0": info.t0, "outside_imu": info.outside_imu, **_imu_gap(log.imu["t"])},
     }
     report["consistency"] = nis_consistency(o)
+    bias, bias_std = _bias_track(o, model, cfg)
     # Truth rows with a non-finite value cannot be scored: they are left out and counted.
     gt, lm_truth, nonfinite_truth = _finite_truth(log)
     if nonfinite_truth:
@@ -471,6 +476,14 @@ def analyse(result: LogResult, cfg: Config) -> RunResult:
             )
     if log.landmarks is not None:
         report["map"] = metrics.map_error(lm_xy, lm_label, log.landmarks)
+    if model.n_bias:
+        report["biases"] = final_biases(
+            model.biases,
+            t[result.steps],
+            bias[result.steps],
+            bias_std[result.steps],
+            log.groundtruth,
+        )
     # what made this output: the resolved config (every section, defaults filled)
     report["config"] = cfg.to_dict()
     return RunResult(
@@ -485,25 +498,59 @@ def analyse(result: LogResult, cfg: Config) -> RunResult:
         observations=observations,
         landmark_label=lm_label,
         tentative=tentative,
+        bias_names=model.biases,
+        bias=bias,
+        bias_std=bias_std,
         loops=loops,
         association_status=status,
         association_map_id=map_id,
         report=report,
-        nonfinite=nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov),
+        nonfinite=nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov, bias, bias_std),
         title=f"{log.name}: EKF-SLAM ({cfg.association.method} association)",
     )
 
 
-def nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov) -> dict:
+def _bias_track(o: StepOutputs, model, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The bias states over the run, ``(T + 1, B)`` estimates and standard deviations: first
+    the initial belief's (0, the noise section's ``<name>_std``), then the filter's."""
+    std0 = np.array([getattr(cfg.noise, f"{name}_std") for name in model.biases], float)
+    steps = np.asarray(o.bias, float).reshape(-1, model.n_bias)
+    cov = np.asarray(o.bias_cov, float).reshape(-1, model.n_bias, model.n_bias)
+    std = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
+    return (
+        np.concatenate([np.zeros((1, model.n_bias)), steps]),
+        np.concatenate([std0[None], std]),
+    )
+
+
+def final_biases(names, t: float, estimate, std, groundtruth: dict | None) -> dict:
+    """report.json ``biases``: each bias state's final estimate (at log time ``t``) and its
+    standard deviation, and, where the log's groundtruth.csv holds its true value (a simulated
+    log), the truth at ``t`` (interpolated) and the error ``estimate - truth``."""
+    out = {}
+    for j, name in enumerate(names):
+        entry = {"estimate": float(estimate[j]), "std": float(std[j])}
+        if groundtruth is not None and name in groundtruth and len(groundtruth[name]):
+            truth = float(np.interp(t, groundtruth["t"], groundtruth[name]))
+            entry.update(true=truth, error=float(estimate[j]) - truth)
+        out[name] = entry
+    return out
+
+
+def nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov, bias=None, bias_std=None) -> dict:
     """Which outputs hold NaN/inf (report.json ``nonfinite_outputs``): steps or landmarks per
     file, and the first step of the trajectory that is not finite."""
     out = {}
     steps = ~np.all(np.isfinite(pose), axis=1)
+    checks = []
+    if bias is not None and bias.shape[1]:
+        checks.append(("biases.csv", ~np.all(np.isfinite(bias) & np.isfinite(bias_std), axis=1)))
     for key, bad in (
         ("trajectory.tum", steps),
         ("trajectory_cov.csv", ~np.all(np.isfinite(pose_cov.reshape(len(pose_cov), -1)), axis=1)),
         ("dead_reckoning", ~np.all(np.isfinite(dr_pose), axis=1)),
         ("map.csv", ~(np.all(np.isfinite(lm_xy), axis=1) & np.all(np.isfinite(lm_cov), (1, 2)))),
+        *checks,
     ):
         if bad.any():
             out[key] = int(bad.sum())

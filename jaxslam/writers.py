@@ -2,9 +2,10 @@
 estimate is computed here, only written.
 
 ``jaxslam run`` (:func:`write_run`, one folder per log): ``trajectory.tum`` (evo's TUM format),
-``trajectory_cov.csv``, ``map.csv``, ``loops.csv``, ``associations.csv``, ``groundtruth.tum``
-(when the log has truth), ``figure.png`` and ``report.json`` (strict JSON: non-finite numbers
-written as null and listed). ``jaxslam montecarlo`` (:func:`write_montecarlo`):
+``trajectory_cov.csv``, ``map.csv``, ``loops.csv``, ``associations.csv``, ``biases.csv`` (only
+when the config's ``model`` enables a bias state), ``groundtruth.tum`` (when the log has
+truth), ``figure.png`` and ``report.json`` (strict JSON: non-finite numbers written as null and
+listed). ``jaxslam montecarlo`` (:func:`write_montecarlo`):
 ``summary.json``, ``missions.csv`` and its figures. The callers write into a fresh temporary
 folder that :func:`jaxslam.outputs.atomic_directory` renames into place.
 """
@@ -78,6 +79,8 @@ def write_run(out_dir: Path, run: RunResult, provenance: dict) -> dict:
             )
         ),
     )
+    if run.bias_names:
+        write_biases(out_dir / "biases.csv", t, run.bias_names, run.bias, run.bias_std)
     _write_loops(out_dir / "loops.csv", run.loops.table)
     _write_associations(out_dir / "associations.csv", run)
     log = run.log
@@ -98,6 +101,20 @@ def write_run(out_dir: Path, run: RunResult, provenance: dict) -> dict:
     with open(out_dir / "report.json", "w") as fh:
         json.dump(clean, fh, indent=2, allow_nan=False)
     return report
+
+
+def write_biases(path: Path, t, names, bias, bias_std) -> None:
+    """``biases.csv``: ``t``, then each bias state's estimate and standard deviation
+    (``<name>,<name>_std``, in state order), one row per row of ``trajectory_cov.csv``."""
+    header = ["t", *(c for name in names for c in (name, f"{name}_std"))]
+    write_csv(
+        path,
+        header,
+        (
+            [repr(float(ti)), *_fmt(np.stack([b, s], axis=1).ravel())]
+            for ti, b, s in zip(t, bias, bias_std, strict=True)
+        ),
+    )
 
 
 def _write_loops(path: Path, loops: dict) -> None:
