@@ -82,6 +82,16 @@ def _add_convert(sub) -> None:
     )
     s.add_argument("--dvl-yaw", type=finite_float(), default=60.0, help="DVL mounting yaw [deg]")
     s.add_argument("--dvl-roll", type=finite_float(), default=180.0, help="DVL mounting roll [deg]")
+    s.add_argument(
+        "--dgps-fixes",
+        type=finite_float(0.0),
+        default=None,
+        metavar="SECONDS",
+        help="write the DGPS fixes of the log's first SECONDS as fixes.csv (default: none)",
+    )
+    s.add_argument(
+        "--dgps-std", type=_POSITIVE, default=1.0, help="std of each DGPS fix [m] (--dgps-fixes)"
+    )
     s.set_defaults(func=cmd_convert)
 
 

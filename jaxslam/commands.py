@@ -158,6 +158,8 @@ def convert(args):
             mti_yaw_offset_deg=args.mti_yaw_offset,
             dvl_yaw_deg=args.dvl_yaw,
             dvl_roll_deg=args.dvl_roll,
+            dgps_fixes=args.dgps_fixes,
+            dgps_std=args.dgps_std,
         )
     logs.write_log(out, log, overwrite=True, marker=command)
     return out, log

@@ -249,6 +249,25 @@ def test_stpere_mounting_options_change_the_frames(tmp_path):
     np.testing.assert_allclose(log.dvl["vy"], -v[1], atol=1e-6)
 
 
+def test_stpere_dgps_fixes_of_the_first_seconds_on_request(tmp_path):
+    root = stpere_dir(tmp_path)
+    assert convert_stpere(root).fixes is None  # by default the DGPS is truth only
+    # the MTi starts at 999.5: fixes within 1.5 s are the valid ones at 999.9 and 1000.9
+    log = convert_stpere(root, dgps_fixes=1.5, dgps_std=2.5)
+    f, gt = log.fixes, log.groundtruth
+    np.testing.assert_array_equal(f["t"], [999.9, 1000.9])
+    np.testing.assert_array_equal(f["x"], gt["x"][:2])
+    np.testing.assert_array_equal(f["y"], gt["y"][:2])
+    np.testing.assert_array_equal(f["std"], [2.5, 2.5])
+    assert log.meta["fixes"] == {"from": "DGPS", "first_s": 1.5, "std_m": 2.5, "count": 2}
+    every = convert_stpere(root, dgps_fixes=math.inf)
+    assert len(every.fixes["t"]) == 3 and every.meta["fixes"]["first_s"] == "all"
+    back = logs.read_log(logs.write_log(tmp_path / "out", log))
+    np.testing.assert_array_equal(back.fixes["x"], f["x"])
+    with pytest.raises(ValueError, match="dgps_std positive"):
+        convert_stpere(root, dgps_fixes=10.0, dgps_std=0.0)
+
+
 def test_stpere_bad_input(tmp_path):
     root = stpere_dir(tmp_path)
     text = (root / "_x_DGPS.log").read_text(encoding="latin-1").splitlines()

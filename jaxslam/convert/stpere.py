@@ -11,7 +11,9 @@ Frames (evidence in docs/real-data.md and experiments/real_data.py):
   axes are the vehicle's turned by ``-mti_yaw_offset`` about z, so its accelerations are
   turned back; gravity is removed with the MTi's roll and pitch;
 - DVL: bottom-track velocity (cm/s), valid pings (status 1) only, turned into the vehicle
-  frame by ``Rz(dvl_yaw) Rx(dvl_roll)`` (default yaw 60 deg, roll 180 deg, the authors').
+  frame by ``Rz(dvl_yaw) Rx(dvl_roll)`` (default yaw 60 deg, roll 180 deg, the authors');
+- DGPS: the reference track (``groundtruth.csv``) and, on request (``dgps_fixes``), the
+  position fixes of the log's first seconds (``fixes.csv``, std ``dgps_std`` per axis).
 """
 
 from __future__ import annotations
@@ -89,10 +91,18 @@ def convert_stpere(
     dvl_yaw_deg: float = 60.0,
     dvl_roll_deg: float = 180.0,
     dvl_scale: float = 0.01,
+    dgps_fixes: float | None = None,
+    dgps_std: float = 1.0,
 ) -> MissionLog:
     """Read one experiment's ``*_DVL.log``, ``*_MTI.log`` and ``*_DGPS.log`` from ``log_dir``.
 
-    ``dvl_scale`` converts the DVL's velocity unit to m/s (cm/s: 0.01).
+    ``dvl_scale`` converts the DVL's velocity unit to m/s (cm/s: 0.01). ``dgps_fixes``: the
+    valid DGPS fixes stamped within this many seconds of the first MTi sample become the log's
+    position fixes (``fixes.csv``; ``None``: no fixes, the DGPS is truth only; ``math.inf``:
+    all of them), each with standard deviation ``dgps_std`` [m] per axis (an assumption: the
+    fixes scatter by about 5 cm from second to second, and a DGPS's slowly varying error is of
+    the order of a metre). Those fixes stay in ``groundtruth.csv`` too: score the drift after
+    them.
 
     Raises:
       LogFormatError: a file is missing or a line is malformed (file and line named).
@@ -153,6 +163,20 @@ def convert_stpere(
     groundtruth = {"t": g[:, 0], "x": east, "y": north, "heading": gt_heading}
 
     t0 = t_mti[0]
+    fixes = None
+    if dgps_fixes is not None:
+        if not (dgps_fixes >= 0 and 0 < dgps_std < np.inf):
+            raise ValueError(
+                f"dgps_fixes must be >= 0 seconds and dgps_std positive, got {dgps_fixes!r} "
+                f"and {dgps_std!r}"
+            )
+        used = g[:, 0] <= t0 + dgps_fixes
+        fixes = {
+            "t": g[used, 0],
+            "x": east[used],
+            "y": north[used],
+            "std": np.full(int(used.sum()), float(dgps_std)),
+        }
     initial = np.array([np.interp(t0, g[:, 0], east), np.interp(t0, g[:, 0], north), heading[0]])
     v0 = [float(dvl_table["vx"][0]), float(dvl_table["vy"][0])] if valid.any() else [0.0, 0.0]
     stem = dvl_path.name.removesuffix("_DVL.log").strip("_") or "marina"
@@ -180,6 +204,18 @@ def convert_stpere(
             "dvl_scale": float(dvl_scale),
         },
         "groundtruth": {"position": "DGPS", "heading": "the MTi compass (not independent)"},
+        **(
+            {
+                "fixes": {
+                    "from": "DGPS",
+                    "first_s": float(dgps_fixes) if np.isfinite(dgps_fixes) else "all",
+                    "std_m": float(dgps_std),
+                    "count": len(fixes["t"]),
+                }
+            }
+            if fixes is not None
+            else {}
+        ),
         "sensors": {
             "imu": {"from": "MTi gyro z and gravity-free accelerations", "rate_hz": rate_hz(t_mti)},
             "compass": {"from": "MTi yaw", "rate_hz": rate_hz(t_mti)},
@@ -202,4 +238,5 @@ def convert_stpere(
         groundtruth=groundtruth,
         landmarks=None,
         loops_gt=None,
+        fixes=fixes,
     )
