@@ -106,6 +106,7 @@ def cmd_simulate(args) -> None:
         f"wrote {out}: {args.scenario}, seed {args.seed}, {len(log.imu['t'])} IMU samples, "
         f"{len(log.sonar['t'])} sonar returns, {len(log.landmarks['id'])} landmarks, "
         f"{len(log.loops_gt['start'])} true loop event(s)"
+        + (f", {len(log.fixes['t'])} position fixes" if log.fixes is not None else "")
     )
 
 
@@ -113,7 +114,7 @@ def cmd_convert(args) -> None:
     """``jaxslam convert``: a real dataset as a mission log."""
     out, log = commands.convert(args)
     parts = [f"{len(log.imu['t'])} IMU samples"]
-    for field in ("compass", "dvl", "sonar", "groundtruth", "loops_gt"):
+    for field in ("compass", "dvl", "sonar", "fixes", "groundtruth", "loops_gt"):
         table = getattr(log, field)
         if table is not None:
             parts.append(f"{len(next(iter(table.values())))} {field} rows")
