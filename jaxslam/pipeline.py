@@ -350,6 +350,7 @@ def nis_consistency(o: StepOutputs) -> dict:
         ("compass", o.nis_compass, o.dof_compass),
         ("dvl", o.nis_dvl, o.dof_dvl),
         ("sonar", o.nis_sonar, o.dof_sonar),
+        ("fixes", o.nis_fix, o.dof_fix),
     ):
         d = float(np.sum(dof))
         if d == 0:
@@ -597,6 +598,7 @@ _NIS_SETTINGS = {
     "compass": "noise.compass_std or heading_process_std",
     "dvl": "noise.dvl_std or velocity_process_std",
     "sonar": "noise.range_std / bearing_std",
+    "fixes": "the std column of fixes.csv",
 }
 
 
