@@ -515,13 +515,11 @@ def _bias_track(o: StepOutputs, model, cfg: Config) -> tuple[np.ndarray, np.ndar
     """The bias states over the run, ``(T + 1, B)`` estimates and standard deviations: first
     the initial belief's (0, the noise section's ``<name>_std``), then the filter's."""
     std0 = np.array([getattr(cfg.noise, f"{name}_std") for name in model.biases], float)
-    steps = np.asarray(o.bias, float).reshape(-1, model.n_bias)
-    cov = np.asarray(o.bias_cov, float).reshape(-1, model.n_bias, model.n_bias)
+    n, b = len(o.pose), model.n_bias
+    steps = np.asarray(o.bias, float).reshape(n, b)
+    cov = np.asarray(o.bias_cov, float).reshape(n, b, b)
     std = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0))
-    return (
-        np.concatenate([np.zeros((1, model.n_bias)), steps]),
-        np.concatenate([std0[None], std]),
-    )
+    return np.concatenate([np.zeros((1, b)), steps]), np.concatenate([std0[None], std])
 
 
 def final_biases(names, t: float, estimate, std, groundtruth: dict | None) -> dict:
