@@ -98,6 +98,9 @@ def test_run_writes_every_output_with_the_logs_own_time_stamps(run_dir):
     np.testing.assert_allclose(np.linalg.norm(tum[:, 4:8], axis=1), 1.0, atol=1e-12)
     np.testing.assert_array_equal(tum[:, 2:6][:, [1, 2, 3]], 0.0)
     assert (out / "loops.csv").read_text().startswith("t,x,y,landmark,loop_start_t")
+    # the paper's model (no bias state on): no biases.csv, no report entry
+    assert not (out / "biases.csv").exists()
+    assert "biases" not in json.loads((out / "report.json").read_text())
 
 
 def test_report_ate_matches_an_independent_computation(run_dir):
@@ -341,3 +344,50 @@ def test_run_detects_the_loop_of_a_one_loop_log_in_the_logs_own_time(tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["loops"]["detections"] == loops.shape[0]
     assert report["loops"]["score"]["tp"] == len(log.loops_gt["start"])
+
+
+def test_realistic_simulation_with_fixes_run_with_the_bias_states(tmp_path, capsys):
+    """simulate --realistic writes the true biases and the fixes; run with the model on
+    writes biases.csv and the final biases in report.json, scored against that truth."""
+    config = tmp_path / "bias.json"
+    config.write_text(
+        json.dumps(
+            {
+                "sim": {"max_duration": 120.0, "fix_interval": 10.0, "fix_std": 2.0},
+                "filter": {"n_max": 48},
+                "model": {"compass_bias": True, "dvl_scale": True, "gyro_bias": True},
+            }
+        )
+    )
+    log_dir, out = tmp_path / "log", tmp_path / "out"
+    argv = ["--config", str(config)]
+    rc = cli.main(
+        ["simulate", "--scenario", "one_loop", "--realistic", "--out", str(log_dir), *argv]
+    )
+    assert rc == 0 and "12 position fixes" in capsys.readouterr().out
+    log = logs.read_log(log_dir)
+    assert len(log.fixes["t"]) == 12 and set(logs.BIAS_TRUTH) <= set(log.groundtruth)
+    np.testing.assert_array_equal(log.fixes["std"], 2.0)
+    assert cli.main(["run", str(log_dir), "--out", str(out), *argv]) == 0
+    folder = out / log.name
+    names = ("gyro_bias", "compass_bias", "dvl_scale")  # state order
+    header = (folder / "biases.csv").read_text().split("\n", 1)[0]
+    assert header == "t," + ",".join(f"{n},{n}_std" for n in names)
+    table = np.loadtxt(folder / "biases.csv", delimiter=",", skiprows=1)
+    cov = np.loadtxt(folder / "trajectory_cov.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(table[:, 0], cov[:, 0])  # one row per trajectory row
+    # the first row is the initial belief: 0 with the noise section's initial stds
+    np.testing.assert_array_equal(table[0, 1:], [0, 0.005, 0, np.radians(5.0), 0, 0.02])
+    assert np.isfinite(table).all() and (table[:, 2::2] > 0).all()
+    report = json.loads((folder / "report.json").read_text())
+    assert list(report["biases"]) == list(names)
+    gt = log.groundtruth
+    for j, name in enumerate(names):
+        b = report["biases"][name]
+        assert (b["estimate"], b["std"]) == (table[-1, 1 + 2 * j], table[-1, 2 + 2 * j])
+        assert b["true"] == pytest.approx(np.interp(table[-1, 0], gt["t"], gt[name]), abs=1e-15)
+        assert b["error"] == pytest.approx(b["estimate"] - b["true"], abs=1e-15)
+        # the fixes make the compass bias and the scale observable: within 3 sigma
+        assert abs(b["error"]) <= 3 * b["std"], (name, b)
+    assert report["consistency"]["fixes"]["dof"] == 24  # 12 fixes, 2 components each
+    assert report["config"]["model"]["compass_bias"] is True
