@@ -423,6 +423,7 @@ def cmd_fit_noise(args) -> None:
     seconds = time.perf_counter() - t0
     written = cfg.to_dict()
     written["noise"] = {
+        **written["noise"],  # what is not fitted (the bias states' noise) stays as given
         **{n: fit.estimate[n] for n in noise_mod.NAMES},
         "standard_errors": fit.std_error,
     }
