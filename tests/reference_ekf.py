@@ -2,6 +2,18 @@
 
 Plain Python loops, dense matrices and hand-derived analytic Jacobians; the state vector
 grows as landmarks are added. Nothing here depends on jax or on the library under test.
+
+Beyond the paper (optional, issue 20): bias states after the pose, in the order of
+:data:`BIAS_ORDER` (each only when enabled) and before the landmarks:
+
+- ``gyro_bias`` b_w [rad/s]: phi += (w - b_w) dt in eq. (2); random walk ``gyro_bias_walk``;
+- ``compass_bias`` b_c [rad]: the compass reads phi + b_c; walk ``compass_bias_walk``;
+- ``dvl_scale`` s and ``dvl_misalignment`` m [rad]: the DVL reads (1 + s) R(m) [vx, vy],
+  R(m) = [[cos m, -sin m], [sin m, cos m]]; walk ``dvl_scale_walk``, m constant;
+
+initial means 0 and covariance diag(``*_std``^2), uncorrelated with the pose; and position
+fixes z = [x, y] + v, v ~ N(0, fix_std^2 / fix_count I2), fused after the compass/DVL update
+and before the sonar returns.
 """
 
 import statistics
@@ -9,6 +21,38 @@ import statistics
 import numpy as np
 
 TWO_PI = 2.0 * np.pi
+POSE_DIM = 5
+# The bias states, in the order they follow the pose in the state vector (when enabled).
+BIAS_ORDER = ("gyro_bias", "compass_bias", "dvl_scale", "dvl_misalignment")
+# Each bias state's random-walk density and initial standard deviation (noise dict keys).
+BIAS_WALK = {
+    "gyro_bias": "gyro_bias_walk",
+    "compass_bias": "compass_bias_walk",
+    "dvl_scale": "dvl_scale_walk",
+    "dvl_misalignment": None,  # constant
+}
+BIAS_STD = {name: f"{name}_std" for name in BIAS_ORDER}
+
+
+def bias_names(model):
+    """The enabled bias states in state order: ``model`` is None (none), a dict
+    {name: bool} or a tuple/list of names."""
+    if model is None:
+        return ()
+    if isinstance(model, dict):
+        unknown = set(model) - set(BIAS_ORDER)
+        enabled = {name for name, on in model.items() if on}
+    else:
+        unknown = set(model) - set(BIAS_ORDER)
+        enabled = set(model)
+    if unknown:
+        raise ValueError(f"unknown bias states {sorted(unknown)}")
+    return tuple(name for name in BIAS_ORDER if name in enabled)
+
+
+def bias_index(names, name):
+    """State index of bias ``name`` among the enabled ``names`` (None if not enabled)."""
+    return POSE_DIM + names.index(name) if name in names else None
 
 
 def wrap_angle(a):
@@ -40,6 +84,59 @@ def predict_pose(pose, dt, ax, ay, w):
     F[1, 3] = dt * s
     F[1, 4] = dt * c
     return new, F
+
+
+def predict_nav(nav, dt, ax, ay, w, names=()):
+    """Eq. (2) with the gyro bias: the pose and bias block ``nav`` (5 + len(names)) predicted
+    over ``dt`` (biases constant) and its Jacobian (square, the size of ``nav``)."""
+    nav = np.asarray(nav, dtype=np.float64)
+    ig = bias_index(names, "gyro_bias")
+    b_w = float(nav[ig]) if ig is not None else 0.0
+    pose, F5 = predict_pose(nav[:POSE_DIM], dt, ax, ay, w - b_w if ig is not None else w)
+    new = nav.copy()
+    new[:POSE_DIM] = pose
+    F = np.eye(len(nav))
+    F[:POSE_DIM, :POSE_DIM] = F5
+    if ig is not None:
+        F[2, ig] = -dt
+    return new, F
+
+
+def compass_model(nav, names=()):
+    """Predicted compass reading phi (+ b_c) and its Jacobian row w.r.t. ``nav``."""
+    nav = np.asarray(nav, dtype=np.float64)
+    H = np.zeros(len(nav))
+    H[2] = 1.0
+    h = float(nav[2])
+    ic = bias_index(names, "compass_bias")
+    if ic is not None:
+        h = h + float(nav[ic])
+        H[ic] = 1.0
+    return h, H
+
+
+def dvl_model(nav, names=()):
+    """Predicted DVL reading (1 + s) R(m) [vx, vy] and its 2 x len(nav) Jacobian."""
+    nav = np.asarray(nav, dtype=np.float64)
+    v = nav[3:5].copy()
+    H = np.zeros((2, len(nav)))
+    i_s = bias_index(names, "dvl_scale")
+    i_m = bias_index(names, "dvl_misalignment")
+    if i_s is None and i_m is None:
+        H[0, 3] = H[1, 4] = 1.0
+        return v, H
+    scale = 1.0 + float(nav[i_s]) if i_s is not None else 1.0
+    m = float(nav[i_m]) if i_m is not None else 0.0
+    c, s = np.cos(m), np.sin(m)
+    rot = np.array([[c, -s], [s, c]])
+    drot = np.array([[-s, -c], [c, -s]])  # d R / d m
+    h = scale * (rot @ v)
+    H[:, 3:5] = scale * rot
+    if i_s is not None:
+        H[:, i_s] = rot @ v
+    if i_m is not None:
+        H[:, i_m] = scale * (drot @ v)
+    return h, H
 
 
 def range_bearing(pose, lm):
@@ -96,18 +193,39 @@ def run_reference(
     fej=False,
     nav_gate_prob=None,
     nav_gate_streak=5,
+    model=None,
+    fix=None,
+    fix_std=None,
+    fix_count=None,
 ):
-    """Returns a list (length T) of dicts {"x": mean (5+2L,), "P": cov, "loglik": float,
-    "landmark_ids": list of true ids in state order}, one per step after that step's updates.
+    """Returns a list (length T) of dicts {"x": mean (nd+2L,), "P": cov, "loglik": float,
+    "landmark_ids": list of true ids in state order, "nis_compass", "nis_dvl", "nis_fix":
+    each sensor's own NIS (0 if not fused)}, one per step after that step's updates
+    (nd = 5 + the number of bias states).
 
     fej: first-estimates Jacobians (the motion Jacobian's heading column J (p(k+1|k) -
     p(k|k-1)) from the predicted positions; sonar Jacobians at this step's prediction and each
     landmark's initial estimate).
     nav_gate_prob: skip a compass or DVL reading whose own NIS exceeds the chi-square
     quantile (1 or 2 dof) of this probability, unless the last nav_gate_streak readings of
-    that sensor all failed the gate (then it is taken until one passes)."""
+    that sensor all failed the gate (then it is taken until one passes).
+    model: the enabled bias states (None: none, the paper's model; a dict {name: bool} or a
+    tuple of names from BIAS_ORDER). x0/P0 may be the pose alone (5, 5x5): the bias states
+    then start at 0 with covariance diag(noise[name + "_std"]^2); or the whole nav block.
+    fix (T, 2), fix_std (T,), fix_count (T,): position fixes (count 0: none); None: none."""
+    names = bias_names(model)
+    nd = POSE_DIM + len(names)
     x = np.array(x0, dtype=np.float64).copy()
     P = np.array(P0, dtype=np.float64).copy()
+    if len(x) == POSE_DIM and nd > POSE_DIM:
+        x = np.concatenate([x, np.zeros(nd - POSE_DIM)])
+        std = [float(noise[BIAS_STD[name]]) for name in names]
+        P_aug = np.zeros((nd, nd))
+        P_aug[:POSE_DIM, :POSE_DIM] = P
+        P_aug[POSE_DIM:, POSE_DIM:] = np.diag(np.square(std))
+        P = P_aug
+    if len(x) != nd or P.shape != (nd, nd):
+        raise ValueError(f"x0 {x.shape} / P0 {P.shape} do not fit the nav block of size {nd}")
     dt = np.asarray(dt, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
     compass = np.asarray(compass, dtype=np.float64)
@@ -118,6 +236,12 @@ def run_reference(
     sonar_bearing = np.asarray(sonar_bearing, dtype=np.float64)
     sonar_id = np.asarray(sonar_id)
     sonar_valid = np.asarray(sonar_valid, dtype=bool)
+    T = dt.shape[0]
+    if fix_count is None:
+        fix_count = np.zeros(T, dtype=int)
+    fix_count = np.asarray(fix_count)
+    fix = np.zeros((T, 2)) if fix is None else np.asarray(fix, dtype=np.float64)
+    fix_std = np.ones(T) if fix_std is None else np.asarray(fix_std, dtype=np.float64)
 
     q_xy = np.asarray(noise["q_xy"], dtype=np.float64)
     q_v = np.asarray(noise["q_v"], dtype=np.float64)
@@ -127,6 +251,8 @@ def run_reference(
     r_heading = float(noise["r_heading"])
     r_vel = np.asarray(noise["r_vel"], dtype=np.float64)
     q_density = np.array([q_xy[0] ** 2, q_xy[1] ** 2, q_phi**2, q_v[0] ** 2, q_v[1] ** 2])
+    walk = [0.0 if BIAS_WALK[name] is None else float(noise[BIAS_WALK[name]]) for name in names]
+    q_density = np.concatenate([q_density, np.square(walk)])
     R_rb = np.diag([r_range**2, r_bearing**2])
 
     landmark_ids = []
@@ -134,28 +260,29 @@ def run_reference(
     prior = x[:5].copy()  # the last prediction (fej)
     streak = [0, 0]  # consecutive gate rejections: compass, DVL
     out = []
-    T = dt.shape[0]
     M = sonar_range.shape[1] if sonar_range.ndim == 2 else 0
     for k in range(T):
         loglik = 0.0
+        nis = {"nis_compass": 0.0, "nis_dvl": 0.0, "nis_fix": 0.0}
         n = len(x)
 
-        # 1. Predict (landmarks are static).
+        # 1. Predict (landmarks and, in the mean, biases are static).
         dtk = float(dt[k])
         uk = (float(u[k, 0]), float(u[k, 1]), float(u[k, 2]))
-        pose_new, F = predict_pose(x[:5], dtk, *uk)
+        nav_new, F = predict_nav(x[:nd], dtk, *uk, names)
+        pose_new = nav_new[:5]
         if fej and dtk > 0:
             # heading column from the predicted positions: J (p(k+1|k) - p(k|k-1))
             F[0, 2] = -(pose_new[1] - prior[1])
             F[1, 2] = pose_new[0] - prior[0]
             prior = wrapped(pose_new)
         F_full = np.eye(n)
-        F_full[:5, :5] = F
+        F_full[:nd, :nd] = F
         Q_full = np.zeros((n, n))
-        Q_full[:5, :5] = np.diag(q_density * dtk)
+        Q_full[:nd, :nd] = np.diag(q_density * dtk)
         P = F_full @ P @ F_full.T + Q_full
         x = x.copy()
-        x[:5] = pose_new
+        x[:nd] = nav_new
 
         # 2. Navigation update (compass heading, DVL body velocities), eq. (4).
         cc = int(compass_count[k])
@@ -163,7 +290,9 @@ def run_reference(
         if nav_gate_prob is not None:
             had = (cc > 0, vc > 0)
             forced = (streak[0] >= nav_gate_streak, streak[1] >= nav_gate_streak)
-            cc2, vc2 = _nav_gate(x, P, cc, vc, compass[k], dvl[k], r_heading, r_vel, nav_gate_prob)
+            cc2, vc2 = _nav_gate(
+                x, P, cc, vc, compass[k], dvl[k], r_heading, r_vel, nav_gate_prob, names
+            )
             passed = (cc2 > 0, vc2 > 0)
             cc = cc if forced[0] else cc2
             vc = vc if forced[1] else vc2
@@ -171,29 +300,45 @@ def run_reference(
                 if had[i]:
                     streak[i] = 0 if passed[i] else streak[i] + 1
         if cc > 0 or vc > 0:
-            z_parts, h_parts, rows, r_diag = [], [], [], []
+            z_parts, h_parts, H_rows, r_diag = [], [], [], []
             wrap_mask = []
             if cc > 0:
+                h_c, H_c = compass_model(x[:nd], names)
                 z_parts.append(float(compass[k]))
-                h_parts.append(x[2])
-                rows.append(2)
+                h_parts.append(h_c)
+                H_rows.append(H_c)
                 r_diag.append(r_heading**2 / cc)
                 wrap_mask.append(True)
+                nis["nis_compass"] = _own_nis(
+                    wrap_angle(float(compass[k]) - h_c), H_c[None], P[:nd, :nd], r_diag[-1:]
+                )
             if vc > 0:
+                h_v, H_v = dvl_model(x[:nd], names)
                 for j in range(2):
                     z_parts.append(float(dvl[k, j]))
-                    h_parts.append(x[3 + j])
-                    rows.append(3 + j)
+                    h_parts.append(h_v[j])
+                    H_rows.append(H_v[j])
                     r_diag.append(r_vel[j] ** 2 / vc)
                     wrap_mask.append(False)
+                nis["nis_dvl"] = _own_nis(dvl[k] - h_v, H_v, P[:nd, :nd], r_diag[-2:])
             nu = np.array(z_parts) - np.array(h_parts)
             for i, wrap in enumerate(wrap_mask):
                 if wrap:
                     nu[i] = wrap_angle(nu[i])
-            H = np.zeros((len(rows), n))
-            for i, col in enumerate(rows):
-                H[i, col] = 1.0
+            H = np.zeros((len(H_rows), n))
+            H[:, :nd] = np.array(H_rows)
             x, P, ll = _ekf_update(x, P, nu, H, np.diag(r_diag))
+            loglik += ll
+
+        # 2b. Position fix (the mean of fix_count fixes of std fix_std per axis).
+        fc = int(fix_count[k])
+        if fc > 0:
+            H = np.zeros((2, n))
+            H[0, 0] = H[1, 1] = 1.0
+            nu = fix[k] - x[:2]
+            R_fix = np.eye(2) * float(fix_std[k]) ** 2 / fc
+            nis["nis_fix"] = _own_nis(nu, H[:, :nd], P[:nd, :nd], np.diag(R_fix))
+            x, P, ll = _ekf_update(x, P, nu, H, R_fix)
             loglik += ll
 
         # 3. Sonar: known association against the map at the start of this phase.
@@ -220,7 +365,7 @@ def run_reference(
             R = np.zeros((2 * na, 2 * na))
             for i, m in enumerate(associated):
                 j = landmark_ids.index(int(sonar_id[k, m]))
-                c0 = 5 + 2 * j
+                c0 = nd + 2 * j
                 h, Hp, Hm = range_bearing(x[:3], x[c0 : c0 + 2])
                 if fej:
                     _, Hp, Hm = range_bearing(prior[:3], first_lm[j])
@@ -255,9 +400,17 @@ def run_reference(
                 "P": P.copy(),
                 "loglik": float(loglik),
                 "landmark_ids": list(landmark_ids),
+                **nis,
             }
         )
     return out
+
+
+def _own_nis(nu, H, P, r_diag):
+    """nu' (H P H' + diag(r_diag))^-1 nu of one sensor's reading on the belief before it."""
+    nu = np.atleast_1d(np.asarray(nu, dtype=np.float64))
+    S = H @ P @ H.T + np.diag(np.asarray(r_diag, dtype=np.float64))
+    return float(nu @ np.linalg.solve(S, nu))
 
 
 def wrapped(pose):
@@ -275,15 +428,18 @@ def chi2_quantile(prob, dof):
     return -2.0 * np.log(1.0 - prob)
 
 
-def _nav_gate(x, P, cc, vc, compass, dvl, r_heading, r_vel, prob):
+def _nav_gate(x, P, cc, vc, compass, dvl, r_heading, r_vel, prob, names=()):
     """(compass count, DVL count) after dropping a reading whose NIS is beyond the gate."""
+    nd = POSE_DIM + len(names)
     if cc > 0:
-        nu = wrap_angle(float(compass) - x[2])
-        if nu * nu / (P[2, 2] + r_heading**2 / cc) > chi2_quantile(prob, 1):
+        h, H = compass_model(x[:nd], names)
+        nu = wrap_angle(float(compass) - h)
+        if nu * nu / (H @ P[:nd, :nd] @ H + r_heading**2 / cc) > chi2_quantile(prob, 1):
             cc = 0
     if vc > 0:
-        nu = np.asarray(dvl, dtype=np.float64) - x[3:5]
-        S = P[3:5, 3:5] + np.diag(np.asarray(r_vel, dtype=np.float64) ** 2 / vc)
+        h, H = dvl_model(x[:nd], names)
+        nu = np.asarray(dvl, dtype=np.float64) - h
+        S = H @ P[:nd, :nd] @ H.T + np.diag(np.asarray(r_vel, dtype=np.float64) ** 2 / vc)
         if nu @ np.linalg.solve(S, nu) > chi2_quantile(prob, 2):
             vc = 0
     return cc, vc
