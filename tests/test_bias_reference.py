@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -415,3 +416,21 @@ def test_filter_nav_gate_with_bias_states_matches_reference():
     refs = run_ref(ms, BIASES, nav_gate_prob=prob, nav_gate_streak=FilterOptions().nav_gate_streak)
     assert_matches(final, out, refs, BIASES)
     assert np.sum(np.asarray(out.dof_compass) == 0) > np.sum(ms["compass_count"] == 0) + 10
+
+
+def test_vmapped_batch_mixing_missions_with_and_without_fixes():
+    """jit(vmap(run_filter)) over a mission with fixes and one without: each lane is its own
+    mission's reference run."""
+    ms = [biased_mission(6, fix_every=8), biased_mission(7)]
+    assert ms[0]["fix_count"].sum() > 0 and ms[1]["fix_count"].sum() == 0
+    model = nav_model(BIASES)
+    belief0 = F.init_belief(
+        ms[0]["x0"], np.sqrt(np.diag(P0_POSE)), N_MAX, model=model, noise=PARAMS.noise
+    )
+    inputs = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[to_inputs(x) for x in ms])
+    options = FilterOptions(association="known", model=model)
+    final, out = jax.jit(jax.vmap(lambda inp: F.run_filter(PARAMS, belief0, inp, options)))(inputs)
+    for i in range(2):
+        refs = run_ref(dict(ms[i], x0=ms[0]["x0"]), BIASES)
+        lane = jax.tree_util.tree_map(lambda a, i=i: a[i], (final, out))
+        assert_matches(*lane, refs, BIASES)
