@@ -389,8 +389,11 @@ def test_filter_matches_reference_known_association(names):
 @pytest.mark.parametrize("names", [(), BIASES], ids=["off", "all"])
 def test_filter_matches_reference_icnn(names):
     """ICNN on a clean mission of well-separated landmarks makes the known associations, and
-    the filter then follows the reference (known association) to 1e-9."""
-    ms = biased_mission(4, fix_every=20)
+    the filter then follows the reference (known association) to 1e-9. (The paper's model on
+    biased sensors does not: its heading drifts and it starts duplicate landmarks; it gets
+    unbiased sensors here.)"""
+    bias = None if names else dict.fromkeys(BIASES, 0.0)
+    ms = biased_mission(4, fix_every=20, bias=bias)
     lms = ms["landmarks"]
     sep = np.hypot(*(lms[:, None] - lms[None]).transpose(2, 0, 1))
     assert sep[~np.eye(len(lms), dtype=bool)].min() > 6.0
@@ -415,7 +418,18 @@ def test_filter_nav_gate_with_bias_states_matches_reference():
     final, out = run_jax(ms, BIASES, params=params)
     refs = run_ref(ms, BIASES, nav_gate_prob=prob, nav_gate_streak=FilterOptions().nav_gate_streak)
     assert_matches(final, out, refs, BIASES)
-    assert np.sum(np.asarray(out.dof_compass) == 0) > np.sum(ms["compass_count"] == 0) + 10
+    spiked = np.zeros(T, bool)
+    spiked[50:200:9] = True
+    spiked &= ms["compass_count"] > 0
+    assert spiked.sum() >= 8
+    assert np.all(np.asarray(out.dof_compass)[spiked] == 0)  # every compass spike rejected
+    spiked = np.zeros(T, bool)
+    spiked[40:200:11] = True
+    spiked &= ms["dvl_count"] > 0
+    assert spiked.sum() >= 4
+    assert np.all(np.asarray(out.dof_dvl)[spiked] == 0)  # every DVL spike rejected
+    taken = (ms["compass_count"] > 0) & ~np.isin(np.arange(T), np.r_[50:200:9])
+    assert np.all(np.asarray(out.dof_compass)[taken] == 1)  # and the good readings taken
 
 
 def test_vmapped_batch_mixing_missions_with_and_without_fixes():
