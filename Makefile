@@ -23,25 +23,29 @@ paper: $(BIN)/.installed
 
 # The noise-fit and Monte-Carlo tests compile large programs: processes of their own keep
 # XLA's compiler within memory (it aborted when they shared one with the whole suite). They
-# run after the rest of the suite: beside it (make -j2) both lanes took longer than the two
-# one after the other (measured on a clean clone, 2 cores). The test processes and the
-# jaxslam processes they start share a persistent compilation cache, one a lane
+# run after the rest of the suite, one file a worker. The test processes and the jaxslam
+# processes they start share a persistent compilation cache, one a lane
 # (.pytest_cache/jax-compilation-cache*, see tests/conftest.py).
+# Each pytest run has $(WORKERS) worker processes (pytest-xdist, one a core; each keeps XLA to
+# one thread, tests/conftest.py), the tests of one file on one worker (--dist loadfile: a
+# file's module fixtures and compiled programs are made once).
+WORKERS ?= 2
+PYTEST := $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
+
 test: $(BIN)/.installed lint
 	@$(MAKE) --no-print-directory test-suite test-mc-tuning
 
 test-suite: $(BIN)/.installed
-	$(BIN)/python -m pytest -q --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
+	$(PYTEST) --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
 
 test-mc-tuning: export JAX_COMPILATION_CACHE_DIR = $(CURDIR)/.pytest_cache/jax-compilation-cache-mc
 test-mc-tuning: $(BIN)/.installed
-	$(BIN)/python -m pytest -q tests/test_montecarlo.py
-	$(BIN)/python -m pytest -q tests/test_tuning_cli.py
+	$(PYTEST) tests/test_montecarlo.py tests/test_tuning_cli.py
 
 # The inner loop for development (under 3 minutes): lint and the tests not marked slow
 # (tests/conftest.py names the slow ones).
 test-fast: $(BIN)/.installed lint
-	$(BIN)/python -m pytest -q -m "not slow" --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
+	$(PYTEST) -m "not slow" --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .

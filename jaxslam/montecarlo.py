@@ -73,6 +73,11 @@ SCALARS = (
 LOOP_SCALARS = SCALARS[SCALARS.index("loop_events") :]
 # Progress callbacks per mission scan (one every T / this many steps).
 PROGRESS_TICKS = 50
+# A chunk of fewer mission-steps than this (chunk x steps) reports its progress when it ends,
+# not from inside: a program with a host callback is never stored in JAX's persistent
+# compilation cache, so every run would compile it again (measured: 50 s a run on 2 busy
+# cores for 40 s missions); a chunk this small ends within seconds anyway.
+PROGRESS_MIN_STEPS = 20_000
 
 
 _INITIAL_STD = (0.1, 0.1, math.radians(1.0), 0.05, 0.05)
@@ -442,7 +447,8 @@ def run_montecarlo(
     if not isinstance(options, ekf.FilterOptions):
         raise TypeError(f"options must be a jaxslam.FilterOptions, got {type(options).__name__}")
     steps = sim.path_of(scenario, sim_config).control.shape[0]
-    every = max(1, -(-steps // PROGRESS_TICKS)) if progress is not None else 0
+    inside = progress is not None and chunk * steps >= PROGRESS_MIN_STEPS
+    every = max(1, -(-steps // PROGRESS_TICKS)) if inside else 0
     kwargs = dict(
         scenario=scenario,
         sim_config=sim_config,
@@ -493,7 +499,7 @@ def run_montecarlo(
             first = False
         scans = padded * local // d if kwargs["mode"] == "map" else local
         listener = None
-        if progress is not None:
+        if every:
             expected = scans * -(-steps // every)
             listener = _chunk_listener(
                 progress, done, n, missions, expected, start, progress_seconds

@@ -14,7 +14,19 @@ versions), so results are the same with or without it. ``make clean`` removes it
 import os
 from pathlib import Path
 
-import jax
+# Under pytest-xdist (`make test` runs two workers, one a core) each worker, and every jaxslam
+# process it starts, keeps XLA to one compute thread: two processes of two threads each on a
+# two-core machine thrash (measured several times slower). Read by XLA when its CPU backend
+# starts, so it must be set before the first computation.
+if os.environ.get("PYTEST_XDIST_WORKER") and "xla_cpu_multi_thread_eigen" not in os.environ.get(
+    "XLA_FLAGS", ""
+):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    ).strip()
+
+import jax  # noqa: E402  (after XLA_FLAGS)
 import pytest
 from jaxtyping import install_import_hook
 

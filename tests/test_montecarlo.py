@@ -341,9 +341,17 @@ def test_montecarlo_scores_the_loop_detector_of_every_mission_against_a_referenc
     assert pooled["precision"] == pytest.approx(tp / max(tp + fp, 1) if tp + fp else 1.0)
 
 
-def test_montecarlo_reports_progress_inside_a_chunk():
+def test_montecarlo_reports_progress_inside_a_chunk(monkeypatch):
     """issue 18 item 7: one chunk of several missions reports fractional progress while it
-    runs (not only at its end)."""
+    runs (not only at its end); a chunk below PROGRESS_MIN_STEPS only at its end (its program
+    then has no host callback and can be cached)."""
+    seen = []
+    montecarlo.run_montecarlo(
+        default_params(), "no_loop", 2, seed=1, sim_config=CFG, n_max=8, initial_std=STD,
+        chunk=2, progress=lambda done, total, s: seen.append(done), progress_seconds=0.0,
+    )  # fmt: skip
+    assert seen and all(float(d).is_integer() for d in seen) and seen[-1] == 2
+    monkeypatch.setattr(montecarlo, "PROGRESS_MIN_STEPS", 0)
     seen = []
     montecarlo.run_montecarlo(
         default_params(), "no_loop", 2, seed=1, sim_config=CFG, n_max=8, initial_std=STD,
