@@ -26,7 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxslam import batching, ekf, loop_closure, memory, models, outputs, sim
-from jaxslam.contracts import Assoc
+from jaxslam.contracts import BIAS_STATES, Assoc
 from jaxslam.logs import read_npz_arrays
 from jaxslam.stats import chi2_ppf
 
@@ -69,8 +69,12 @@ SCALARS = (
     "loop_precision",
     "loop_recall",
     "loop_f1",
+    # each bias state's final estimate minus the simulator's truth, and the filter's predicted
+    # std of it (FilterOptions.model); NaN for a bias state not enabled
+    *(f"{name}_{k}" for name in BIAS_STATES for k in ("err", "std")),
 )
-LOOP_SCALARS = SCALARS[SCALARS.index("loop_events") :]
+LOOP_SCALARS = SCALARS[SCALARS.index("loop_events") : SCALARS.index("loop_f1") + 1]
+BIAS_SCALARS = tuple(f"{name}_{k}" for name in BIAS_STATES for k in ("err", "std"))
 # Progress callbacks per mission scan (one every T / this many steps).
 PROGRESS_TICKS = 50
 # A chunk of fewer mission-steps than this (chunk x steps) reports its progress when it ends,
@@ -243,6 +247,7 @@ def _one_mission(
         "jcbb_nodes_max": jnp.max(nodes),
         "loops_detected": jnp.sum(loops),
     }
+    scalars.update(_bias_scores(final, mission, options.model))
     right, wrong, possible, dup = jnp.sum(pairing, axis=0)
     scalars.update(
         pairings_correct=right,
@@ -266,6 +271,34 @@ def _one_mission(
         dof_cv[:, 1],
     )
     return scalars, series, loops
+
+
+def _true_bias(mission, name: str):
+    """The simulator's true value of bias state ``name`` during the mission's last step, in the
+    filter's convention (the DVL scale state is ``dvl_scale - 1``; the sim has no
+    misalignment)."""
+    if name == "gyro_bias":
+        return mission.gyro_bias[-1]
+    if name == "compass_bias":
+        return mission.compass_bias[-1]
+    if name == "dvl_scale":
+        return mission.dvl_scale - 1.0
+    return jnp.zeros((), mission.true_pose.dtype)
+
+
+def _bias_scores(final, mission, model) -> dict:
+    """Per bias state, the final estimate's error against the truth and its predicted std
+    (NaN for a state the model does not enable)."""
+    nan = jnp.full((), jnp.nan, final.mean.dtype)
+    out = {}
+    for name in BIAS_STATES:
+        err = std = nan
+        if name in model.biases:
+            i = model.index(name)
+            err = final.mean[i] - _true_bias(mission, name)
+            std = jnp.sqrt(jnp.maximum(final.cov[i, i], 0.0))
+        out.update({f"{name}_err": err, f"{name}_std": std})
+    return out
 
 
 @partial(
@@ -472,13 +505,7 @@ def run_montecarlo(
     start = time.perf_counter()
     compile_s = 0.0
     done = 0
-    # the settings as named before FilterOptions, so that older checkpoints still resume
-    static = {k: kwargs[k] for k in ("scenario", "sim_config", "n_max", "mode", "compass")}
-    static.update({k: getattr(options, k) for k in ("association", "anchor", "jacobians")})
-    static.update({k: getattr(options, k) for k in ("max_nodes", "nav_gate_streak", "buffer")})
-    static.update(initial_error=initial_error, score_loops=score_loops, tol=float(tol))
-    if options.loop_gate:  # (the thresholds alone do not tell gate from monitor mode)
-        static["loop_gate"] = True
+    static = _static_settings(kwargs, options, initial_error, score_loops, tol)
     fingerprint = _fingerprint((params, gate, monitor), std, missions, seed, chunk, static)
     local = len(mesh.local_devices)
     if checkpoint is not None and Path(checkpoint).exists():
@@ -582,6 +609,20 @@ def _chunk_listener(progress, done, n, missions, expected, start, every_s=2.0):
             progress(done + n * min(count / max(expected, 1), 1.0), missions, now - start)
 
     return listener
+
+
+def _static_settings(kwargs, options, initial_error, score_loops, tol) -> dict:
+    """The static settings of a run that its checkpoint's fingerprint covers."""
+    # the settings as named before FilterOptions, so that older checkpoints still resume
+    static = {k: kwargs[k] for k in ("scenario", "sim_config", "n_max", "mode", "compass")}
+    static.update({k: getattr(options, k) for k in ("association", "anchor", "jacobians")})
+    static.update({k: getattr(options, k) for k in ("max_nodes", "nav_gate_streak", "buffer")})
+    static.update(initial_error=initial_error, score_loops=score_loops, tol=float(tol))
+    if options.loop_gate:  # (the thresholds alone do not tell gate from monitor mode)
+        static["loop_gate"] = True
+    if options.model.n_bias:  # (the paper model's fingerprint stays what it was)
+        static["model"] = options.model
+    return static
 
 
 def _fingerprint(traced, std, missions, seed, chunk, static) -> str:
@@ -697,8 +738,8 @@ def summarize(result: MonteCarloResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95))
     metrics = {}
     for k in SCALARS:
         v = np.asarray(m[k], float)
-        if k in LOOP_SCALARS and np.all(np.isnan(v)):
-            continue  # loops not scored
+        if k in LOOP_SCALARS + BIAS_SCALARS and np.all(np.isnan(v)):
+            continue  # loops not scored, bias state not enabled
         metrics[k] = {
             "mean": float(np.mean(v)),
             "median": float(np.median(v)),
@@ -718,6 +759,9 @@ def summarize(result: MonteCarloResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95))
             "recall": tp / (tp + fn) if tp + fn else 1.0,
             "f1": 2 * tp / (2 * tp + fp + fn) if 2 * tp + fp + fn else 1.0,
         }
+    biases = bias_summary(m)
+    if biases:
+        out["biases"] = biases
     s = result.series
     anees, lo, hi = nees_bounds_series(result)
     out["nees"] = {
@@ -738,6 +782,25 @@ def summarize(result: MonteCarloResult, quantiles=(0.05, 0.25, 0.5, 0.75, 0.95))
             "per_dof_overall": per_dof,
             "bounds_95_overall": bounds,
             "steps_with_updates": int(np.sum(dof > 0)),
+        }
+    return out
+
+
+def bias_summary(missions: dict) -> dict:
+    """Per enabled bias state, pooled over the missions: the RMS of the final error against the
+    truth, the mean predicted std, and the fraction of missions whose error is within 2 of its
+    predicted sigmas (about 0.95 for a consistent filter)."""
+    out = {}
+    for name in BIAS_STATES:
+        err = np.asarray(missions.get(f"{name}_err", []), float)
+        std = np.asarray(missions.get(f"{name}_std", []), float)
+        if not err.size or np.all(np.isnan(err)):
+            continue
+        out[name] = {
+            "rms_error": float(np.sqrt(np.mean(err**2))),
+            "mean_abs_error": float(np.mean(np.abs(err))),
+            "mean_std": float(np.mean(std)),
+            "fraction_within_2sigma": float(np.mean(np.abs(err) <= 2 * std)),
         }
     return out
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from jaxslam import cli, metrics, montecarlo, sim
+from jaxslam.contracts import NavModel
 from jaxslam.ekf import FilterOptions, default_params, init_belief, no_sonar, run_filter
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -360,3 +361,92 @@ def test_montecarlo_reports_progress_inside_a_chunk(monkeypatch):
     inside = [d for d in seen if 0 < d < 2]
     assert len(inside) >= 10 and inside == sorted(inside)
     assert seen[-1] == 2
+
+
+BIAS_CFG = sim.SimConfig(max_duration=60.0, realistic=True)
+BIAS_MODEL = NavModel(compass_bias=True, dvl_scale=True, gyro_bias=True)
+
+
+def _bias_params():
+    """The filter's bias noise at the simulator's realistic spec."""
+    c = BIAS_CFG
+    deg = np.pi / 180
+    noise = default_params().noise._replace(
+        compass_bias_std=jnp.asarray(c.compass_bias_deg * deg),
+        compass_bias_walk=jnp.asarray(c.compass_bias_walk_deg * deg),
+        dvl_scale_std=jnp.asarray(c.dvl_scale_std),
+        gyro_bias_std=jnp.asarray(c.gyro_bias_deg_s * deg),
+        gyro_bias_walk=jnp.asarray(c.gyro_bias_walk_deg_s * deg),
+    )
+    return default_params()._replace(noise=noise)
+
+
+def test_montecarlo_with_bias_states_scores_each_bias_against_the_truth():
+    """Missions filtered with FilterOptions.model: the belief is built with the model and its
+    noise (ATE, NEES as run_filter's), and the final error of each enabled bias state against
+    the simulator's truth, with its predicted std, equals numpy's from run_filter's full
+    outputs; a state not enabled is NaN; summary.json pools them."""
+    params = _bias_params()
+    options = FilterOptions(model=BIAS_MODEL)
+    res = montecarlo.run_montecarlo(
+        params, "one_loop", 2, seed=7, sim_config=BIAS_CFG, n_max=8, initial_std=STD,
+        options=options, score_loops=False,
+    )  # fmt: skip
+    errs = {k: [] for k in ("compass_bias", "dvl_scale", "gyro_bias")}
+    for i in range(2):
+        m = sim.simulate_jit(jax.random.fold_in(jax.random.key(7), i), "one_loop", BIAS_CFG)
+        b0 = init_belief(m.initial_pose, jnp.asarray(STD), 8, model=BIAS_MODEL, noise=params.noise)
+        _, out = run_filter(params, b0, m.inputs, options)
+        truth = np.asarray(m.true_pose)
+        assert res.missions["ate"][i] == pytest.approx(
+            metrics.ate(out.pose[:, :2], truth[:, :2]), rel=1e-9
+        )
+        nees = metrics.pose_nees(np.asarray(out.pose), np.asarray(out.pose_cov), truth)
+        assert res.missions["nees_mean"][i] == pytest.approx(nees.mean(), rel=1e-9)
+        bias, cov = np.asarray(out.bias)[-1], np.asarray(out.bias_cov)[-1]
+        true = {
+            "gyro_bias": float(m.gyro_bias[-1]),
+            "compass_bias": float(m.compass_bias[-1]),
+            "dvl_scale": float(m.dvl_scale) - 1.0,
+        }
+        for j, name in enumerate(BIAS_MODEL.biases):
+            err = bias[j] - true[name]
+            assert res.missions[f"{name}_err"][i] == pytest.approx(err, rel=1e-9, abs=1e-15)
+            assert res.missions[f"{name}_std"][i] == pytest.approx(np.sqrt(cov[j, j]), rel=1e-9)
+            errs[name].append((err, np.sqrt(cov[j, j])))
+    assert np.all(np.isnan(res.missions["dvl_misalignment_err"]))
+    # the compass bias (2 deg at the start) is estimated better than its prior
+    assert np.all(np.abs(res.missions["compass_bias_err"]) < np.radians(2.0))
+    s = montecarlo.summarize(res)
+    assert set(s["biases"]) == set(errs)
+    for name, rows in errs.items():
+        e, sd = np.asarray(rows).T
+        assert s["biases"][name]["rms_error"] == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-9)
+        assert s["biases"][name]["mean_std"] == pytest.approx(sd.mean(), rel=1e-9)
+        assert s["biases"][name]["fraction_within_2sigma"] == np.mean(np.abs(e) <= 2 * sd)
+
+
+def test_cli_montecarlo_with_a_model_section(tmp_path):
+    """``jaxslam montecarlo --config`` with a "model" section runs the bias states with the
+    config's noise: the bias columns of missions.csv and summary.json's pooled biases."""
+    cfg = tmp_path / "c.json"
+    noise = {"compass_bias_std": 0.03, "compass_bias_walk": 0.001}
+    body = {
+        "sim": {"max_duration": 30.0, "realistic": True},
+        "filter": {"n_max": 8},
+        "model": {"compass_bias": True},
+        "noise": noise,
+    }
+    cfg.write_text(json.dumps(body))
+    out = tmp_path / "mc"
+    args = ["montecarlo", "--scenario", "no_loop", "--missions", "2", "--config", str(cfg)]
+    assert cli.main([*args, "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["biases"]) == {"compass_bias"}
+    header, *rows = (out / "missions.csv").read_text().splitlines()
+    cols = header.split(",")
+    stds = [float(r.split(",")[cols.index("compass_bias_std")]) for r in rows]
+    assert 0 < max(stds) < noise["compass_bias_std"]  # the prior's std, shrunk by the updates
+    assert summary["biases"]["compass_bias"]["mean_std"] == pytest.approx(np.mean(stds))
+    gyro = [r.split(",")[cols.index("gyro_bias_err")] for r in rows]
+    assert all(v == "nan" for v in gyro), gyro
