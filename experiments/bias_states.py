@@ -59,23 +59,30 @@ LOOP_SCENARIO = "one_loop"
 SCRIPT = "bias_states"
 
 
+def bias_noise(config: sim.SimConfig) -> dict[str, float]:
+    """The bias states' noise (the config's ``noise`` keys) at ``config``'s realistic spec."""
+    deg = math.pi / 180
+    return {
+        "compass_bias_std": config.compass_bias_deg * deg,
+        "compass_bias_walk": config.compass_bias_walk_deg * deg,
+        "dvl_scale_std": config.dvl_scale_std,
+        "dvl_scale_walk": 0.0,  # the simulated scale error is constant
+        "gyro_bias_std": config.gyro_bias_deg_s * deg,
+        "gyro_bias_walk": config.gyro_bias_walk_deg_s * deg,
+    }
+
+
+def bias_config(config: sim.SimConfig) -> dict:
+    """The run config's ``model`` and ``noise`` sections of the bias model."""
+    model = {name: name in BIASES for name in ("compass_bias", "dvl_scale", "gyro_bias")}
+    return {"model": {**model, "dvl_misalignment": False}, "noise": bias_noise(config)}
+
+
 def bias_params(config: sim.SimConfig, dtype=jnp.float64):
     """The default filter parameters with the bias noise at ``config``'s realistic spec."""
     p = default_params(dtype)
-    deg = math.pi / 180
-
-    def f(v):
-        return jnp.asarray(v, dtype)
-
-    noise = p.noise._replace(
-        compass_bias_std=f(config.compass_bias_deg * deg),
-        compass_bias_walk=f(config.compass_bias_walk_deg * deg),
-        dvl_scale_std=f(config.dvl_scale_std),
-        dvl_scale_walk=f(0.0),
-        gyro_bias_std=f(config.gyro_bias_deg_s * deg),
-        gyro_bias_walk=f(config.gyro_bias_walk_deg_s * deg),
-    )
-    return p._replace(noise=noise)
+    noise = {k: jnp.asarray(v, dtype) for k, v in bias_noise(config).items()}
+    return p._replace(noise=p.noise._replace(**noise))
 
 
 def _mc(scenario, cfg, model, args, n_max, tag, bar):

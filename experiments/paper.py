@@ -95,6 +95,83 @@ def single(scenario: str, seed: int, realistic: bool, out: Path, name: str) -> d
     return {"scenario": scenario, "seed": seed, "realistic": realistic, **summary}
 
 
+def bias_figure(seed: int, out: Path, name: str = "fig_bias_three_loops") -> dict:
+    """The realistic three_loops mission of Fig. 5 filtered with and without the bias states
+    (``experiments/bias_states.py``'s bias model): the tracks against the truth, and each
+    bias estimate against the simulator's truth over time with its 2-sigma band."""
+    from bias_states import bias_config
+
+    from jaxslam import logs
+
+    log = out / "work" / "fig5_three_loops_log"  # the same mission as Fig. 5
+    if not (log / "mission.json").is_file():
+        jaxslam(
+            "simulate", "--scenario", "three_loops", "--seed", seed, "--out", log, "--realistic"
+        )
+    cfg = out / "work" / f"{name}.json"
+    common.write_json(cfg, bias_config(sim.SimConfig(realistic=True)), indent=2)
+    runs = {}
+    for model, options in (("paper", ()), ("bias", ("--config", cfg))):
+        run = out / "work" / f"{name}_{model}_run"
+        if run.exists():
+            shutil.rmtree(run)
+        jaxslam("run", log, "--out", run, *options)
+        (folder,) = [p for p in run.iterdir() if p.is_dir()]
+        runs[model] = {
+            "tum": np.loadtxt(folder / "trajectory.tum", ndmin=2),
+            "report": json.loads((folder / "report.json").read_text()),
+            "biases": np.genfromtxt(folder / "biases.csv", delimiter=",", names=True)
+            if model == "bias"
+            else None,
+        }
+    truth = logs.read_log(log).groundtruth
+    _bias_figure(runs, truth, out / f"{name}.png")
+    return {
+        "figure": f"{name}.png",
+        "seed": seed,
+        "ate_paper": runs["paper"]["report"]["slam"]["ate_rmse"],
+        "ate_bias": runs["bias"]["report"]["slam"]["ate_rmse"],
+        "dr_ate": runs["paper"]["report"]["dead_reckoning"]["ate_rmse"],
+        "biases": runs["bias"]["report"].get("biases"),
+    }
+
+
+def _bias_figure(runs: dict, truth: dict, path: Path) -> None:
+    plt = common.pyplot()
+    fig = plt.figure(figsize=(12, 7))
+    ax = fig.add_subplot(1, 2, 1)
+    ax.plot(truth["x"], truth["y"], "-", color="green", lw=1.5, label="true path")
+    ax.plot(*runs["paper"]["tum"][:, 1:3].T, "-", color="0.55", lw=1, label="paper model")
+    ax.plot(*runs["bias"]["tum"][:, 1:3].T, "-", color="black", lw=1, label="bias states")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=8, loc="best")
+    a, b = runs["paper"]["report"]["slam"]["ate_rmse"], runs["bias"]["report"]["slam"]["ate_rmse"]
+    ax.set_title(f"three_loops, realistic sensors: ATE {a:.2f} m (paper), {b:.2f} m (bias)")
+    est = runs["bias"]["biases"]
+    units = {
+        "compass_bias": (180 / math.pi, "compass bias [deg]"),
+        "dvl_scale": (100.0, "DVL scale error [%]"),
+        "gyro_bias": (180 / math.pi, "gyro bias [deg/s]"),
+    }
+    names = [n for n in units if n in est.dtype.names]
+    for i, n in enumerate(names):
+        scale, label = units[n]
+        axb = fig.add_subplot(len(names), 2, 2 * i + 2)
+        mean, std = est[n] * scale, est[f"{n}_std"] * scale
+        axb.fill_between(est["t"], mean - 2 * std, mean + 2 * std, color="red", alpha=0.2, lw=0)
+        axb.plot(est["t"], mean, "-", color="black", lw=1, label="estimate ± 2σ")
+        if n in truth:
+            axb.plot(truth["t"], np.asarray(truth[n]) * scale, "-", color="green", label="truth")
+        axb.set_ylabel(label, fontsize=8)
+        if i == 0:
+            axb.legend(fontsize=8, loc="best")
+        if i == len(names) - 1:
+            axb.set_xlabel("t [s]")
+    common.save_figure(fig, path, dpi=110)
+
+
 def run_log(log: Path, run: Path, out: Path, figure: str, *options) -> dict:
     """``jaxslam run`` on one log; its figure copied to ``out / figure``; the headline numbers
     of its report."""
@@ -408,6 +485,20 @@ def body(res: dict, figures: str = "", level: int = 2) -> list[str]:
         f"(score {json.dumps(f5['loop_score'])}); ATE {f5['ate']:.3f} m, dead reckoning "
         f"{f5['dr_ate']:.3f} m.",
     ]
+    if res.get("fig_bias"):
+        b = res["fig_bias"]
+        lines += [
+            "",
+            f"{h} The same mission with the bias states (issue 20)",
+            "",
+            f"![bias states]({figures}{b['figure']})",
+            "",
+            f"three_loops (realistic), seed {b['seed']}, filtered with the paper's model and "
+            "with the compass-bias, DVL-scale and gyro-bias states (their noise at the "
+            f"simulator's spec, `experiments/bias_states.py`): ATE {b['ate_paper']:.3f} m "
+            f"against {b['ate_bias']:.3f} m (dead reckoning {b['dr_ate']:.3f} m); right: "
+            "each bias estimate with its 2-sigma band against the truth.",
+        ]
     if res.get("mrclam"):
         m = res["mrclam"]
         lines += [
@@ -527,7 +618,7 @@ def _tuned_rows() -> list[dict]:
     ]
 
 
-SINGLE_STEPS = ("fig2", "fig3", "uncertainty", "fig5", "mrclam")
+SINGLE_STEPS = ("fig2", "fig3", "uncertainty", "fig5", "fig_bias", "mrclam")
 
 
 def with_progress(label: str, fn):
@@ -549,6 +640,7 @@ def single_steps(out: Path, seed: int) -> dict:
             "uncertainty", lambda: uncertainty("one_loop", seed, out)
         ),
         "fig5": lambda: single("three_loops", seed, True, out, "fig5_three_loops"),
+        "fig_bias": lambda: with_progress("fig_bias", lambda: bias_figure(seed, out)),
         "mrclam": lambda: mrclam(out),
     }
 
