@@ -143,12 +143,12 @@ def _bias_figure(runs: dict, truth: dict, path: Path) -> None:
     ax.plot(truth["x"], truth["y"], "-", color="green", lw=1.5, label="true path")
     ax.plot(*runs["paper"]["tum"][:, 1:3].T, "-", color="0.55", lw=1, label="paper model")
     ax.plot(*runs["bias"]["tum"][:, 1:3].T, "-", color="black", lw=1, label="bias states")
-    ax.set_aspect("equal")
+    ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.legend(fontsize=8, loc="best")
     a, b = runs["paper"]["report"]["slam"]["ate_rmse"], runs["bias"]["report"]["slam"]["ate_rmse"]
-    ax.set_title(f"three_loops, realistic sensors: ATE {a:.2f} m (paper), {b:.2f} m (bias)")
+    ax.set_title(f"realistic sensors: ATE {a:.2f} m (paper), {b:.2f} m (bias)", fontsize=10)
     est = runs["bias"]["biases"]
     units = {
         "compass_bias": (180 / math.pi, "compass bias [deg]"),
