@@ -423,8 +423,8 @@ def cmd_fit_noise(args) -> None:
     seconds = time.perf_counter() - t0
     written = cfg.to_dict()
     written["noise"] = {
-        **written["noise"],  # what is not fitted (the bias states' noise) stays as given
-        **{n: fit.estimate[n] for n in noise_mod.NAMES},
+        **written["noise"],  # what is not fitted (a disabled bias state's noise) stays as given
+        **fit.estimate,
         "standard_errors": fit.std_error,
     }
     config_mod.merge(written, str(out))  # what we write must load
@@ -434,12 +434,12 @@ def cmd_fit_noise(args) -> None:
         "std_error": fit.std_error,
         "identifiable": fit.identifiable,
         "at_floor": fit.at_floor,
-        "units": {n: u for n, (_, u) in noise_mod.PARAMETERS.items()},
+        "units": {n: noise_mod.UNITS[n] for n in fit.estimate},
         "start": {
             n: float(math.exp(v))
             for n, v in zip(
-                noise_mod.NAMES,
-                noise_mod.theta_of(cfg.filter_params().noise),
+                fit.estimate,
+                noise_mod.theta_of(cfg.filter_params().noise, tuple(fit.estimate)),
                 strict=True,
             )
         },
@@ -458,7 +458,7 @@ def cmd_fit_noise(args) -> None:
     floored = [n for n, f in fit.at_floor.items() if f]
     fixed = [n for n, ok in fit.identifiable.items() if not ok and n not in floored]
     parts = []
-    for n in noise_mod.NAMES:
+    for n in fit.estimate:
         se = fit.std_error[n]
         parts.append(f"{n} {fit.estimate[n]:.4g}" + (f" +- {se:.2g}" if se is not None else ""))
     print(f"wrote {out}: " + ", ".join(parts), file=sys.stdout)

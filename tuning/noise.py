@@ -19,6 +19,11 @@ without sonar) has an exactly zero gradient: it is held at its starting value an
 not identifiable. No standard deviation is fitted below 1/``FLOOR_RATIO`` of its start: one
 the likelihood drives there (a reading smoother than white noise, such as an AHRS heading that
 is already a filter output) is reported ``at_floor``, without a standard error.
+
+Where the config's ``model`` enables bias states, their random-walk densities and initial
+standard deviations (:data:`BIAS_PARAMETERS`) are fitted too, in log scale with the same
+optimiser, after the seven of :data:`NAMES` (:func:`names_for`); with no bias state the fit is
+the seven-parameter one, unchanged.
 """
 
 from __future__ import annotations
@@ -52,25 +57,51 @@ PARAMETERS = {
     "dvl_std": ("r_vel", "m/s"),
 }
 NAMES = tuple(PARAMETERS)
+# the bias states' noise: fitted quantity -> (NoiseParams field, unit, the model's state); a
+# parameter is fitted only where the config's model enables its state (the misalignment is a
+# constant: its initial standard deviation only)
+BIAS_PARAMETERS = {
+    "gyro_bias_walk": ("gyro_bias_walk", "rad/s/sqrt(s)", "gyro_bias"),
+    "gyro_bias_std": ("gyro_bias_std", "rad/s", "gyro_bias"),
+    "compass_bias_walk": ("compass_bias_walk", "rad/sqrt(s)", "compass_bias"),
+    "compass_bias_std": ("compass_bias_std", "rad", "compass_bias"),
+    "dvl_scale_walk": ("dvl_scale_walk", "1/sqrt(s)", "dvl_scale"),
+    "dvl_scale_std": ("dvl_scale_std", "1", "dvl_scale"),
+    "dvl_misalignment_std": ("dvl_misalignment_std", "rad", "dvl_misalignment"),
+}
+UNITS = {
+    **{n: u for n, (_, u) in PARAMETERS.items()},
+    **{n: u for n, (_, u, _) in BIAS_PARAMETERS.items()},
+}
 FLOOR_RATIO = 1e3  # no standard deviation is fitted below its start value / FLOOR_RATIO
 
 
-def noise_of(theta: jnp.ndarray, template: NoiseParams) -> NoiseParams:
-    """NoiseParams from log standard deviations in the order of :data:`NAMES` (the fields not
-    fitted, such as the bias states', are the template's)."""
+def names_for(model) -> tuple[str, ...]:
+    """The fitted parameters under ``model`` (a :class:`jaxslam.NavModel`, or None): the seven
+    of :data:`NAMES`, then the noise of each enabled bias state (:data:`BIAS_PARAMETERS`)."""
+    extra = tuple(n for n, (_, _, state) in BIAS_PARAMETERS.items() if getattr(model, state, False))
+    return NAMES + extra
+
+
+def _field(name: str) -> str:
+    return PARAMETERS[name][0] if name in PARAMETERS else BIAS_PARAMETERS[name][0]
+
+
+def noise_of(theta: jnp.ndarray, template: NoiseParams, names=NAMES) -> NoiseParams:
+    """NoiseParams from log standard deviations in the order of ``names`` (default
+    :data:`NAMES`; the fields not fitted are the template's)."""
     sig = jnp.exp(theta)
     fields = {}
-    for i, (_, (field, _)) in enumerate(PARAMETERS.items()):
+    for i, name in enumerate(names):
+        field = _field(name)
         shape = jnp.shape(getattr(template, field))
         fields[field] = jnp.broadcast_to(sig[i], shape).astype(theta.dtype)
     return template._replace(**fields)
 
 
-def theta_of(noise: NoiseParams) -> np.ndarray:
+def theta_of(noise: NoiseParams, names=NAMES) -> np.ndarray:
     """Log standard deviations (vector fields: the geometric mean of their components)."""
-    return np.array(
-        [np.mean(np.log(np.asarray(getattr(noise, f), float))) for f, _ in PARAMETERS.values()]
-    )
+    return np.array([np.mean(np.log(np.asarray(getattr(noise, _field(n)), float))) for n in names])
 
 
 class Prepared(NamedTuple):
@@ -198,9 +229,10 @@ def _loglik_checkpointed(params, inputs, pose0, std0, n_max, options=KNOWN, chun
 
 def _nll(theta, params, inputs, pose0, std0, n_max, options=KNOWN):
     """Total negative log-likelihood over the logs (known association, no tentative drops, no
-    compass/DVL outlier gate: a gate would truncate the likelihood it maximizes)."""
+    compass/DVL outlier gate: a gate would truncate the likelihood it maximizes). ``theta``:
+    the log standard deviations of :func:`names_for` ``(options.model)``."""
     p = params._replace(
-        noise=noise_of(theta, params.noise),
+        noise=noise_of(theta, params.noise, names_for(options.model)),
         tentative_window=jnp.zeros((), theta.dtype),
         nav_gate_prob=jnp.ones((), theta.dtype),
     )
@@ -291,7 +323,7 @@ class NoiseFit(NamedTuple):
     """The fitted noise, its estimates and standard errors, and how the fit went."""
 
     noise: NoiseParams
-    estimate: dict[str, float]  # standard deviation per name of NAMES
+    estimate: dict[str, float]  # standard deviation per fitted name (names_for the model)
     std_error: dict[str, float | None]  # None: not identifiable from these logs
     identifiable: dict[str, bool]  # False: no reading depends on it, or it is at its floor
     at_floor: dict[str, bool]  # pushed to FLOOR_RATIO below its start: indistinguishable from 0
@@ -354,25 +386,26 @@ def fit_noise(
     progress: Callable[[str], None] | None = None,
     verbose: bool = False,
 ) -> NoiseFit:
-    """Fit the noise standard deviations of :data:`NAMES` to ``logs`` (``cfg``: a
-    :class:`jaxslam.config.Config`; its noise is the starting point). ``verbose`` prints every BFGS
-    step (optimistix)."""
+    """Fit the noise standard deviations of :func:`names_for` (the config's model) to ``logs``
+    (``cfg``: a :class:`jaxslam.config.Config`; its noise is the starting point). ``verbose``
+    prints every BFGS step (optimistix)."""
     say = progress or (lambda s: None)
     dtype = _dtype(cfg)
     prep = prepare(logs, cfg)
     params = cfg.filter_params(dtype)
     pose0 = jnp.asarray(prep.pose0, dtype)
     std0 = jnp.asarray(prep.std0, dtype)
-    theta = jnp.asarray(theta_of(params.noise), dtype)
+    known = known_options(cfg)
+    names = names_for(known.model)
+    theta = jnp.asarray(theta_of(params.noise, names), dtype)
     floor = theta - math.log(FLOOR_RATIO)
     labels = canonical(associate(prep, cfg, params.noise))
-    known = known_options(cfg)
     start_nll = None
     converged = False
     rounds = 0
     steps = 0
     outcomes = []
-    free = np.ones(len(NAMES), bool)
+    free = np.ones(len(names), bool)
     args = None
     for rounds in range(1, max_rounds + 1):
         args = (params, labelled_inputs(prep, labels), pose0, std0)
@@ -393,7 +426,7 @@ def fit_noise(
             f"round {rounds}: -loglik {float(value):.3f} -> {float(final):.3f} in {steps} BFGS "
             f"steps{stopped}"
         )
-        new_labels = canonical(associate(prep, cfg, noise_of(theta, params.noise)))
+        new_labels = canonical(associate(prep, cfg, noise_of(theta, params.noise, names)))
         if np.array_equal(new_labels, labels):
             converged = True
             break
@@ -409,11 +442,11 @@ def fit_noise(
     if at_floor.any():
         say(
             "at the floor (the logs cannot tell it from zero): "
-            + ", ".join(n for n, f in zip(NAMES, at_floor, strict=True) if f)
+            + ", ".join(n for n, f in zip(names, at_floor, strict=True) if f)
         )
     free = free & ~at_floor  # the Hessian there says nothing about a standard error
     hess = _fd_hessian(theta, args, n_max, free, known)
-    se_theta = np.full(len(NAMES), np.nan)
+    se_theta = np.full(len(names), np.nan)
     sub = hess[np.ix_(free, free)]
     try:
         diag = np.diag(np.linalg.inv(sub))
@@ -421,16 +454,16 @@ def fit_noise(
     except np.linalg.LinAlgError:
         pass
     sig = np.exp(np.asarray(theta, float))
-    noise = noise_of(theta, params.noise)
+    noise = noise_of(theta, params.noise, names)
     return NoiseFit(
         noise=noise,
-        estimate={n: float(s) for n, s in zip(NAMES, sig, strict=True)},
+        estimate={n: float(s) for n, s in zip(names, sig, strict=True)},
         std_error={
             n: (float(s * e) if f and np.isfinite(e) else None)
-            for n, s, e, f in zip(NAMES, sig, se_theta, free, strict=True)
+            for n, s, e, f in zip(names, sig, se_theta, free, strict=True)
         },
-        identifiable={n: bool(f) for n, f in zip(NAMES, free, strict=True)},
-        at_floor={n: bool(f) for n, f in zip(NAMES, at_floor, strict=True)},
+        identifiable={n: bool(f) for n, f in zip(names, free, strict=True)},
+        at_floor={n: bool(f) for n, f in zip(names, at_floor, strict=True)},
         negloglik=final,
         start_negloglik=start_nll,
         rounds=rounds,
