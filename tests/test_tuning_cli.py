@@ -245,3 +245,80 @@ def test_jaxslam_never_imports_tuning_and_gets_its_commands_by_entry_point():
     full = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     names = full.stdout.splitlines()[0]
     assert "'tune'" in names and "'fit-noise'" in names
+
+
+BIAS_MODEL = {"compass_bias": True, "dvl_scale": True, "gyro_bias": True}
+
+
+def _biased_log(seed: int, duration: float, walk_deg: float) -> logs.MissionLog:
+    """A realistic navigation-only mission (compass bias walk ``walk_deg`` deg/sqrt(s), DVL
+    scale, gyro bias) with a position fix every 5 s: the fixes make the compass bias
+    observable."""
+    sc = sim.SimConfig(
+        max_duration=duration,
+        realistic=True,
+        compass_bias_walk_deg=walk_deg,
+        fix_interval=5.0,
+    )
+    log = pipeline.mission_to_log(
+        sim.simulate_jit(jax.random.key(seed), "one_loop", sc), "one_loop", seed, sc
+    )
+    return dataclasses.replace(log, sonar={k: v[:0] for k, v in log.sonar.items()})
+
+
+def test_fit_noise_names_follow_the_model():
+    assert noise_mod.names_for(None) == noise_mod.NAMES
+    assert noise_mod.names_for(config_mod.merge({}).options().model) == noise_mod.NAMES
+    model = config_mod.merge({"model": {"compass_bias": True, "dvl_scale": True}}).options().model
+    assert noise_mod.names_for(model) == (
+        *noise_mod.NAMES,
+        "compass_bias_walk",
+        "compass_bias_std",
+        "dvl_scale_walk",
+        "dvl_scale_std",
+    )
+
+
+def test_bias_noise_gradient_matches_central_differences():
+    """The reverse-mode gradient of the fit's negative log-likelihood w.r.t. the log bias
+    noise (walks and initial stds) against central finite differences of the value."""
+    cfg = config_mod.merge({**START, "model": BIAS_MODEL, "filter": {"n_max": 8}})
+    prep = noise_mod.prepare([_biased_log(6, 60.0, 0.2)], cfg)
+    params = config_mod.filter_params(cfg)
+    known = noise_mod.known_options(cfg)
+    names = noise_mod.names_for(known.model)
+    assert len(names) == len(noise_mod.NAMES) + 6
+    labels = np.full(np.shape(prep.inputs.sonar_valid), -1)
+    args = (
+        params,
+        noise_mod.labelled_inputs(prep, labels),
+        jax.numpy.asarray(prep.pose0),
+        jax.numpy.asarray(prep.std0),
+    )
+    theta = jax.numpy.asarray(noise_mod.theta_of(params.noise, names))
+    _, grad = noise_mod._value_and_grad(theta, *args, 8, known)
+    h = 1e-5
+    for j in range(len(noise_mod.NAMES), len(names)):
+        e = np.zeros(len(names))
+        e[j] = h
+        plus = float(noise_mod._nll(theta + e, *args, 8, known))
+        minus = float(noise_mod._nll(theta - e, *args, 8, known))
+        fd = (plus - minus) / (2 * h)
+        assert float(grad[j]) == pytest.approx(fd, rel=1e-5, abs=1e-6), names[j]
+    assert np.count_nonzero(np.asarray(grad)[len(noise_mod.NAMES) :]) >= 5
+
+
+def test_fit_noise_moves_the_compass_bias_walk_toward_the_truth():
+    """A known compass bias walk (0.2 deg/sqrt(s)); the fit starts a factor 5 below it and ends
+    closer to the truth; with the model off the fit has only the seven paper parameters."""
+    true_walk = math.radians(0.2)
+    log = _biased_log(7, 200.0, 0.2)
+    start = {
+        "noise": {**START["noise"], "compass_bias_walk": true_walk / 5},
+        "model": BIAS_MODEL,
+        "filter": {"n_max": 8},
+    }
+    fit = noise_mod.fit_noise([log], config_mod.merge(start), max_rounds=1, max_steps=60)
+    assert set(fit.estimate) == set(noise_mod.names_for(config_mod.merge(start).options().model))
+    assert abs(math.log(fit.estimate["compass_bias_walk"] / true_walk)) < math.log(5) / 2
+    assert fit.negloglik < fit.start_negloglik
