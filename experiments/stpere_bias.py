@@ -23,23 +23,17 @@ import numpy as np
 from common import CONFIGS, RESULTS, ROOT, SHARED
 from real_data import jaxslam, run
 
-from jaxslam import logs, metrics
+from jaxslam import defaults, logs, metrics
 
 FIX_SECONDS = 600.0
 DGPS_STD = 1.0  # [m] per axis: a DGPS position, with margin for its correlated error
-# A priori for a real AUV (not fitted to this log): a compass mounted within ~10 deg with a
-# slowly varying magnetic error (0.05 deg/sqrt(min)), a DVL scale within 2 % and constant,
-# an AHRS yaw-rate bias of a few 0.1 deg/s drifting slowly.
-BIAS_NOISE = {
-    "compass_bias_std": math.radians(10.0),
-    "compass_bias_walk": 1e-4,
-    "dvl_scale_std": 0.02,
-    "dvl_scale_walk": 1e-6,
-    "gyro_bias_std": math.radians(0.5),
-    "gyro_bias_walk": 1e-5,
-}
+# A priori for a real AUV, not fitted to this log: the project's defaults
+# (jaxslam.defaults.BIAS_NOISE: a compass mounted within 5 deg, a DVL scale within 2 %, a
+# MEMS-class gyro bias)
+BIAS_NOISE = dict(defaults.BIAS_NOISE)
 MODELS = {
     "fixes 10 min, no bias states": {},
+    "fixes 10 min, compass bias": {"compass_bias": True},
     "fixes 10 min, compass bias + DVL scale": {"compass_bias": True, "dvl_scale": True},
     "fixes 10 min, compass bias + DVL scale + gyro bias": {
         "compass_bias": True,
