@@ -461,8 +461,25 @@ def run_interruptible(fn) -> int:
                 return status
             except KeyboardInterrupt as e:
                 return stop(e)
+            except ImportError as e:  # a signal inside an import that re-raises (numpy)
+                cause = _interrupt_behind(e)
+                if cause is None:
+                    raise
+                return stop(cause)
     except KeyboardInterrupt as e:
         return stop(e)
+
+
+def _interrupt_behind(e: BaseException) -> KeyboardInterrupt | None:
+    """The interrupt an exception was raised from or during (numpy's import turns one into an
+    ImportError), or None."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
 
 
 # ---------------------------------------------------------------------------------------------

@@ -413,3 +413,25 @@ def test_item28_a_signal_ends_a_run_stuck_in_xla_or_one_that_swallows_it(tmp_pat
         f"jaxslam: interrupted ({signal.Signals(sig).name}); nothing half-written was kept"
     ]
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_item28_an_interrupt_an_import_turned_into_an_import_error_is_one_line(capsys):
+    """numpy's import re-raises a signal's exception as ImportError: still 128 + SIGINT and
+    one line, not a traceback; an ImportError of its own still raises."""
+    from jaxslam import outputs
+
+    def interrupted_import():
+        try:
+            raise outputs.Interrupted(signal.SIGINT)
+        except KeyboardInterrupt as e:
+            raise ImportError("numpy._core.multiarray failed to import") from e
+
+    assert outputs.run_interruptible(interrupted_import) == 128 + signal.SIGINT
+    err = capsys.readouterr().err
+    assert err.strip().startswith("jaxslam: interrupted") and "Traceback" not in err
+
+    def broken_import():
+        raise ImportError("no module named x")
+
+    with pytest.raises(ImportError, match="no module named x"):
+        outputs.run_interruptible(broken_import)
