@@ -71,7 +71,10 @@ def random_mission(seed=0, steps=60, m=3, n_landmarks=8, dt=0.2, clutter=0.1, na
     )
 
 
-def to_inputs(mission, dtype=jnp.float64) -> StepInputs:
+def to_inputs(mission, dtype=jnp.float64, fixes=False) -> StepInputs:
+    """The mission's StepInputs; ``fixes``: with its position fixes (``fix``, ``fix_std``,
+    ``fix_count``), else none."""
+    kw = {k: mission[k] for k in ("fix", "fix_std", "fix_count")} if fixes else {}
     return step_inputs(
         jnp.asarray(mission["dt"], dtype),
         mission["u"],
@@ -82,4 +85,5 @@ def to_inputs(mission, dtype=jnp.float64) -> StepInputs:
         sonar=np.stack([mission["sonar_range"], mission["sonar_bearing"]], axis=-1),
         sonar_valid=mission["sonar_valid"],
         sonar_id=mission["sonar_id"],
+        **kw,
     )

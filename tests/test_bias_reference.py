@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 from jaxslam import ekf as F
-from jaxslam.contracts import Assoc, FilterOptions, NavModel, step_inputs
+from jaxslam.contracts import Assoc, FilterOptions, NavModel
+from tests import missions
 from tests import reference_ekf as ref
 
 T, M, N_MAX = 240, 3, 8
@@ -307,19 +308,7 @@ def test_reference_bias_estimates_head_for_the_truth():
 
 
 def to_inputs(ms, fixes=True):
-    kw = {k: ms[k] for k in ("fix", "fix_std", "fix_count")} if fixes else {}
-    return step_inputs(
-        jnp.asarray(ms["dt"], jnp.float64),
-        ms["u"],
-        compass=ms["compass"],
-        compass_count=ms["compass_count"],
-        dvl=ms["dvl"],
-        dvl_count=ms["dvl_count"],
-        sonar=np.stack([ms["sonar_range"], ms["sonar_bearing"]], axis=-1),
-        sonar_valid=ms["sonar_valid"],
-        sonar_id=ms["sonar_id"],
-        **kw,
-    )
+    return missions.to_inputs(ms, fixes=fixes)
 
 
 def nav_model(names):
