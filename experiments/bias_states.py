@@ -18,16 +18,26 @@ ways on the same missions: the paper's model, the bias model, and dead reckoning
   ``experiments/loops.py``'s ``five_rules_nearest``), with either model, against the oracle
   (the five rules on the true poses and associations, ``loops.oracle_inputs``), same missions.
 
+Both filters run with the process noise matched to the simulator's IMU noise (``--noise
+matched``, the default, as ``experiments/consistency.py``: the NEES test is a test of a filter
+whose model is right; ``--noise default`` keeps the library's defaults, whose position random
+walk makes the filter conservative) and start from a draw of their prior N(true pose, P0), not
+from the true pose (Monte-Carlo's ``initial_error``); the bias states start at zero, so their
+initial error is the simulator's draw.
+
 The bias model: ``compass_bias``, ``dvl_scale`` and ``gyro_bias`` on, their noise at the
 simulator's realistic spec (``jaxslam.sim.SimConfig``): ``compass_bias_std`` =
 ``compass_bias_deg`` (2 deg), ``compass_bias_walk`` = ``compass_bias_walk_deg`` (0.05 deg /
 sqrt(s)), ``dvl_scale_std`` = ``dvl_scale_std`` (0.02) with no walk (the simulated scale is
 constant), ``gyro_bias_std`` = ``gyro_bias_deg_s`` (0.05 deg/s), ``gyro_bias_walk`` =
-``gyro_bias_walk_deg_s`` (0.002 deg/s / sqrt(s)). Everything else is the filter's defaults
-(ICNN, 15 s tentative window), ``n_max`` per scenario as ``experiments/loops.py``.
+``gyro_bias_walk_deg_s`` (0.002 deg/s / sqrt(s)). Everything else is the filter's
+defaults (ICNN, 15 s tentative window, the sensors' noise), ``n_max`` per scenario as
+``experiments/loops.py``.
 
-Results go to experiments/results/bias_states.json after every job (atomically); a run with
-the same settings skips the jobs already there, and a job cut off mid-way resumes from its
+Results go to experiments/results/bias_states.json after every job (atomically), each job
+(sensors and scenario) with its settings: a run skips the jobs already there with the same
+settings, replaces a job only when it reruns it with others and keeps every other job (so
+realistic and nominal may be run at different sizes); a job cut off mid-way resumes from its
 Monte-Carlo checkpoint (experiments/results/.bias_states_*.npz). The table goes to
 experiments/results/bias_states.md and between the ``<!-- bias_states -->`` markers of
 docs/bias-states.md; the issue's targets are printed as met / not met.
@@ -41,6 +51,7 @@ import time
 from pathlib import Path
 
 import common
+import consistency
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,17 +89,21 @@ def bias_config(config: sim.SimConfig) -> dict:
     return {"model": {**model, "dvl_misalignment": False}, "noise": bias_noise(config)}
 
 
-def bias_params(config: sim.SimConfig, dtype=jnp.float64):
-    """The default filter parameters with the bias noise at ``config``'s realistic spec."""
-    p = default_params(dtype)
-    noise = {k: jnp.asarray(v, dtype) for k, v in bias_noise(config).items()}
-    return p._replace(noise=p.noise._replace(**noise))
+def bias_params(config: sim.SimConfig, noise: str = "matched"):
+    """The default filter parameters with the bias noise at ``config``'s realistic spec and,
+    with ``noise="matched"``, the process noise matched to the simulator's IMU."""
+    p = default_params(jnp.float64)
+    if noise == "matched":
+        q = consistency.matched_params(config).noise
+        p = p._replace(noise=p.noise._replace(q_xy=q.q_xy, q_phi=q.q_phi, q_v=q.q_v))
+    biases = {k: jnp.asarray(v, jnp.float64) for k, v in bias_noise(config).items()}
+    return p._replace(noise=p.noise._replace(**biases))
 
 
 def _mc(scenario, cfg, model, args, n_max, tag, bar):
     """One Monte-Carlo run (its checkpoint beside the results) -> a compact summary."""
     options = FilterOptions() if model is None else FilterOptions(model=model)
-    params = bias_params(cfg)
+    params = bias_params(cfg, args.noise)
     ckpt = Path(args.out) / f".{SCRIPT}_{tag}.npz"
     bar.phase(f"{tag}: compiling and filtering")
     res = montecarlo.run_montecarlo(
@@ -103,6 +118,7 @@ def _mc(scenario, cfg, model, args, n_max, tag, bar):
         memory_gb=args.memory_gb,
         checkpoint=ckpt,
         score_loops=scenario == LOOP_SCENARIO and cfg.realistic,
+        initial_error=args.noise == "matched",
         progress=lambda done, total, s: bar.update(done),
         progress_seconds=5.0,
     )
@@ -206,10 +222,20 @@ def _bias_cell(b: dict | None, name: str) -> str:
 def table(results: dict) -> str:
     """The markdown report of every finished job."""
     jobs = results["jobs"]
+    done = [jobs[k]["settings"] for k in jobs]
+    sizes = ", ".join(
+        f"{sensors} {missions}"
+        for sensors in ("realistic", "nominal")
+        for missions in sorted(
+            {jobs[k]["settings"]["missions"] for k in jobs if k.startswith(sensors)}
+        )
+    )
+    seeds = sorted({d["seed"] for d in done})
+    noises = sorted({d.get("noise", "default") for d in done})
     lines = [
-        f"{results['settings']['missions']} missions a scenario (seed "
-        f"{results['settings']['seed']}), the same missions for every filter; ATE in m "
-        "(median / mean); ANEES: fraction of the steps inside its 95 % bounds.",
+        f"Missions a scenario: {sizes} (seed {', '.join(map(str, seeds))}), the same missions "
+        f"for every filter; process noise {', '.join(noises)}; ATE in m (median / mean); "
+        "ANEES: fraction of the steps inside its 95 % bounds.",
         "",
         "Realistic sensors:",
         "",
@@ -339,6 +365,9 @@ def main(argv=None) -> None:
         "--chunk", type=count(1), default=None, help="missions a program (default: memory)"
     )
     ap.add_argument("--memory-gb", type=float, default=2.0, help="memory budget of a chunk")
+    ap.add_argument(
+        "--noise", default="matched", choices=("matched", "default"), help="process noise"
+    )
     common.add_seed(ap)
     common.add_out(ap)
     args = ap.parse_args(argv)
@@ -346,19 +375,22 @@ def main(argv=None) -> None:
     out = Path(args.out)
     path = common.prepare(out / f"{SCRIPT}.json", SCRIPT)
     settings = {"missions": args.missions, "seed": args.seed, "n_max": args.n_max}
-    settings.update(chunk=args.chunk, memory_gb=args.memory_gb)
-    results = {"settings": settings, "jobs": {}}
-    if path.is_file():
+    settings.update(chunk=args.chunk, memory_gb=args.memory_gb, noise=args.noise)
+    results = {"jobs": {}}
+    if path.is_file():  # every job keeps its own settings: a run with others adds, never drops
         old = json.loads(path.read_text())
-        if old.get("settings") == settings:
-            results = old
+        if "settings" in old:  # the first layout: one settings block for every job
+            for row in old["jobs"].values():
+                row.setdefault("settings", old["settings"])
+        results["jobs"] = old["jobs"]
     for sensors in args.sensors:
         for scenario in args.scenarios:
             key = f"{sensors}/{scenario}"
-            if key in results["jobs"]:
+            if results["jobs"].get(key, {}).get("settings") == settings:
                 print(f"[{SCRIPT}] {key}: already in {path}, skipped", flush=True)
                 continue
             row = run_job(sensors, scenario, args)
+            row["settings"] = settings
             results["jobs"][key] = row
             common.write_json(path, results, indent=2)
             r = row

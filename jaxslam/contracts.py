@@ -106,7 +106,10 @@ class NavModel:
     - ``gyro_bias`` ``b_w`` [rad/s]: the IMU's yaw rate is ``w - b_w`` in eq. (2);
     - ``compass_bias`` ``b_c`` [rad]: the compass reads ``phi + b_c`` (eq. 4);
     - ``dvl_scale`` ``s`` (unitless) and ``dvl_misalignment`` ``m`` [rad]: the DVL reads
-      ``(1 + s) R(m) [vx, vy]``.
+      ``(1 + s) R(m) v`` for the body velocity ``v``. With either on, the velocity slots hold
+      ``u = (1 + s) R(m) v`` (what the DVL sees; its update is linear), the position moves by
+      ``R(phi) R(m)^T u / (1 + s)`` and ``u`` by the accelerometer (``jaxslam.models``), so
+      the scale is observed through the position, not through the accelerometer.
 
     Each is a random walk (its density a field of :class:`jaxslam.ekf.NoiseParams`;
     ``dvl_misalignment`` is constant) with an initial standard deviation. All off (the

@@ -80,7 +80,34 @@ def nav_motion(
     control = jnp.asarray(control)
     if model.gyro_bias:
         control = control.at[2].add(-nav[model.index("gyro_bias")])
-    return jnp.concatenate([motion(nav[:POSE_DIM], control, dt), nav[POSE_DIM:]])
+    if not _dvl_frame(model):
+        return jnp.concatenate([motion(nav[:POSE_DIM], control, dt), nav[POSE_DIM:]])
+    # the velocity slots hold u = (1 + s) R(m) v, the velocity the DVL sees: the body
+    # velocity the position integrates is R(m)^T u / (1 + s), and u moves by a dt
+    gain, rot = _dvl_gain_rotation(nav, model)
+    body = rot.T @ nav[3:POSE_DIM] / gain
+    moved = motion(jnp.concatenate([nav[:3], body]), control, dt)
+    u = nav[3:POSE_DIM] + control[:2] * dt
+    return jnp.concatenate([moved[:3], u, nav[POSE_DIM:]])
+
+
+def _dvl_frame(model: NavModel) -> bool:
+    """Whether the velocity slots hold the DVL-frame velocity (a DVL scale or misalignment
+    state is on)."""
+    return model.dvl_scale or model.dvl_misalignment
+
+
+def _dvl_gain_rotation(nav: Array, model: NavModel) -> tuple[Array, Array]:
+    """(1 + s, R(m)) of the DVL model (1 and the identity for the states that are off)."""
+    one = jnp.ones((), nav.dtype)
+    gain = one + nav[model.index("dvl_scale")] if model.dvl_scale else one
+    if model.dvl_misalignment:
+        m = nav[model.index("dvl_misalignment")]
+        c, s = jnp.cos(m), jnp.sin(m)
+        rot = jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+    else:
+        rot = jnp.eye(2, dtype=nav.dtype)
+    return gain, rot
 
 
 def nav_motion_jacobian(
@@ -149,18 +176,13 @@ def nav_measurement(nav: Float[ArrayLike, " D"], model: NavModel) -> Float[Array
     every bias off it is :func:`nav`."""
     nav = jnp.asarray(nav)
     heading = nav[2]
-    v = nav[3:5]
     if model.compass_bias:
         heading = heading + nav[model.index("compass_bias")]
-    if model.dvl_misalignment:
-        m = nav[model.index("dvl_misalignment")]
-        c, s = jnp.cos(m), jnp.sin(m)
-        v = jnp.stack([c * v[0] - s * v[1], s * v[0] + c * v[1]])
-    if model.dvl_scale:
-        v = (1.0 + nav[model.index("dvl_scale")]) * v
     if model.n_bias == 0:
         return nav[2:5]
-    return jnp.concatenate([heading[None], v])
+    # with a DVL scale or misalignment state the velocity slots already hold (1 + s) R(m) v
+    # (see nav_motion), so the DVL reading is linear in the state
+    return jnp.concatenate([heading[None], nav[3:5]])
 
 
 def nav_measurement_jacobian(nav: ArrayLike, model: NavModel) -> Float[Array, "3 D"]:

@@ -9,7 +9,10 @@ Beyond the paper (optional, issue 20): bias states after the pose, in the order 
 - ``gyro_bias`` b_w [rad/s]: phi += (w - b_w) dt in eq. (2); random walk ``gyro_bias_walk``;
 - ``compass_bias`` b_c [rad]: the compass reads phi + b_c; walk ``compass_bias_walk``;
 - ``dvl_scale`` s and ``dvl_misalignment`` m [rad]: the DVL reads (1 + s) R(m) [vx, vy],
-  R(m) = [[cos m, -sin m], [sin m, cos m]]; walk ``dvl_scale_walk``, m constant;
+  R(m) = [[cos m, -sin m], [sin m, cos m]]; walk ``dvl_scale_walk``, m constant. With either
+  of them on, the velocity entries of the state are the velocity the DVL sees, u = (1 + s)
+  R(m) [vx, vy] (so the DVL reads u), the position moves with the body velocity R(m)^T u /
+  (1 + s), and u moves by the IMU's [ax, ay] dt (the scale is seen through the position only);
 
 initial means 0 and covariance diag(``*_std``^2), uncorrelated with the pose; and position
 fixes z = [x, y] + v, v ~ N(0, fix_std^2 / fix_count I2), fused after the compass/DVL update
@@ -92,11 +95,35 @@ def predict_nav(nav, dt, ax, ay, w, names=()):
     nav = np.asarray(nav, dtype=np.float64)
     ig = bias_index(names, "gyro_bias")
     b_w = float(nav[ig]) if ig is not None else 0.0
-    pose, F5 = predict_pose(nav[:POSE_DIM], dt, ax, ay, w - b_w if ig is not None else w)
-    new = nav.copy()
-    new[:POSE_DIM] = pose
-    F = np.eye(len(nav))
-    F[:POSE_DIM, :POSE_DIM] = F5
+    i_s = bias_index(names, "dvl_scale")
+    i_m = bias_index(names, "dvl_misalignment")
+    w = w - b_w if ig is not None else w
+    if i_s is None and i_m is None:
+        pose, F5 = predict_pose(nav[:POSE_DIM], dt, ax, ay, w)
+        new = nav.copy()
+        new[:POSE_DIM] = pose
+        F = np.eye(len(nav))
+        F[:POSE_DIM, :POSE_DIM] = F5
+    else:  # the velocity entries are u = (1 + s) R(m) v_body
+        g = 1.0 + float(nav[i_s]) if i_s is not None else 1.0
+        m = float(nav[i_m]) if i_m is not None else 0.0
+        c, sn = np.cos(m), np.sin(m)
+        rot = np.array([[c, -sn], [sn, c]])
+        drot = np.array([[-sn, -c], [c, -sn]])  # d R / d m
+        u = nav[3:5].copy()
+        body = rot.T @ u / g
+        pose, F5 = predict_pose(np.concatenate([nav[:3], body]), dt, ax, ay, w)
+        new = nav.copy()
+        new[:3] = pose[:3]
+        new[3:5] = u + np.array([ax, ay]) * dt
+        F = np.eye(len(nav))
+        F[:3, :3] = F5[:3, :3]
+        dpos_dbody = F5[:3, 3:5]
+        F[:3, 3:5] = dpos_dbody @ (rot.T / g)
+        if i_s is not None:
+            F[:3, i_s] = dpos_dbody @ (-body / g)
+        if i_m is not None:
+            F[:3, i_m] = dpos_dbody @ (drot.T @ u / g)
     if ig is not None:
         F[2, ig] = -dt
     return new, F
@@ -116,27 +143,13 @@ def compass_model(nav, names=()):
 
 
 def dvl_model(nav, names=()):
-    """Predicted DVL reading (1 + s) R(m) [vx, vy] and its 2 x len(nav) Jacobian."""
+    """Predicted DVL reading and its 2 x len(nav) Jacobian: the velocity entries, which are
+    [vx, vy] without DVL scale and misalignment states and u = (1 + s) R(m) [vx, vy] with
+    them (see :func:`predict_nav`)."""
     nav = np.asarray(nav, dtype=np.float64)
-    v = nav[3:5].copy()
     H = np.zeros((2, len(nav)))
-    i_s = bias_index(names, "dvl_scale")
-    i_m = bias_index(names, "dvl_misalignment")
-    if i_s is None and i_m is None:
-        H[0, 3] = H[1, 4] = 1.0
-        return v, H
-    scale = 1.0 + float(nav[i_s]) if i_s is not None else 1.0
-    m = float(nav[i_m]) if i_m is not None else 0.0
-    c, s = np.cos(m), np.sin(m)
-    rot = np.array([[c, -s], [s, c]])
-    drot = np.array([[-s, -c], [c, -s]])  # d R / d m
-    h = scale * (rot @ v)
-    H[:, 3:5] = scale * rot
-    if i_s is not None:
-        H[:, i_s] = rot @ v
-    if i_m is not None:
-        H[:, i_m] = scale * (drot @ v)
-    return h, H
+    H[0, 3] = H[1, 4] = 1.0
+    return nav[3:5].copy(), H
 
 
 def range_bearing(pose, lm):

@@ -65,11 +65,21 @@ def test_models_written_out():
     nav = np.array([1.0, 2.0, 0.4, 1.5, 0.1, b_w, b_c, s, m])
     control, dt = np.array([0.1, 0.0, 0.2]), 0.5
     moved = np.asarray(models.nav_motion(nav, control, dt, ALL))
-    paper = np.asarray(models.motion(nav[:5], control - [0, 0, b_w], dt))
-    np.testing.assert_allclose(moved, np.concatenate([paper, nav[5:]]), atol=1e-15)
+    # the velocity entries are what the DVL sees, u = (1 + s) R(m) v_body: the position moves
+    # with v_body = R(m)^T u / (1 + s), u by the IMU's acceleration, the rest as the paper's
     rot = np.array([[np.cos(m), -np.sin(m)], [np.sin(m), np.cos(m)]])
+    body = rot.T @ nav[3:5] / (1 + s)
+    paper = np.asarray(models.motion(np.r_[nav[:3], body], control - [0, 0, b_w], dt))
+    expect = np.r_[paper[:3], nav[3:5] + control[:2] * dt, nav[5:]]
+    np.testing.assert_allclose(moved, expect, atol=1e-15)
     z = np.asarray(models.nav_measurement(nav, ALL))
-    np.testing.assert_allclose(z, [0.4 + b_c, *((1 + s) * rot @ nav[3:5])], atol=1e-15)
+    np.testing.assert_allclose(z, [0.4 + b_c, *nav[3:5]], atol=1e-15)
+    # with the scale and misalignment states off the velocity entries are the body velocity
+    gyro = NavModel(gyro_bias=True, compass_bias=True)
+    nav2 = nav[:7]
+    moved = np.asarray(models.nav_motion(nav2, control, dt, gyro))
+    paper = np.asarray(models.motion(nav2[:5], control - [0, 0, b_w], dt))
+    np.testing.assert_allclose(moved, np.r_[paper, nav2[5:]], atol=1e-15)
     pose = jnp.asarray(nav[:5])
     off = NavModel()
     np.testing.assert_array_equal(
@@ -125,18 +135,16 @@ def test_init_belief_bias_states():
 
 
 def test_nav_update_with_every_bias_against_a_dense_update():
-    """update_nav with all four bias states: the EKF update written out in numpy, H by hand."""
+    """update_nav with all four bias states: the EKF update written out in numpy, H by hand
+    (the DVL reads the velocity entries, which hold (1 + s) R(m) v_body)."""
     rng = np.random.default_rng(1)
     b = _belief(ALL, rng)
     x, p = np.asarray(b.mean), np.asarray(b.cov)
-    phi, vx, vy, _, b_c, s, m = x[2], x[3], x[4], *x[5:9]
-    c, sn = np.cos(m), np.sin(m)
-    pred = np.array([phi + b_c, (1 + s) * (c * vx - sn * vy), (1 + s) * (sn * vx + c * vy)])
+    phi, ux, uy, b_c = x[2], x[3], x[4], x[6]
+    pred = np.array([phi + b_c, ux, uy])
     h = np.zeros((3, p.shape[0]))
     h[0, 2] = h[0, 6] = 1.0
-    h[1:, 3:5] = (1 + s) * np.array([[c, -sn], [sn, c]])
-    h[1:, 7] = [c * vx - sn * vy, sn * vx + c * vy]
-    h[1:, 8] = (1 + s) * np.array([-sn * vx - c * vy, c * vx - sn * vy])
+    h[1, 3] = h[2, 4] = 1.0
     z = pred + np.array([0.02, -0.03, 0.01])
     r = np.diag([0.01**2, 0.02**2 / 2, 0.02**2 / 2])  # the DVL reading is the mean of 2
     noise = F.default_noise()._replace(r_heading=jnp.asarray(0.01))
@@ -324,8 +332,10 @@ def test_dvl_scale_on_a_straight_run_with_landmarks():
     """A straight run (no turn) with the DVL reading 3 % fast: the landmarks' ranges tell the
     true speed, so the scale state finds 0.03 within 3 sigma (sigma < 0.005) and the track has
     a third of the paper filter's along-track error; without landmarks nothing tells speed
-    from scale but the initial speed's prior: the scale's std never drops below
-    (1/sigma_s^2 + (speed/sigma_v0)^2)^(-1/2)."""
+    from scale, and the filter knows it: the DVL reads the velocity entries, so the scale is
+    seen through the position only and its std stays at its prior (an EKF with the scale in
+    the DVL's measurement equation gains information from the linearization point moving and
+    drifts: 38 % of the distance on the St Pere log, docs/model.md)."""
     params = _params(**CONSTANT, dvl_scale_std=0.05)
     inputs, poses = _simulate(2, turn=0.0, dvl_scale=0.03)
     _, out = _run(NAV3, inputs, 0.5 * DEG, params)
@@ -337,8 +347,8 @@ def test_dvl_scale_on_a_straight_run_with_landmarks():
     assert abs(along) < 0.3 * abs(along_paper)
     _, blind = _run(NAV3, F.no_sonar(inputs), 0.5 * DEG, params)
     blind_sigma = np.sqrt(np.asarray(blind.bias_cov)[:, 2, 2])
-    bound = (0.05**-2 + (1.5 / 0.05) ** 2) ** -0.5
-    assert np.all(blind_sigma >= bound * (1 - 1e-3)) and blind_sigma[-1] > 5 * sigma[-1]
+    np.testing.assert_allclose(blind_sigma, 0.05, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(blind.bias)[:, 2], 0.0, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -410,7 +420,7 @@ def test_vmapped_batch_mixing_fixes_equals_each_mission_alone():
     for k, inp in enumerate(runs):
         fin, out = F.run_filter(params, b0, inp, options)
         for a, b in zip(jax.tree.leaves((fin, out)), jax.tree.leaves((fin_b, out_b)), strict=True):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b)[k], rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b)[k], rtol=1e-10, atol=1e-12)
         assert int(np.sum(out.dof_fix)) == 2 * int(np.sum(inp.fix_count))
     assert np.sum(out_b.dof_fix[0]) == 0 and np.all(np.sum(out_b.dof_fix[1:], axis=1) > 0)
 

@@ -201,10 +201,16 @@ def test_reference_jacobians_match_finite_differences(names):
     assert h_c == pytest.approx(0.5 + b.get("compass_bias", 0.0), abs=1e-15)
     mis = b.get("dvl_misalignment", 0.0)
     rot = np.array([[np.cos(mis), -np.sin(mis)], [np.sin(mis), np.cos(mis)]])
+    # the DVL reads the velocity entries: u = (1 + s) R(m) v_body with a scale or misalignment
+    # state, v_body without; the position moves with v_body = R(m)^T u / (1 + s)
     h_v, _ = ref.dvl_model(nav, names)
-    np.testing.assert_allclose(h_v, (1 + b.get("dvl_scale", 0.0)) * rot @ nav[3:5], atol=1e-15)
+    np.testing.assert_allclose(h_v, nav[3:5], atol=1e-15)
     new, _ = ref.predict_nav(nav, 0.5, 0.0, 0.0, 0.2, names)
     assert new[2] == pytest.approx(0.5 + (0.2 - b.get("gyro_bias", 0.0)) * 0.5, abs=1e-15)
+    body = rot.T @ nav[3:5] / (1 + b.get("dvl_scale", 0.0))
+    heading = np.array([[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]])
+    np.testing.assert_allclose(new[:2], nav[:2] + 0.5 * heading @ body, atol=1e-15)
+    np.testing.assert_allclose(new[3:5], nav[3:5], atol=1e-15)
 
 
 # ------------------------------------------------------------------------------------------
