@@ -146,9 +146,10 @@ def table(res: dict) -> str:
             if "gyro_bias" in b
             else "-"
         )
-        rows.append(
-            f"{n} | {cb:.2f} ± {cs:.2f} | {b['dvl_scale']:.4f} ± {b['dvl_scale_std']:.4f} | {gyro}"
+        scale = (
+            f"{b['dvl_scale']:.4f} ± {b['dvl_scale_std']:.4f}" if "dvl_scale" in b else "-"
         )
+        rows.append(f"{n} | {cb:.2f} ± {cs:.2f} | {scale} | {gyro}")
     if rows:
         note = (
             f" (fitted offset: {offset:.1f} deg from the authors' mounting, i.e. a compass bias of "
