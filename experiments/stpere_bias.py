@@ -146,9 +146,7 @@ def table(res: dict) -> str:
             if "gyro_bias" in b
             else "-"
         )
-        scale = (
-            f"{b['dvl_scale']:.4f} ± {b['dvl_scale_std']:.4f}" if "dvl_scale" in b else "-"
-        )
+        scale = f"{b['dvl_scale']:.4f} ± {b['dvl_scale_std']:.4f}" if "dvl_scale" in b else "-"
         rows.append(f"{n} | {cb:.2f} ± {cs:.2f} | {scale} | {gyro}")
     if rows:
         note = (
