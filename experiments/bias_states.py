@@ -3,6 +3,7 @@ ways on the same missions: the paper's model, the bias model, and dead reckoning
 
     python experiments/bias_states.py                      # 100 missions a scenario
     python experiments/bias_states.py --missions 4 --scenarios one_loop no_loop   # a quick look
+    python experiments/bias_states.py --sensors ablation --scenarios one_loop --missions 10
 
 - realistic sensors (compass bias with a random walk, DVL scale error, gyro bias), every
   scenario of ``jaxslam.sim.SCENARIOS``: per scenario the ATE (median, mean) of the paper
@@ -17,6 +18,11 @@ ways on the same missions: the paper's model, the bias model, and dead reckoning
   F1 of the five rules (Monte-Carlo's monitor-mode detector: anchor ``nearest``, as
   ``experiments/loops.py``'s ``five_rules_nearest``), with either model, against the oracle
   (the five rules on the true poses and associations, ``loops.oracle_inputs``), same missions.
+
+- ablation (``--sensors ablation``, not in the default run): nominal sensors, each bias state
+  on its own and all three, every filter started at the true pose: what each state costs where
+  there is no bias (a state that no sensor observes well costs its prior: the paper model
+  knows the bias is zero, the bias model only knows it to its posterior std).
 
 Both filters run with the process noise matched to the simulator's IMU noise (``--noise
 matched``, the default, as ``experiments/consistency.py``: the NEES test is a test of a filter
@@ -100,8 +106,14 @@ def bias_params(config: sim.SimConfig, noise: str = "matched"):
     return p._replace(noise=p.noise._replace(**biases))
 
 
-def _mc(scenario, cfg, model, args, n_max, tag, bar):
-    """One Monte-Carlo run (its checkpoint beside the results) -> a compact summary."""
+LOST_NEES = 30.0  # a mission whose time-averaged NEES exceeds ten times its 3 dof
+
+
+def _mc(scenario, cfg, model, args, n_max, tag, bar, initial_error=None):
+    """One Monte-Carlo run (its checkpoint beside the results) -> a compact summary.
+    ``initial_error``: start from a draw of the prior (default: with matched noise)."""
+    if initial_error is None:
+        initial_error = args.noise == "matched"
     options = FilterOptions() if model is None else FilterOptions(model=model)
     params = bias_params(cfg, args.noise)
     ckpt = Path(args.out) / f".{SCRIPT}_{tag}.npz"
@@ -118,7 +130,7 @@ def _mc(scenario, cfg, model, args, n_max, tag, bar):
         memory_gb=args.memory_gb,
         checkpoint=ckpt,
         score_loops=scenario == LOOP_SCENARIO and cfg.realistic,
-        initial_error=args.noise == "matched",
+        initial_error=initial_error,
         progress=lambda done, total, s: bar.update(done),
         progress_seconds=5.0,
     )
@@ -133,6 +145,11 @@ def _mc(scenario, cfg, model, args, n_max, tag, bar):
         "anees_fraction_inside": s["nees"]["fraction_inside"],
         "anees_average": s["nees"]["average_over_time"],
         "anees_bounds_95": s["nees"]["bounds_95"],
+        # per mission: the time-averaged NEES (3 for a consistent filter) and whether the
+        # mission was lost (a mean NEES above LOST_NEES: a wrong pairing broke its map)
+        "nees_mission_median": float(np.median(m["nees_mean"])),
+        "missions_lost": int(np.sum(m["nees_mean"] > LOST_NEES)),
+        "duplicates_median": float(np.median(m["duplicates"])),
         "failed_updates": int(np.sum(m["failed_updates"])),
         "seconds": res.seconds,
         "compile_seconds": res.compile_seconds,
@@ -142,6 +159,12 @@ def _mc(scenario, cfg, model, args, n_max, tag, bar):
     if "loops" in s:
         out["loops"] = s["loops"]
     return out
+
+
+def _mission_nees(r: dict) -> str:
+    if "nees_mission_median" not in r:
+        return "-"
+    return f"{r['nees_mission_median']:.2f} ({r['missions_lost']})"
 
 
 def oracle_f1(scenario: str, cfg: sim.SimConfig, missions: int, seed: int, tol: float) -> dict:
@@ -180,6 +203,32 @@ def run_job(sensors: str, scenario: str, args) -> dict:
     if "loops" in paper:
         print(f"[{SCRIPT}] {sensors} {scenario}: the oracle's loop detections", flush=True)
         row["oracle"] = oracle_f1(scenario, cfg, args.missions, args.seed, 15.0)
+    row["seconds"] = time.perf_counter() - t0
+    return row
+
+
+ABLATION = {  # name -> bias states on (None: the paper model); from the true pose
+    "paper model": None,
+    "gyro_bias": NavModel(gyro_bias=True),
+    "dvl_scale": NavModel(dvl_scale=True),
+    "compass_bias": NavModel(compass_bias=True),
+    "all three": BIAS_MODEL,
+}
+
+
+def run_ablation(scenario: str, args) -> dict:
+    """Nominal sensors, one bias state at a time (their noise at the realistic spec), every
+    filter started at the true pose: what each state costs where there is no bias."""
+    cfg = sim.SimConfig(realistic=False)
+    n_max = args.n_max or auto_n_max(scenario, cfg)
+    t0 = time.perf_counter()
+    row: dict = {"sensors": "nominal", "scenario": scenario, "n_max": n_max, "runs": {}}
+    with common.progress(SCRIPT, f"ablation {scenario}", len(ABLATION) * args.missions) as bar:
+        for i, (name, model) in enumerate(ABLATION.items()):
+            tag = f"ablation_{scenario}_{name.replace(' ', '_')}"
+            sub = _Offset(bar, i * args.missions)
+            row["runs"][name] = _mc(scenario, cfg, model, args, n_max, tag, sub, False)
+            bar.update((i + 1) * args.missions)
     row["seconds"] = time.perf_counter() - t0
     return row
 
@@ -225,7 +274,7 @@ def table(results: dict) -> str:
     done = [jobs[k]["settings"] for k in jobs]
     sizes = ", ".join(
         f"{sensors} {missions}"
-        for sensors in ("realistic", "nominal")
+        for sensors in ("realistic", "nominal", "ablation")
         for missions in sorted(
             {jobs[k]["settings"]["missions"] for k in jobs if k.startswith(sensors)}
         )
@@ -235,7 +284,9 @@ def table(results: dict) -> str:
     lines = [
         f"Missions a scenario: {sizes} (seed {', '.join(map(str, seeds))}), the same missions "
         f"for every filter; process noise {', '.join(noises)}; ATE in m (median / mean); "
-        "ANEES: fraction of the steps inside its 95 % bounds.",
+        "ANEES: fraction of the steps inside its 95 % bounds; mission NEES: the median over "
+        "the missions of each one's time-averaged NEES (3 when consistent), and the missions "
+        f"lost (time-averaged NEES above {LOST_NEES:g}: a wrong pairing broke the map).",
         "",
         "Realistic sensors:",
         "",
@@ -256,10 +307,12 @@ def table(results: dict) -> str:
                 _f(r["ratio_bias_paper"]),
                 f"{p['anees_fraction_inside']:.0%}",
                 f"{b['anees_fraction_inside']:.0%}",
+                _mission_nees(b),
             ]
         )
     header = "scenario | DR ATE | paper ATE | bias ATE | bias / DR | bias / paper"
     header += " | ANEES inside (paper) | ANEES inside (bias)"
+    header += " | bias: mission NEES median (missions lost)"
     lines += common.md_table(header, rows)
     lines += [
         "",
@@ -290,6 +343,29 @@ def table(results: dict) -> str:
     if rows:
         lines += ["", "Nominal sensors (no bias to estimate):", ""]
         header = "scenario | paper ATE | bias ATE | bias / paper (median) | bias / paper (mean)"
+        lines += common.md_table(header, rows)
+    for key in (f"ablation/{s}" for s in sim.SCENARIOS):
+        if key not in jobs:
+            continue
+        runs = jobs[key]["runs"]
+        base = runs["paper model"]["ate_median"]
+        lines += [
+            "",
+            f"Nominal sensors, {jobs[key]['scenario']}, one bias state at a time (noise at the "
+            "realistic spec), every filter started at the true pose "
+            f"({jobs[key]['settings']['missions']} missions):",
+            "",
+        ]
+        rows = [
+            [
+                name,
+                f"{_f(r['ate_median'])} / {_f(r['ate_mean'])}",
+                _f(r["ate_median"] / base, 2),
+                _mission_nees(r),
+            ]
+            for name, r in runs.items()
+        ]
+        header = "bias states | ATE | / paper model (median) | mission NEES median (lost)"
         lines += common.md_table(header, rows)
     loop = jobs.get(f"realistic/{LOOP_SCENARIO}")
     if loop and "oracle" in loop:
@@ -358,7 +434,11 @@ def main(argv=None) -> None:
     ap.add_argument("--missions", type=count(1), default=100, help="per scenario and sensor set")
     ap.add_argument("--scenarios", nargs="+", default=list(sim.SCENARIOS), choices=sim.SCENARIOS)
     ap.add_argument(
-        "--sensors", nargs="+", default=["realistic", "nominal"], choices=["realistic", "nominal"]
+        "--sensors",
+        nargs="+",
+        default=["realistic", "nominal"],
+        choices=["realistic", "nominal", "ablation"],
+        help="ablation: nominal sensors, one bias state at a time, from the true pose",
     )
     ap.add_argument("--n-max", type=count(1), default=None, help="default: per scenario")
     ap.add_argument(
@@ -388,6 +468,12 @@ def main(argv=None) -> None:
             key = f"{sensors}/{scenario}"
             if results["jobs"].get(key, {}).get("settings") == settings:
                 print(f"[{SCRIPT}] {key}: already in {path}, skipped", flush=True)
+                continue
+            if sensors == "ablation":
+                row = run_ablation(scenario, args)
+                row["settings"] = settings
+                results["jobs"][key] = row
+                common.write_json(path, results, indent=2)
                 continue
             row = run_job(sensors, scenario, args)
             row["settings"] = settings
