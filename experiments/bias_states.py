@@ -471,21 +471,18 @@ def main(argv=None) -> None:
                 continue
             if sensors == "ablation":
                 row = run_ablation(scenario, args)
-                row["settings"] = settings
-                results["jobs"][key] = row
-                common.write_json(path, results, indent=2)
-                continue
-            row = run_job(sensors, scenario, args)
+                ates = (f"{n} {r['ate_median']:.2f}" for n, r in row["runs"].items())
+                summary = f"ATE median {', '.join(ates)} m"
+            else:
+                row = run_job(sensors, scenario, args)
+                summary = (
+                    f"ATE median DR {row['dr']['ate_median']:.2f} paper "
+                    f"{row['paper']['ate_median']:.2f} bias {row['bias']['ate_median']:.2f} m"
+                )
             row["settings"] = settings
             results["jobs"][key] = row
             common.write_json(path, results, indent=2)
-            r = row
-            print(
-                f"[{SCRIPT}] {key}: ATE median DR {r['dr']['ate_median']:.2f} paper "
-                f"{r['paper']['ate_median']:.2f} bias {r['bias']['ate_median']:.2f} m "
-                f"({r['seconds']:.0f} s)",
-                flush=True,
-            )
+            print(f"[{SCRIPT}] {key}: {summary} ({row['seconds']:.0f} s)", flush=True)
     print(write_report(results, out))
     print(f"wrote {path}")
     print("\nIssue 20's targets:")
