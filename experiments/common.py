@@ -42,10 +42,14 @@ def add_out(ap, default: Path | str = RESULTS, help: str = "results folder") -> 
 
 
 def enable_x64() -> None:
-    """Float64 in JAX (the library never sets it; the experiments compute in float64)."""
+    """Float64 in JAX (the library never sets it; the experiments compute in float64), and
+    the persistent compilation cache of the command line (:mod:`jaxslam.compile_cache`)."""
     import jax
 
+    from jaxslam import compile_cache
+
     jax.config.update("jax_enable_x64", True)
+    compile_cache.enable()
 
 
 def write_json(path: Path | str, obj, indent: int | None = None) -> Path:

@@ -20,7 +20,7 @@ from functools import partial
 
 import jax
 
-from jaxslam import argtypes, commands, outputs
+from jaxslam import argtypes, commands, compile_cache, outputs
 from jaxslam import config as config_mod
 from jaxslam.argtypes import SEED, CliError, HelpFormatter, Parser, count, finite_float
 from jaxslam.logs import LogFormatError
@@ -315,6 +315,7 @@ def _main(argv=None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # --help (0), or a one-line usage error (2)
         return e.code if isinstance(e.code, int) else int(e.code is not None)
+    compile_cache.enable()  # compiled programs kept on disk for the next command
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("always", config_mod.DeprecatedKeyWarning)

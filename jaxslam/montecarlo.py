@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxslam import batching, ekf, loop_closure, memory, models, outputs, sim
+from jaxslam import batching, capacity, ekf, loop_closure, memory, models, outputs, sim
 from jaxslam.contracts import BIAS_STATES, Assoc
 from jaxslam.logs import read_npz_arrays
 from jaxslam.stats import chi2_ppf
@@ -435,6 +435,7 @@ def run_montecarlo(
     score_loops: bool = True,
     tol: float = 15.0,
     progress_seconds: float = 2.0,
+    grow: bool = True,
 ) -> MonteCarloResult:
     """Simulate, filter and score ``missions`` missions of ``scenario``.
 
@@ -462,6 +463,12 @@ def run_montecarlo(
     continues after its last chunk, provided it was written by a run of the same settings
     (else :class:`CheckpointError`); the final result equals that of an uninterrupted run.
     It is left in place at the end (delete it to start afresh).
+
+    ``n_max`` is a ceiling: with ``grow`` (the default) a chunk runs at the smallest rung of
+    :func:`jaxslam.capacity.ladder` that held the maps so far, and a chunk in which a mission
+    filled its map below the ceiling runs again at the next rung, so the results equal those
+    at full capacity (a padded belief filters exactly as the smaller one) at the cost of the
+    map actually built.
 
     Mission ``i`` always uses key ``fold_in(key(seed), i)``, so results do not depend on the
     chunk size or the device count. ``devices`` shards each chunk's mission axis over a mesh
@@ -512,6 +519,11 @@ def run_montecarlo(
         done, scalars, total = _load_checkpoint(Path(checkpoint), fingerprint, missions, steps)
         scalars_all.append(scalars)
     first = True
+    cap = capacity.rung_for(0, n_max) if grow else n_max
+
+    def at(cap):  # the chunk's settings at capacity cap
+        return {**kwargs, "n_max": cap, "mode": batching.resolve(batch, cap)}
+
     while done < missions:
         n = min(chunk, missions - done)
         padded = -(-n // d) * d  # pad the last chunk to a multiple of the device count
@@ -521,10 +533,10 @@ def run_montecarlo(
         args = ((params, thresholds), idx, np.int32(done + n), np.int32(seed), std)
         if first:
             t0 = time.perf_counter()
-            run_chunk.lower(*args, **kwargs).compile()
+            run_chunk.lower(*args, **at(cap)).compile()
             compile_s = time.perf_counter() - t0
             first = False
-        scans = padded * local // d if kwargs["mode"] == "map" else local
+        scans = padded * local // d if at(cap)["mode"] == "map" else local
         listener = None
         if every:
             expected = scans * -(-steps // every)
@@ -534,8 +546,7 @@ def run_montecarlo(
         with _TICK_LOCK:
             _TICK.update(count=0, listener=listener)
         try:
-            scalars, series, detected = run_chunk(*args, **kwargs)
-            jax.block_until_ready(series)
+            cap, (scalars, series, detected) = _chunk_at_rung(args, n, cap, n_max, at)
         finally:
             with _TICK_LOCK:
                 _TICK["listener"] = None
@@ -564,6 +575,20 @@ def run_montecarlo(
 
 _TICK_LOCK = threading.Lock()
 _TICK: dict = {"count": 0, "listener": None}
+
+
+def _chunk_at_rung(args, n, cap, ceiling, at):
+    """One chunk at capacity ``cap``; while one of its ``n`` missions filled its map below the
+    ``ceiling``, again at the next rung. Returns (the rung it ran at, its results); ``at(cap)``
+    gives :func:`run_chunk`'s settings at a capacity."""
+    while True:
+        result = run_chunk(*args, **at(cap))
+        jax.block_until_ready(result[1])
+        if cap >= ceiling or not np.any(_gather(result[0])["landmark_overflow"][:n] > 0):
+            return cap, result
+        cap = capacity.next_rung(cap, ceiling)
+        with _TICK_LOCK:
+            _TICK.update(count=0)
 
 
 def _progress_tick(k) -> None:

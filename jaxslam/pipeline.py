@@ -153,8 +153,9 @@ def simulate_and_filter(
     batch: str = "auto",
 ):
     """Missions ``indices`` of ``scenario`` (keys :func:`mission_keys`) simulated with
-    ``sim_config`` (default ``cfg.sim``) and filtered in one batched call, each from its true
-    initial pose with ``cfg.filter.initial_std``; returns ``(missions, final beliefs,
+    ``sim_config`` (default ``cfg.sim``) and filtered in one batched run (its capacity
+    following the maps, ``n_max`` the ceiling: :func:`jaxslam.runner.run_segments`), each
+    from its true initial pose with ``cfg.filter.initial_std``; returns ``(missions, final beliefs,
     outputs)``, each with a leading mission axis."""
     dtype = cfg.dtype
     sim_config = cfg.sim if sim_config is None else sim_config
@@ -163,8 +164,9 @@ def simulate_and_filter(
     params, options = cfg.filter_params(dtype), cfg.options()
     model = dict(model=options.model, noise=params.noise)
     b0 = jax.vmap(lambda p: init_belief(p, std, n_max, dtype=dtype, **model))(missions.initial_pose)
-    final, out = runner.run_batch(
-        params, b0, missions.inputs, options, batching.resolve(batch, n_max)
+    steps = missions.inputs.dt.shape[1]
+    final, out = runner.run_segments(
+        params, b0, missions.inputs, options, batch, runner.segment_length(steps)
     )
     return missions, final, out
 
@@ -246,9 +248,8 @@ def run_logs(
     if progress is not None:
         progress.total = float(steps)
     start = time.perf_counter()
-    mode = batching.resolve(batch, f.n_max)
     final, out = runner.run_segments(
-        params, beliefs(f.n_max), inputs, options, mode, segment, progress
+        params, beliefs(f.n_max), inputs, options, batch, segment, progress
     )
     jax.block_until_ready(final)
     elapsed = time.perf_counter() - start

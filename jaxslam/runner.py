@@ -7,9 +7,10 @@ from __future__ import annotations
 from functools import partial
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import batching
+from jaxslam import batching, capacity, grid
 from jaxslam.ekf import FilterOptions, run_filter
 
 
@@ -36,27 +37,71 @@ def segment_length(steps: int) -> int:
     return max(MIN_SEGMENT, -(-steps // SEGMENTS))
 
 
-def run_segments(params, belief0, inputs, options, mode, segment, progress=None):
+def run_segments(
+    params,
+    belief0,
+    inputs,
+    options,
+    mode,
+    segment,
+    progress=None,
+    grow: bool = True,
+    first_rung: int | None = None,
+):
     """:func:`run_batch` over the time axis (axis 1 of ``inputs``) in segments of ``segment``
-    steps, the belief carried from one to the next; the outputs concatenated. The number of
-    steps must be a multiple of ``segment`` (pad with no-op steps, :func:`grid.pad_inputs`).
-    Equal to one :func:`run_batch` over the whole axis (padding steps leave the belief
-    unchanged). ``progress``: a :class:`jaxslam.progress.Progress` (units: steps)."""
+    steps, the belief carried from one to the next; the outputs concatenated (a last, partial
+    segment is padded with no-op steps, :func:`pad_steps`, and cut off). Equal to one
+    :func:`run_batch` over the whole axis (padding steps leave the belief unchanged).
+    ``progress``: a :class:`jaxslam.progress.Progress` (units: steps).
+
+    With ``grow`` (the default) the landmark capacity follows the map: the batch runs at the
+    smallest rung of :func:`jaxslam.capacity.ladder` (up to ``belief0.n_max``, the ceiling)
+    that holds it, and moves to the next rung before a segment that could fill it; a segment
+    that filled its rung anyway is run again from its start at the next rung. The result
+    equals the run at full capacity (a padded belief filters exactly as the smaller one), the
+    final belief is returned at ``belief0.n_max`` slots, and each rung compiles once.
+    ``mode`` (``"auto"``, ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) is resolved
+    per rung; ``first_rung`` is the ladder's smallest capacity (default
+    :data:`jaxslam.capacity.FIRST_RUNG`)."""
     steps = inputs.dt.shape[1]
-    if steps % segment:
-        raise ValueError(f"{steps} steps are not a multiple of the segment length {segment}")
+    if segment < 1:
+        raise ValueError(f"segment must be at least 1 step, got {segment}")
+    if steps % segment:  # no-op steps up to whole segments, cut off the outputs at the end
+        inputs = pad_steps(inputs, segment * -(-steps // segment))
+    ceiling = belief0.n_max
+    m = inputs.sonar_valid.shape[-1]
 
     def piece(k):
         return jax.tree.map(lambda a: a[:, k * segment : (k + 1) * segment], inputs)
 
+    def run(belief, k):
+        n = belief.n_max
+        return run_batch(params, belief, piece(k), options=options, mode=resolve(mode, n))
+
     if progress is not None:
         progress.open()
         progress.phase("compiling")
-    belief, outs = belief0, []
-    for k in range(steps // segment):
-        # the first call compiles (or finds the compiled function in JAX's cache)
-        belief, out = run_batch(params, belief, piece(k), options=options, mode=mode)
-        outs.append(jax.tree.map(np.asarray, out))  # waits for the segment
+    cap = (
+        capacity.rung_for(capacity.slots_in_use(belief0), ceiling, first_rung) if grow else ceiling
+    )
+    belief, outs = capacity.resize(belief0, cap), []
+    for k in range(-(-steps // segment)):
+        # the first call at a rung compiles (or finds the compiled function in JAX's cache)
+        start = belief
+        belief, out = run(start, k)
+        while cap < ceiling and _overflowed(start, belief):  # the rung filled: a bigger one
+            cap = capacity.next_rung(cap, ceiling, first_rung)
+            start = capacity.resize(start, cap)
+            belief, out = run(start, k)
+        outs.append(_on_host(out))  # waits for the segment
+        if grow and cap < ceiling:
+            # room for twice this segment's new landmarks (and one step's returns) before
+            # the next one, else the next rung now: most rungs are then never run twice
+            used = capacity.slots_in_use(belief)
+            added = used - capacity.slots_in_use(start)
+            if used + max(2 * added, m) > cap:
+                cap = capacity.rung_for(used + max(2 * added, m), ceiling, first_rung)
+                belief = capacity.resize(belief, cap)
         if progress is not None:
             if k == 0:  # the time left from the segments after the compile
                 progress.phase("filtering")
@@ -64,5 +109,41 @@ def run_segments(params, belief0, inputs, options, mode, segment, progress=None)
                 progress.start()
             else:
                 progress.update((k + 1) * segment)
-    out = jax.tree.map(lambda *a: np.concatenate(a, axis=1), *outs)
-    return belief, out
+    out = jax.tree.map(lambda a: a[:, :steps], _concatenate(outs))
+    return capacity.resize(belief, ceiling), out
+
+
+def pad_steps(inputs, steps: int):
+    """Batched ``inputs`` (a leading mission axis, then time) padded with no-op steps to
+    ``steps`` (:func:`jaxslam.grid.pad_inputs` for each mission)."""
+    one = [
+        grid.pad_inputs(jax.tree.map(lambda a, i=i: np.asarray(a[i]), inputs), steps)
+        for i in range(inputs.dt.shape[0])
+    ]
+    return jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *one)
+
+
+def resolve(mode: str, n_max: int) -> str:
+    """The concrete batch mode at capacity ``n_max`` (:func:`jaxslam.batching.resolve`)."""
+    return batching.resolve(mode, n_max)
+
+
+def _overflowed(before, after) -> bool:
+    """Whether any mission lost a return to a full map between two beliefs."""
+    lost = after.counts.landmark_overflow > before.counts.landmark_overflow
+    return bool(jnp.any(lost))
+
+
+def _on_host(tree):
+    """``tree`` as numpy arrays (which waits for them), or as it is while it is being
+    differentiated (``jax.grad`` through the run)."""
+    if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(tree)):
+        return tree
+    return jax.tree.map(np.asarray, tree)
+
+
+def _concatenate(outs):
+    """The segments' outputs joined along the time axis."""
+    traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(outs))
+    xp = jnp if traced else np
+    return jax.tree.map(lambda *a: xp.concatenate(a, axis=1), *outs)

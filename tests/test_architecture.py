@@ -25,6 +25,7 @@ PACKAGES = ("jaxslam", "tuning")
 
 # Modules that sit above the filter (the drivers, the pipeline, the command line).
 ABOVE_FILTER = {
+    "jaxslam.capacity",
     "jaxslam.cli",
     "jaxslam.__main__",
     "jaxslam.commands",

@@ -60,6 +60,32 @@ def recompute(i, seed=5):
     )
 
 
+def test_capacity_growth_gives_the_full_capacity_results(result, monkeypatch):
+    """With a ladder from 6 slots the chunks start small, fill, run again at the next rungs
+    and end with the same per-mission scores and sums as the run at N_MAX slots."""
+    from jaxslam import capacity
+
+    monkeypatch.setattr(capacity, "FIRST_RUNG", 6)  # rungs 6, 9, 12, 18, 24
+    seen, real = [], montecarlo.run_chunk
+
+    class Recorder:
+        lower = staticmethod(real.lower)
+
+        def __call__(self, *args, **kw):
+            seen.append(kw["n_max"])
+            return real(*args, **kw)
+
+    monkeypatch.setattr(montecarlo, "run_chunk", Recorder())
+    grown = sweep(chunk=2)
+    assert seen[0] == 6 and len(set(seen)) >= 2 and max(seen) <= N_MAX
+    assert seen == sorted(seen)  # the second chunk starts at the rung the first one needed
+    assert max(result.missions["landmarks"]) > 6  # the maps did outgrow the first rung
+    for k, v in result.missions.items():
+        np.testing.assert_allclose(grown.missions[k], v, rtol=1e-9, atol=1e-12, err_msg=k)
+    for name, a, b in zip(result.series._fields, result.series, grown.series, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12, err_msg=name)
+
+
 def test_per_mission_scores_match_an_independent_recomputation(result):
     assert result.missions["ate"].shape == (3,)
     nees_sum, sums = 0, {}
