@@ -413,6 +413,9 @@ def mission_mesh(devices: int | None = None) -> Mesh:
     return Mesh(np.asarray(all_devices[:d]), ("missions",))
 
 
+MAP_MARGIN = 1.25  # the first chunk's capacity: this many times the scenario's landmarks
+
+
 def run_montecarlo(
     params: ekf.FilterParams,
     scenario: str,
@@ -464,9 +467,10 @@ def run_montecarlo(
     (else :class:`CheckpointError`); the final result equals that of an uninterrupted run.
     It is left in place at the end (delete it to start afresh).
 
-    ``n_max`` is a ceiling: with ``grow`` (the default) a chunk runs at the smallest rung of
-    :func:`jaxslam.capacity.ladder` that held the maps so far, and a chunk in which a mission
-    filled its map below the ceiling runs again at the next rung, so the results equal those
+    ``n_max`` is a ceiling: with ``grow`` (the default) the first chunk runs at the rung of
+    :func:`jaxslam.capacity.ladder` that holds :data:`MAP_MARGIN` times the scenario's
+    landmarks, each chunk at the rung the chunks before it needed, and a chunk in which a
+    mission filled its map below the ceiling runs again at the next rung, so the results equal those
     at full capacity (a padded belief filters exactly as the smaller one) at the cost of the
     map actually built.
 
@@ -519,7 +523,10 @@ def run_montecarlo(
         done, scalars, total = _load_checkpoint(Path(checkpoint), fingerprint, missions, steps)
         scalars_all.append(scalars)
     first = True
-    cap = capacity.rung_for(0, n_max) if grow else n_max
+    # the first chunk starts at the rung of the scenario's landmarks with a margin for
+    # clutter and tentative landmarks (one_loop: 60 landmarks, maps of up to 70)
+    expected = math.ceil(MAP_MARGIN * sim.n_landmarks(scenario, sim_config))
+    cap = capacity.rung_for(expected, n_max) if grow else n_max
 
     def at(cap):  # the chunk's settings at capacity cap
         return {**kwargs, "n_max": cap, "mode": batching.resolve(batch, cap)}

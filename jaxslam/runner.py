@@ -56,8 +56,9 @@ def run_segments(
 
     With ``grow`` (the default) the landmark capacity follows the map: the batch runs at the
     smallest rung of :func:`jaxslam.capacity.ladder` (up to ``belief0.n_max``, the ceiling)
-    that holds it, and moves to the next rung before a segment that could fill it; a segment
-    that filled its rung anyway is run again from its start at the next rung. The result
+    that holds it; a segment in which a map filled its rung is run again from its start at
+    the next rung (a segment is about 1 % of a run, so a rerun costs less than growing
+    early would). The result
     equals the run at full capacity (a padded belief filters exactly as the smaller one), the
     final belief is returned at ``belief0.n_max`` slots, and each rung compiles once.
     ``mode`` (``"auto"``, ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) is resolved
@@ -69,7 +70,6 @@ def run_segments(
     if steps % segment:  # no-op steps up to whole segments, cut off the outputs at the end
         inputs = pad_steps(inputs, segment * -(-steps // segment))
     ceiling = belief0.n_max
-    m = inputs.sonar_valid.shape[-1]
 
     def piece(k):
         return jax.tree.map(lambda a: a[:, k * segment : (k + 1) * segment], inputs)
@@ -94,14 +94,6 @@ def run_segments(
             start = capacity.resize(start, cap)
             belief, out = run(start, k)
         outs.append(_on_host(out))  # waits for the segment
-        if grow and cap < ceiling:
-            # room for twice this segment's new landmarks (and one step's returns) before
-            # the next one, else the next rung now: most rungs are then never run twice
-            used = capacity.slots_in_use(belief)
-            added = used - capacity.slots_in_use(start)
-            if used + max(2 * added, m) > cap:
-                cap = capacity.rung_for(used + max(2 * added, m), ceiling, first_rung)
-                belief = capacity.resize(belief, cap)
         if progress is not None:
             if k == 0:  # the time left from the segments after the compile
                 progress.phase("filtering")
