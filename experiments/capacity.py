@@ -2,6 +2,7 @@
 
     python experiments/capacity.py            # measure (about 10 minutes on 2 cores), write
     python experiments/capacity.py --quick    # smaller: no n_max = 1024 without growth
+    python experiments/capacity.py --only montecarlo   # one workload again, the rest kept
 
 Three workloads, each timed after its compile (the first call of every capacity rung is a
 warm-up, not timed), medians of ``--repeats`` repeats, nothing else running:
@@ -19,11 +20,12 @@ Writes experiments/results/capacity.json and capacity.md (the table of docs/spee
 
 from __future__ import annotations
 
+import json
 import statistics
 import time
+from pathlib import Path
 
 import common
-from common import RESULTS
 
 SCRIPT = "capacity"
 
@@ -212,9 +214,15 @@ def main(argv=None) -> None:
     ap = common.parser(__doc__)
     ap.add_argument("--repeats", type=int, default=5, help="timed repeats of each workload")
     ap.add_argument("--quick", action="store_true", help="skip n_max 1024 without growth")
+    ap.add_argument(
+        "--only",
+        nargs="+",
+        choices=("capacity", "run_logs", "montecarlo"),
+        help="run these workloads only (the others' results are kept from the last run)",
+    )
     common.add_out(ap)
     args = ap.parse_args(argv)
-    out = common.prepare(RESULTS / "capacity.json", SCRIPT)
+    out = common.prepare(Path(args.out) / "capacity.json", SCRIPT)
     common.enable_x64()
     from jaxslam import config, provenance
 
@@ -223,18 +231,23 @@ def main(argv=None) -> None:
     def report(line: str) -> None:
         print(f"[{SCRIPT}] {line}", flush=True)
 
-    result = dict(
-        provenance=provenance.provenance(),
-        repeats=args.repeats,
-    )
-    result["capacity"], result["duration_min"] = capacity_runs(
-        cfg, args.repeats, args.quick, report
-    )
-    common.write_json(out, result, indent=1)  # progress kept: each workload as it ends
-    result["run_logs"] = run_logs_workload(cfg, args.repeats, report)
-    common.write_json(out, result, indent=1)
-    result["montecarlo"] = montecarlo_workload(args.repeats, report)
-    common.write_json(out, result, indent=1)
+    result = {}
+    if args.only and out.exists():  # the other workloads' results are kept
+        result = json.loads(out.read_text())
+    result.update(provenance=provenance.provenance(), repeats=args.repeats)
+    workloads = {
+        "capacity": lambda: capacity_runs(cfg, args.repeats, args.quick, report),
+        "run_logs": lambda: run_logs_workload(cfg, args.repeats, report),
+        "montecarlo": lambda: montecarlo_workload(args.repeats, report),
+    }
+    for name, work in workloads.items():
+        if args.only and name not in args.only:
+            continue
+        value = work()
+        if name == "capacity":
+            value, result["duration_min"] = value
+        result[name] = value
+        common.write_json(out, result, indent=1)  # progress kept: each workload as it ends
     md = table(result)
     common.write_text(out.with_suffix(".md"), md)
     print(md)

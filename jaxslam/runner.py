@@ -115,6 +115,10 @@ def pad_steps(inputs, steps: int):
     return jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *one)
 
 
+def _traced(tree) -> bool:
+    return any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(tree))
+
+
 def resolve(mode: str, n_max: int) -> str:
     """The concrete batch mode at capacity ``n_max`` (:func:`jaxslam.batching.resolve`)."""
     return batching.resolve(mode, n_max)
@@ -129,13 +133,12 @@ def _overflowed(before, after) -> bool:
 def _on_host(tree):
     """``tree`` as numpy arrays (which waits for them), or as it is while it is being
     differentiated (``jax.grad`` through the run)."""
-    if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(tree)):
+    if _traced(tree):
         return tree
     return jax.tree.map(np.asarray, tree)
 
 
 def _concatenate(outs):
     """The segments' outputs joined along the time axis."""
-    traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(outs))
-    xp = jnp if traced else np
+    xp = jnp if _traced(outs) else np
     return jax.tree.map(lambda *a: xp.concatenate(a, axis=1), *outs)

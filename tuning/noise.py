@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from jaxslam import grid
+from jaxslam import grid, runner
 from jaxslam.config import Config
 from jaxslam.contracts import Assoc
 from jaxslam.ekf import LOGLIK, FilterOptions, NoiseParams, StepInputs, init_belief, run_filter
@@ -143,16 +143,18 @@ def known_options(cfg: Config) -> FilterOptions:
 
 
 def _filter_logs(params, inputs, pose0, std0, n_max, options: FilterOptions):
-    """Per-step outputs of every log (leading log axis), each from its own initial state."""
+    """Per-step outputs of every log (leading log axis), each from its own initial state: the
+    batch filtered in segments with its capacity following the maps, ``n_max`` the ceiling
+    (:func:`jaxslam.runner.run_segments`; the same outputs as at full capacity)."""
 
-    def one(inp, p0, s0):
-        b0 = init_belief(p0, s0, n_max, dtype=p0.dtype, model=options.model, noise=params.noise)
-        return run_filter(params, b0, inp, options)[1]
+    def one(p0, s0):
+        return init_belief(p0, s0, n_max, dtype=p0.dtype, model=options.model, noise=params.noise)
 
-    return jax.vmap(one)(inputs, pose0, std0)
+    b0 = jax.vmap(one)(pose0, std0)
+    segment = runner.segment_length(inputs.dt.shape[1])
+    return runner.run_segments(params, b0, inputs, options, "vmap", segment)[1]
 
 
-@partial(jax.jit, static_argnames=("options", "n_max"))
 def _associate_pass(params, inputs, pose0, std0, options, n_max):
     out = _filter_logs(params, inputs, pose0, std0, n_max, options)
     return out.assoc_kind, out.assoc_uid
@@ -336,7 +338,6 @@ class NoiseFit(NamedTuple):
     nis: dict  # NIS check of the refitted filter per sensor group
 
 
-@partial(jax.jit, static_argnames=("n_max", "options"))
 def _nis_pass(params, inputs, pose0, std0, n_max, options=KNOWN):
     out = _filter_logs(params, inputs, pose0, std0, n_max, options)
     return out.nis_nav, out.dof_nav, out.nis_sonar, out.dof_sonar
