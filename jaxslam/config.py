@@ -139,7 +139,8 @@ HELP = {
         "of the event scoring"
     ),
     "filter": (
-        "capacities (n_max landmarks, m_max returns per step), grid dt [s], dtype, "
+        "capacities (n_max landmarks: a ceiling, the run uses the smallest of 64, 96, 128, "
+        "192, ... slots that holds the map; m_max returns per step), grid dt [s], dtype, "
         "jacobians 'standard' or 'fej' (first estimates)"
     ),
     "sim": "simulator settings (jaxslam.sim.SimConfig)",

@@ -101,6 +101,8 @@ SLOW_MODULES = frozenset(
 SLOW_TESTS = frozenset(
     {
         "test_association.py::test_candidate_limit_is_reported",
+        "test_capacity.py::test_growing_run_equals_the_full_capacity_run",
+        "test_capacity.py::test_growing_run_under_grad",
         "test_association.py::test_gate_icnn_and_jcbb_match_brute_force",
         "test_association.py::test_icnn_and_nn_exclusion",
         "test_association.py::test_jcbb_gate_sweep_compiles_once",
