@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from jaxslam import models
+from jaxslam import models, small_linalg
 from jaxslam.contracts import ASSOCIATION_METHODS as METHODS
 from jaxslam.contracts import Assoc
 
@@ -268,8 +268,8 @@ def _jcbb_search(gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, 
         s_h = jnp.where(both, s_h, eye_m[:, None, :, None] * jnp.eye(2, dtype=dtype)[None, :, None])
         s_h = s_h.reshape(2 * m, 2 * m)
         nu = jnp.where(sel[:, None], nu_all[idx], 0.0).reshape(2 * m)
-        chol = jnp.linalg.cholesky(0.5 * (s_h + s_h.T))
-        w = jax.scipy.linalg.solve_triangular(chol, nu, lower=True)
+        chol = small_linalg.cholesky(0.5 * (s_h + s_h.T))
+        w = small_linalg.forward_substitution(chol, nu[:, None])[:, 0]
         d2 = jnp.sum(w * w)
         return jnp.where(jnp.isfinite(d2), d2, jnp.inf)
 

@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from jaxslam import loop_closure, models
+from jaxslam import loop_closure, models, small_linalg
 from jaxslam.association import associate, chi2_2dof, gate
 from jaxslam.contracts import JACOBIANS as JACOBIANS
 from jaxslam.contracts import (
@@ -398,7 +398,7 @@ def sparse_joseph_update(
     w = jnp.einsum("rc,rcn->rn", h_val, cov[h_idx])  # H P, gathering only the touched rows
     s = jnp.einsum("rsc,sc->rs", w[:, h_idx], h_val) + jnp.diag(r_diag)
     s = 0.5 * (s + s.T)
-    chol = jnp.linalg.cholesky(s)
+    chol = small_linalg.cholesky(s)
     # A failed factorisation (S not positive definite, or non-finite) turns into an exact
     # no-op by zeroing W before the solve. The flag touches only R x R and R x n arrays that
     # the solve materialises anyway: fused into the n x n write, XLA would recompute it per
@@ -407,11 +407,11 @@ def sparse_joseph_update(
     ok = jnp.all(jnp.isfinite(chol))
     eye = jnp.eye(s.shape[0], dtype=s.dtype)
     w = jnp.where(ok, w, 0.0)
-    kt = jax.scipy.linalg.cho_solve((jnp.where(ok, chol, eye), True), w)  # K' = S^-1 H P
+    kt = small_linalg.cho_solve(jnp.where(ok, chol, eye), w)  # K' = S^-1 H P
     a = w - 0.5 * (jnp.where(ok, s, eye) @ kt)
     new_cov = symmetric_rank_update(cov, kt, a)
     new_mean = _wrap_heading(mean + kt.T @ jnp.where(ok, innovation, 0.0))
-    white = jax.scipy.linalg.solve_triangular(chol, innovation, lower=True)
+    white = small_linalg.forward_substitution(chol, innovation[:, None])[:, 0]
     logdet = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diag(chol))))
     return _Update(new_mean, new_cov, jnp.sum(white * white), logdet, ok)
 

@@ -44,6 +44,7 @@ ONLY = {
     "jaxslam.models": {"jaxslam.defaults", "jaxslam.contracts"},
     "jaxslam.outputs": set(),
     "jaxslam.progress": set(),
+    "jaxslam.small_linalg": set(),
 }
 RULES = {
     "jaxslam.logs": FILTER | ABOVE_FILTER | {"jaxslam.sim", "jaxslam.grid"},
