@@ -75,36 +75,33 @@ def resize(belief: Belief, n_max: int) -> Belief:
         return belief
     if n_max < 1:
         raise ValueError(f"n_max must be at least 1 slot, got {n_max}")
-    if n_max < old and slots_in_use(belief) > n_max:
+    used = slots_in_use(belief) if n_max < old else 0
+    if used > n_max:
         raise ValueError(
-            f"cannot cut the belief to {n_max} landmark slots: slot {slots_in_use(belief) - 1} "
-            "is in use"
+            f"cannot cut the belief to {n_max} landmark slots: slot {used - 1} is in use"
         )
-    nd = belief.nav_dim
-    n = nd + 2 * n_max
+    n = belief.nav_dim + 2 * n_max
 
-    def slots(a, axes, fill=0):
-        """``a`` with its trailing ``axes`` axes holding slots padded or cut to n_max."""
+    def trailing(a, axes, size, fill=0):
+        """``a`` with each of its last ``axes`` axes cut or padded to ``size``."""
         for k in range(1, axes + 1):
-            a = _fit(a, a.ndim - k, n_max, fill)
+            a = _fit(a, a.ndim - k, size, fill)
         return a
 
-    def state(a, axes):
-        """The state axes (nav block then 2 per slot) padded or cut to n."""
-        for k in range(1, axes + 1):
-            a = _fit(a, a.ndim - k, n, 0)
-        return a
+    def slot_axis(a, fill=0):
+        """``a`` (slots, then per-slot values) cut or padded along its slot axis."""
+        return _fit(a, a.ndim - 2, n_max, fill)
 
     return belief._replace(
-        mean=state(belief.mean, 1),
-        cov=state(belief.cov, 2),
-        active=slots(belief.active, 1, False),
-        label=slots(belief.label, 1, -1),
-        uid=slots(belief.uid, 1, -1),
-        first_seen_t=slots(belief.first_seen_t, 1),
-        first_seen_pose=_fit(belief.first_seen_pose, belief.first_seen_pose.ndim - 2, n_max, 0),
-        obs_count=slots(belief.obs_count, 1),
-        first_landmarks=_fit(belief.first_landmarks, belief.first_landmarks.ndim - 2, n_max, 0),
+        mean=trailing(belief.mean, 1, n),
+        cov=trailing(belief.cov, 2, n),
+        active=trailing(belief.active, 1, n_max, False),
+        label=trailing(belief.label, 1, n_max, -1),
+        uid=trailing(belief.uid, 1, n_max, -1),
+        first_seen_t=trailing(belief.first_seen_t, 1, n_max),
+        first_seen_pose=slot_axis(belief.first_seen_pose),
+        obs_count=trailing(belief.obs_count, 1, n_max),
+        first_landmarks=slot_axis(belief.first_landmarks),
     )
 
 

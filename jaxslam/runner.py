@@ -58,9 +58,9 @@ def run_segments(
     smallest rung of :func:`jaxslam.capacity.ladder` (up to ``belief0.n_max``, the ceiling)
     that holds it; a segment in which a map filled its rung is run again from its start at
     the next rung (a segment is about 1 % of a run, so a rerun costs less than growing
-    early would). The result
-    equals the run at full capacity (a padded belief filters exactly as the smaller one), the
-    final belief is returned at ``belief0.n_max`` slots, and each rung compiles once.
+    early would). The result equals the run at full capacity (a padded belief filters
+    exactly as the smaller one), the final belief is returned at ``belief0.n_max`` slots, and
+    each rung compiles once.
     ``mode`` (``"auto"``, ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) is resolved
     per rung; ``first_rung`` is the ladder's smallest capacity (default
     :data:`jaxslam.capacity.FIRST_RUNG`)."""
@@ -75,8 +75,8 @@ def run_segments(
         return jax.tree.map(lambda a: a[:, k * segment : (k + 1) * segment], inputs)
 
     def run(belief, k):
-        n = belief.n_max
-        return run_batch(params, belief, piece(k), options=options, mode=resolve(mode, n))
+        batch_mode = batching.resolve(mode, belief.n_max)
+        return run_batch(params, belief, piece(k), options=options, mode=batch_mode)
 
     if progress is not None:
         progress.open()
@@ -117,11 +117,6 @@ def pad_steps(inputs, steps: int):
 
 def _traced(tree) -> bool:
     return any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(tree))
-
-
-def resolve(mode: str, n_max: int) -> str:
-    """The concrete batch mode at capacity ``n_max`` (:func:`jaxslam.batching.resolve`)."""
-    return batching.resolve(mode, n_max)
 
 
 def _overflowed(before, after) -> bool:
