@@ -159,125 +159,151 @@ def _joint_update(x, P, nu, H, R, wrap_rows=()):
     return x, P
 
 
-def batched_reference(
-    x0, P0, dt, u, compass, compass_count, dvl, dvl_count, z, valid, ids, noise, capacity=None
-):
+BATCH_KEYS = ("x0", "P0", "dt", "u", "compass", "compass_count", "dvl", "dvl_count", "z", "ids")
+
+
+def batched_reference(batch: dict, noise: dict, capacity=None):
     """The tests' float64 reference model (same order: predict, nav update, joint sonar update
     of mapped landmarks, then new landmarks one by one) vectorized over a batch of missions.
 
-    All inputs carry a leading batch axis B; ids are known landmark ids < capacity, and the
-    state has a fixed slot per id (slot = id) with an active mask, so all missions share
-    one array of ``capacity`` slots (default: the largest id + 1; pass the jaxslam run's
-    N_max when timing against it, so both carry the same state size). Plain numpy float64,
-    batched matmuls: the way a numpy user would run many missions at once. Returns the final
-    means (B, 5 + 2 * capacity) and covariances.
+    ``batch``: the arrays of :data:`BATCH_KEYS` (and optionally ``valid``, default every
+    return), each with a leading batch axis B, as :func:`jaxslam.benchmark.stack` gives them;
+    ids are known landmark ids < capacity, and the state has a fixed slot per id (slot = id)
+    with an active mask, so all missions share one array of ``capacity`` slots (default: the
+    largest id + 1; pass the jaxslam run's N_max when timing against it, so both carry the same
+    state size). Plain numpy float64, batched matmuls: the way a numpy user would run many
+    missions at once. Returns the final means (B, 5 + 2 * capacity) and covariances.
     """
+    ids = batch["ids"]
+    valid = batch.get("valid", np.ones(ids.shape, bool))
     B, T, M = ids.shape
     cap = int(ids.max()) + 1 if capacity is None else int(capacity)
     if cap <= int(ids.max()):
         raise ValueError(f"capacity {cap} is too small for landmark id {int(ids.max())}")
     n = 5 + 2 * cap
     x = np.zeros((B, n))
-    x[:, :5] = x0
+    x[:, :5] = batch["x0"]
     P = np.zeros((B, n, n))
-    P[:, :5, :5] = P0
+    P[:, :5, :5] = batch["P0"]
     active = np.zeros((B, cap), bool)
     q = np.concatenate([noise["q_xy"] ** 2, [noise["q_phi"] ** 2], noise["q_v"] ** 2])
     R_rb = np.diag([noise["r_range"] ** 2, noise["r_bearing"] ** 2])
-    rows = np.arange(B)
     for k in range(T):
-        h = dt[:, k]
-        ax, ay, w = u[:, k, 0], u[:, k, 1], u[:, k, 2]
-        phi, vx, vy = x[:, 2], x[:, 3], x[:, 4]
-        c, s = np.cos(phi), np.sin(phi)
-        a = vx * h + 0.5 * ax * h * h
-        b = vy * h + 0.5 * ay * h * h
-        F = np.broadcast_to(np.eye(5), (B, 5, 5)).copy()
-        F[:, 0, 2], F[:, 0, 3], F[:, 0, 4] = -a * s - b * c, h * c, -h * s
-        F[:, 1, 2], F[:, 1, 3], F[:, 1, 4] = a * c - b * s, h * s, h * c
-        x[:, 0] += a * c - b * s
-        x[:, 1] += a * s + b * c
-        x[:, 2] = _wrap(phi + w * h)
-        x[:, 3] += ax * h
-        x[:, 4] += ay * h
-        P[:, :5, :] = F @ P[:, :5, :]
-        P[:, :, :5] = P[:, :, :5] @ np.swapaxes(F, 1, 2)
-        P[:, :5, :5] += q * h[:, None, None] * np.eye(5)
-
-        # Navigation: compass row 2, DVL rows 3 and 4; unused rows masked.
-        cc, vc = compass_count[:, k], dvl_count[:, k]
+        x, P = _batch_predict(x, P, batch["dt"][:, k], batch["u"][:, k], q)
+        cc, vc = batch["compass_count"][:, k], batch["dvl_count"][:, k]
         if np.any(cc > 0) or np.any(vc > 0):
-            H = np.zeros((B, 3, n))
-            H[:, 0, 2] = cc > 0
-            H[:, 1, 3] = vc > 0
-            H[:, 2, 4] = vc > 0
-            nu = np.stack([_wrap(compass[:, k] - x[:, 2]), *(dvl[:, k].T - x[:, 3:5].T)], 1)
-            nu *= H.sum(axis=2)
-            var = np.stack(
-                [
-                    noise["r_heading"] ** 2 / np.maximum(cc, 1),
-                    noise["r_vel"][0] ** 2 / np.maximum(vc, 1),
-                    noise["r_vel"][1] ** 2 / np.maximum(vc, 1),
-                ],
-                1,
+            x, P = _batch_nav_update(
+                x, P, batch["compass"][:, k], cc, batch["dvl"][:, k], vc, noise
             )
-            var = np.where(H.sum(axis=2) > 0, var, 1.0)
-            x, P = _joint_update(x, P, nu, H, var[:, :, None] * np.eye(3))
-
-        # Sonar: returns of landmarks mapped before this step, jointly.
         lid = ids[:, k]
         ok = valid[:, k] & (lid >= 0)
         slot = np.maximum(lid, 0)
-        mapped = ok & active[rows[:, None], slot]
-        if mapped.any():
-            H = np.zeros((B, 2 * M, n))
-            nu = np.zeros((B, 2 * M))
-            R = np.broadcast_to(np.eye(2 * M), (B, 2 * M, 2 * M)).copy()
-            for m in range(M):
-                c0 = 5 + 2 * slot[:, m]
-                mx, my = x[rows, c0], x[rows, c0 + 1]
-                dx, dy = mx - x[:, 0], my - x[:, 1]
-                qq = np.maximum(dx * dx + dy * dy, 1e-12)
-                r = np.sqrt(qq)
-                use = mapped[:, m].astype(float)
-                Hp = np.stack([[-dx / r, -dy / r, 0 * r], [dy / qq, -dx / qq, -np.ones(B)]])
-                Hm = np.stack([[dx / r, dy / r], [-dy / qq, dx / qq]])
-                H[:, 2 * m : 2 * m + 2, :3] = np.moveaxis(Hp, 2, 0) * use[:, None, None]
-                for i in range(2):
-                    for j in range(2):
-                        H[rows, 2 * m + i, c0 + j] = Hm[i, j] * use
-                nu[:, 2 * m] = (z[:, k, m, 0] - r) * use
-                nu[:, 2 * m + 1] = _wrap(z[:, k, m, 1] - (np.arctan2(dy, dx) - x[:, 2])) * use
-                R[:, 2 * m : 2 * m + 2, 2 * m : 2 * m + 2] = np.where(
-                    mapped[:, m, None, None], R_rb, np.eye(2)
-                )
-            x, P = _joint_update(x, P, nu, H, R)
-
-        # New landmarks, one by one from the updated state.
-        for m in range(M):
-            new = ok[:, m] & ~active[rows, slot[:, m]]
-            if not new.any():
-                continue
-            bi = rows[new]
-            c0 = 5 + 2 * slot[new, m]
-            r, brg = z[new, k, m, 0], z[new, k, m, 1]
-            ang = x[bi, 2] + brg
-            ca, sa = np.cos(ang), np.sin(ang)
-            x[bi, c0] = x[bi, 0] + r * ca
-            x[bi, c0 + 1] = x[bi, 1] + r * sa
-            Gx = np.zeros((bi.size, 2, 3))
-            Gx[:, 0, 0] = Gx[:, 1, 1] = 1.0
-            Gx[:, 0, 2], Gx[:, 1, 2] = -r * sa, r * ca
-            Gz = np.stack([np.stack([ca, -r * sa], 1), np.stack([sa, r * ca], 1)], 1)
-            act = np.repeat(active[bi], 2, axis=1)
-            mask = np.concatenate([np.ones((bi.size, 5), bool), act], 1)
-            cross = (Gx @ P[bi, :3, :]) * mask[:, None, :]
-            P_ll = Gx @ P[bi, :3, :3] @ np.swapaxes(Gx, 1, 2) + Gz @ R_rb @ np.swapaxes(Gz, 1, 2)
-            for i in range(2):
-                P[bi, c0 + i, :] = cross[:, i]
-                P[bi, :, c0 + i] = cross[:, i]
-            for i in range(2):
-                for j in range(2):
-                    P[bi, c0 + i, c0 + j] = P_ll[:, i, j]
-            active[bi, slot[new, m]] = True
+        mapped = ok & active[np.arange(B)[:, None], slot]
+        if mapped.any():  # returns of landmarks mapped before this step, jointly
+            x, P = _batch_sonar_update(x, P, batch["z"][:, k], slot, mapped, R_rb)
+        for m in range(M):  # new landmarks, one by one from the updated state
+            _batch_add_landmark(x, P, active, batch["z"][:, k, m], slot[:, m], ok[:, m], R_rb)
     return x, P
+
+
+def _batch_predict(x, P, h, u, q):
+    """Eq. (2) and the covariance prediction, on every mission of the batch."""
+    B = x.shape[0]
+    ax, ay, w = u[:, 0], u[:, 1], u[:, 2]
+    phi, vx, vy = x[:, 2], x[:, 3], x[:, 4]
+    c, s = np.cos(phi), np.sin(phi)
+    a = vx * h + 0.5 * ax * h * h
+    b = vy * h + 0.5 * ay * h * h
+    F = np.broadcast_to(np.eye(5), (B, 5, 5)).copy()
+    F[:, 0, 2], F[:, 0, 3], F[:, 0, 4] = -a * s - b * c, h * c, -h * s
+    F[:, 1, 2], F[:, 1, 3], F[:, 1, 4] = a * c - b * s, h * s, h * c
+    x = x.copy()
+    x[:, 0] += a * c - b * s
+    x[:, 1] += a * s + b * c
+    x[:, 2] = _wrap(phi + w * h)
+    x[:, 3] += ax * h
+    x[:, 4] += ay * h
+    P = P.copy()
+    P[:, :5, :] = F @ P[:, :5, :]
+    P[:, :, :5] = P[:, :, :5] @ np.swapaxes(F, 1, 2)
+    P[:, :5, :5] += q * h[:, None, None] * np.eye(5)
+    return x, P
+
+
+def _batch_nav_update(x, P, compass, cc, dvl, vc, noise):
+    """Compass (row 2) and DVL (rows 3 and 4) jointly; rows without a reading masked."""
+    B, n = P.shape[:2]
+    H = np.zeros((B, 3, n))
+    H[:, 0, 2] = cc > 0
+    H[:, 1, 3] = vc > 0
+    H[:, 2, 4] = vc > 0
+    nu = np.stack([_wrap(compass - x[:, 2]), *(dvl.T - x[:, 3:5].T)], 1)
+    nu *= H.sum(axis=2)
+    var = np.stack(
+        [
+            noise["r_heading"] ** 2 / np.maximum(cc, 1),
+            noise["r_vel"][0] ** 2 / np.maximum(vc, 1),
+            noise["r_vel"][1] ** 2 / np.maximum(vc, 1),
+        ],
+        1,
+    )
+    var = np.where(H.sum(axis=2) > 0, var, 1.0)
+    return _joint_update(x, P, nu, H, var[:, :, None] * np.eye(3))
+
+
+def _batch_sonar_update(x, P, z, slot, mapped, R_rb):
+    """The joint range/bearing update of the returns of mapped landmarks (others masked)."""
+    B, n = P.shape[:2]
+    M = slot.shape[1]
+    rows = np.arange(B)
+    H = np.zeros((B, 2 * M, n))
+    nu = np.zeros((B, 2 * M))
+    R = np.broadcast_to(np.eye(2 * M), (B, 2 * M, 2 * M)).copy()
+    for m in range(M):
+        c0 = 5 + 2 * slot[:, m]
+        mx, my = x[rows, c0], x[rows, c0 + 1]
+        dx, dy = mx - x[:, 0], my - x[:, 1]
+        qq = np.maximum(dx * dx + dy * dy, 1e-12)
+        r = np.sqrt(qq)
+        use = mapped[:, m].astype(float)
+        Hp = np.stack([[-dx / r, -dy / r, 0 * r], [dy / qq, -dx / qq, -np.ones(B)]])
+        Hm = np.stack([[dx / r, dy / r], [-dy / qq, dx / qq]])
+        H[:, 2 * m : 2 * m + 2, :3] = np.moveaxis(Hp, 2, 0) * use[:, None, None]
+        for i in range(2):
+            for j in range(2):
+                H[rows, 2 * m + i, c0 + j] = Hm[i, j] * use
+        nu[:, 2 * m] = (z[:, m, 0] - r) * use
+        nu[:, 2 * m + 1] = _wrap(z[:, m, 1] - (np.arctan2(dy, dx) - x[:, 2])) * use
+        R[:, 2 * m : 2 * m + 2, 2 * m : 2 * m + 2] = np.where(
+            mapped[:, m, None, None], R_rb, np.eye(2)
+        )
+    return _joint_update(x, P, nu, H, R)
+
+
+def _batch_add_landmark(x, P, active, z, slot, ok, R_rb):
+    """Initialise, in place, the landmark of return ``z`` where it is ``ok`` and not mapped."""
+    new = ok & ~active[np.arange(x.shape[0]), slot]
+    if not new.any():
+        return
+    bi = np.flatnonzero(new)
+    c0 = 5 + 2 * slot[new]
+    r, brg = z[new, 0], z[new, 1]
+    ang = x[bi, 2] + brg
+    ca, sa = np.cos(ang), np.sin(ang)
+    x[bi, c0] = x[bi, 0] + r * ca
+    x[bi, c0 + 1] = x[bi, 1] + r * sa
+    Gx = np.zeros((bi.size, 2, 3))
+    Gx[:, 0, 0] = Gx[:, 1, 1] = 1.0
+    Gx[:, 0, 2], Gx[:, 1, 2] = -r * sa, r * ca
+    Gz = np.stack([np.stack([ca, -r * sa], 1), np.stack([sa, r * ca], 1)], 1)
+    act = np.repeat(active[bi], 2, axis=1)
+    mask = np.concatenate([np.ones((bi.size, 5), bool), act], 1)
+    cross = (Gx @ P[bi, :3, :]) * mask[:, None, :]
+    P_ll = Gx @ P[bi, :3, :3] @ np.swapaxes(Gx, 1, 2) + Gz @ R_rb @ np.swapaxes(Gz, 1, 2)
+    for i in range(2):
+        P[bi, c0 + i, :] = cross[:, i]
+        P[bi, :, c0 + i] = cross[:, i]
+    for i in range(2):
+        for j in range(2):
+            P[bi, c0 + i, c0 + j] = P_ll[:, i, j]
+    active[bi, slot[new]] = True

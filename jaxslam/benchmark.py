@@ -50,8 +50,8 @@ class Peers(NamedTuple):
     ``reference(x0, P0, dt, u, compass, compass_count, dvl, dvl_count, range, bearing, ids,
     valid, noise)`` one mission; ``dense(x0, P0, dt, u, z, valid, ids, q, r)`` one mission;
     ``dynamax(mission, n_landmarks, q, r_sonar, r_nav, dtype)`` a zero-argument callable to
-    time, or None; ``batched_reference(x0, P0, dt, u, compass, compass_count, dvl, dvl_count,
-    z, valid, ids, noise, capacity)`` a batch."""
+    time, or None; ``batched_reference(batch, noise, capacity)`` a batch (``batch``: the
+    arrays of :func:`stack`)."""
 
     reference: Callable | None = None
     dense: Callable | None = None
@@ -189,10 +189,8 @@ def time_batched_reference(
     """Mission-steps/s of the batch-vectorized numpy float64 reference, with the same state
     size (``capacity`` landmark slots) as the jaxslam run."""
     s = stack(ms, b, steps)
-    valid = np.ones(s["ids"].shape, bool)
-    args = [s[k] for k in ("x0", "P0", "dt", "u", "compass", "compass_count", "dvl")]
     t0 = time.perf_counter()
-    batched_reference(*args, s["dvl_count"], s["z"], valid, s["ids"], noise, capacity)
+    batched_reference(s, noise, capacity)
     return b * steps / (time.perf_counter() - t0)
 
 

@@ -252,6 +252,27 @@ def run(plan: RunPlan) -> Iterator[tuple[Path, dict]]:
 # montecarlo
 
 
+def _start_devices(args) -> bool:
+    """The devices of ``jaxslam montecarlo``, asked for before the backend starts: host (CPU)
+    devices for ``--devices``, or the distributed runtime. Returns whether the run is
+    distributed."""
+    import jax
+
+    distributed = args.distributed or args.coordinator is not None
+    if args.devices is not None:
+        if args.devices < 1:
+            raise CliError("--devices must be at least 1")
+        if not distributed:
+            jax.config.update("jax_num_cpu_devices", args.devices)
+    if distributed:
+        if args.coordinator is not None and (args.num_processes is None or args.process_id is None):
+            raise CliError("--coordinator needs --num-processes and --process-id")
+        from jaxslam import montecarlo
+
+        montecarlo.init_distributed(args.coordinator, args.num_processes, args.process_id)
+    return distributed
+
+
 def montecarlo(args):
     """``jaxslam montecarlo``: returns ``(out, result, summary)``, or None in a process of a
     multi-process run other than process 0 (which writes the results)."""
@@ -260,21 +281,10 @@ def montecarlo(args):
     cfg = config_mod.load(args.config)
     if args.missions < 1:
         raise CliError("--missions must be at least 1")
-    distributed = args.distributed or args.coordinator is not None
-    if args.devices is not None:
-        if args.devices < 1:
-            raise CliError("--devices must be at least 1")
-        if not distributed:
-            # Host (CPU) devices must be asked for before the backend starts.
-            jax.config.update("jax_num_cpu_devices", args.devices)
+    distributed = _start_devices(args)
     from jaxslam import montecarlo, writers
 
-    if distributed:
-        if args.coordinator is not None and (args.num_processes is None or args.process_id is None):
-            raise CliError("--coordinator needs --num-processes and --process-id")
-        montecarlo.init_distributed(args.coordinator, args.num_processes, args.process_id)
     _enable_x64(cfg)
-
     if args.devices is not None and args.devices > len(jax.devices()):
         raise CliError(f"--devices {args.devices}: only {len(jax.devices())} devices available")
     sc = cfg.sim_config(realistic=args.realistic or cfg.sim.realistic)

@@ -274,25 +274,12 @@ class StepOutputs(NamedTuple):
     status: Int[Array, ""]
 
 
-def step_inputs(
-    dt,
-    control,
-    *,
-    compass=None,
-    compass_count=None,
-    dvl=None,
-    dvl_count=None,
-    sonar=None,
-    sonar_valid=None,
-    sonar_id=None,
-    sonar_overflow=None,
-    fix=None,
-    fix_std=None,
-    fix_count=None,
-    dtype=None,
-) -> StepInputs:
+def step_inputs(dt, control, *, dtype=None, **readings) -> StepInputs:
     """The one constructor of :class:`StepInputs`, for one step or a leading time axis.
 
+    ``readings``: any other fields of :class:`StepInputs` by name (``compass``,
+    ``compass_count``, ``dvl``, ``dvl_count``, ``sonar``, ``sonar_valid``, ``sonar_id``,
+    ``sonar_overflow``, ``fix``, ``fix_std``, ``fix_count``); an unknown name is a TypeError.
     ``dt`` sets the leading shape (``()`` for one step, ``(T,)`` for a mission). Missing
     readings default to none: a missing ``compass``/``dvl`` has count 0; a given one has count
     1 unless ``compass_count``/``dvl_count`` say otherwise. ``sonar`` (``(..., M, 2)`` range,
@@ -304,8 +291,10 @@ def step_inputs(
     (the gridder works on the host); any JAX array (or tracer) among the inputs gives JAX
     arrays.
     """
-    given = (dt, control, compass, compass_count, dvl, dvl_count, sonar, sonar_valid, sonar_id)
-    given = (*given, fix, fix_std, fix_count)
+    unknown = sorted(set(readings) - set(StepInputs._fields[2:]))
+    if unknown:
+        raise TypeError(f"step_inputs() got an unexpected keyword argument {unknown[0]!r}")
+    given = (dt, control, *readings.values())
     xp = jax.numpy if any(isinstance(a, jax.Array) for a in given) else np
     dt = xp.asarray(dt)
     if dtype is None:
@@ -323,26 +312,24 @@ def step_inputs(
             return xp.full(lead, default, np.int32)
         return xp.asarray(a).astype(np.int32)
 
-    sonar = floats(sonar, (*lead, 0, 2))
+    r = readings.get
+    sonar = floats(r("sonar"), (*lead, 0, 2))
     m = sonar.shape[-2]
+    valid, ids, fix_std = r("sonar_valid"), r("sonar_id"), r("fix_std")
     return StepInputs(
         dt=dt.astype(dtype),
         control=floats(control, (*lead, 3)),
-        compass=floats(compass, lead),
-        compass_count=ints(compass_count, 0 if compass is None else 1),
-        dvl=floats(dvl, (*lead, 2)),
-        dvl_count=ints(dvl_count, 0 if dvl is None else 1),
+        compass=floats(r("compass"), lead),
+        compass_count=ints(r("compass_count"), 0 if r("compass") is None else 1),
+        dvl=floats(r("dvl"), (*lead, 2)),
+        dvl_count=ints(r("dvl_count"), 0 if r("dvl") is None else 1),
         sonar=sonar,
-        sonar_valid=(
-            xp.ones((*lead, m), bool) if sonar_valid is None else xp.asarray(sonar_valid, bool)
-        ),
+        sonar_valid=xp.ones((*lead, m), bool) if valid is None else xp.asarray(valid, bool),
         sonar_id=(
-            xp.full((*lead, m), -1, np.int32)
-            if sonar_id is None
-            else xp.asarray(sonar_id).astype(np.int32)
+            xp.full((*lead, m), -1, np.int32) if ids is None else xp.asarray(ids).astype(np.int32)
         ),
-        sonar_overflow=ints(sonar_overflow, 0),
-        fix=floats(fix, (*lead, 2)),
+        sonar_overflow=ints(r("sonar_overflow"), 0),
+        fix=floats(r("fix"), (*lead, 2)),
         fix_std=xp.ones(lead, dtype) if fix_std is None else xp.asarray(fix_std).astype(dtype),
-        fix_count=ints(fix_count, 0 if fix is None else 1),
+        fix_count=ints(r("fix_count"), 0 if r("fix") is None else 1),
     )

@@ -1283,6 +1283,19 @@ def _as_dtype(tree, dtype, name="params"):
     return jax.tree.map(lambda x: _cast(x, "f", dtype, name), tree)
 
 
+# The FilterOptions fields that run_filter also takes as keywords (``loop_gate`` may be the
+# detector's thresholds, which then switch the gate on).
+RUN_FILTER_OVERRIDES = (
+    "association",
+    "jacobians",
+    "anchor",
+    "buffer",
+    "max_nodes",
+    "nav_gate_streak",
+    "loop_gate",
+)
+
+
 def run_filter(
     params: FilterParams,
     belief0: Belief,
@@ -1294,13 +1307,7 @@ def run_filter(
     extra=None,
     checkpoint: int | None = None,
     throw: bool = False,
-    association: str | None = None,
-    jacobians: str | None = None,
-    anchor: str | None = None,
-    buffer: int | None = None,
-    max_nodes: int | None = None,
-    nav_gate_streak: int | None = None,
-    loop_gate: loop_closure.DetectorParams | bool | None = None,
+    **overrides,
 ) -> tuple[Belief, Any]:
     """Run the EKF-SLAM over a whole mission: ``lax.scan(partial(step, params), belief0, inputs)``.
 
@@ -1318,29 +1325,23 @@ def run_filter(
     ``options`` (:class:`FilterOptions`, the compiled program's single static argument) holds
     the association method, the ``jacobians`` (``"fej"``: the first-estimates EKF),
     ``max_nodes``, ``nav_gate_streak`` (see :func:`step`), the loop gate with its ``anchor``
-    and ``buffer`` and the ``checkpoint`` segment length; the keywords of the same names
-    replace its fields (the older way to pass them). ``options.loop_gate`` switches on the
-    detector's ``gate`` mode (see :func:`gated_step`) with the traced thresholds ``detector``
-    (default :func:`jaxslam.loop_closure.default_detector`); ``loop_gate=thresholds`` sets
-    both. Without the gate the filter fuses every association and a ``detector`` given runs
-    beside it on each step's outputs (monitor mode; its flags in ``out.loop_detected``).
+    and ``buffer`` and the ``checkpoint`` segment length; ``overrides``, keywords of the same
+    names (:data:`RUN_FILTER_OVERRIDES`), replace its fields (the older way to pass them).
+    ``options.loop_gate`` switches on the detector's ``gate`` mode (see :func:`gated_step`)
+    with the traced thresholds ``detector`` (default
+    :func:`jaxslam.loop_closure.default_detector`); ``loop_gate=thresholds`` sets both.
+    Without the gate the filter fuses every association and a ``detector`` given runs beside
+    it on each step's outputs (monitor mode; its flags in ``out.loop_detected``).
     ``observe`` (an :class:`Observe`) chooses what is kept per step (default every
     :class:`StepOutputs`), with ``extra``, per-step data of the same leading length handed
     to it.
     """
-    if isinstance(loop_gate, loop_closure.DetectorParams):
-        detector, loop_gate = loop_gate, True
-    options = _with(
-        options,
-        association=association,
-        jacobians=jacobians,
-        anchor=anchor,
-        buffer=buffer,
-        max_nodes=max_nodes,
-        nav_gate_streak=nav_gate_streak,
-        loop_gate=loop_gate,
-        checkpoint=checkpoint,
-    )
+    unknown = sorted(set(overrides) - set(RUN_FILTER_OVERRIDES))
+    if unknown:
+        raise TypeError(f"run_filter() got an unexpected keyword argument {unknown[0]!r}")
+    if isinstance(overrides.get("loop_gate"), loop_closure.DetectorParams):
+        detector, overrides["loop_gate"] = overrides["loop_gate"], True
+    options = _with(options, **overrides, checkpoint=checkpoint)
     if not isinstance(observe, Observe):
         raise TypeError(f"observe must be a jaxslam.ekf.Observe, got {type(observe).__name__}")
     _check_type("params", params, FilterParams)

@@ -352,6 +352,15 @@ def _unraisable(hook_args) -> None:
     _state["unraisablehook"](hook_args)
 
 
+def _excepthook(exc_type, exc_value, tb) -> None:
+    """An :class:`Interrupted` that C code printed and replaced (numpy's import prints the
+    error it meets, then raises an ImportError of its own): no traceback; the one line comes
+    from :func:`report_interrupted`."""
+    if issubclass(exc_type, KeyboardInterrupt) and _received:
+        return
+    _state["excepthook"](exc_type, exc_value, tb)
+
+
 def _remove_live() -> None:
     for p in list(_live):
         try:
@@ -426,6 +435,8 @@ def interrupt_handling(grace: float = GRACE_S):
         _received.clear()
         _state["unraisablehook"] = sys.unraisablehook
         sys.unraisablehook = _unraisable
+        _state["excepthook"] = sys.excepthook
+        sys.excepthook = _excepthook
         for sig in (signal.SIGINT, signal.SIGTERM):
             if signal.getsignal(sig) is not signal.SIG_IGN:
                 previous[sig] = signal.signal(sig, _handler)
@@ -436,6 +447,8 @@ def interrupt_handling(grace: float = GRACE_S):
             signal.signal(sig, h)
         if sys.unraisablehook is _unraisable:
             sys.unraisablehook = _state.pop("unraisablehook")
+        if sys.excepthook is _excepthook:
+            sys.excepthook = _state.pop("excepthook")
         signal.set_wakeup_fd(old_fd)
         os.close(w)  # the watcher reads EOF and ends
         if watcher.is_alive():
@@ -463,9 +476,11 @@ def run_interruptible(fn) -> int:
                 return stop(e)
             except ImportError as e:  # a signal inside an import that re-raises (numpy)
                 cause = _interrupt_behind(e)
-                if cause is None:
+                if cause is None and interrupted() is None:
                     raise
-                return stop(cause)
+                # numpy's C import prints the interrupt and raises a fresh ImportError: the
+                # chain is cut, but the handler saw the signal
+                return stop(cause or e)
     except KeyboardInterrupt as e:
         return stop(e)
 

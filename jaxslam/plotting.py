@@ -3,6 +3,8 @@ estimated landmarks red '+' with 95% ellipses."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import matplotlib
 
 matplotlib.use("Agg")  # files only; no display needed
@@ -22,9 +24,26 @@ def ellipse_params(cov: np.ndarray, chi2: float = CHI2_95[2]) -> tuple[float, fl
     return 2 * np.sqrt(chi2 * vals[1]), 2 * np.sqrt(chi2 * vals[0]), float(angle)
 
 
-def _draw(
-    ax, estimate_xy, landmark_xy, landmark_cov, truth_xy, true_landmarks, dr_xy, loops, tentative
-):
+class MapLayers(NamedTuple):
+    """What a mission figure draws: the estimated track (T, 2), the estimated landmarks (L, 2)
+    with their covariances (L, 2, 2), and, where known, the true track and landmarks, the
+    dead-reckoning track, the landmarks of detected loop closures and a mask of the tentative
+    landmarks (seen once so far, drawn apart without ellipses)."""
+
+    estimate_xy: np.ndarray
+    landmark_xy: np.ndarray
+    landmark_cov: np.ndarray
+    truth_xy: np.ndarray | None = None
+    true_landmarks: np.ndarray | None = None
+    dead_reckoning_xy: np.ndarray | None = None
+    loop_landmarks: np.ndarray | None = None
+    tentative: np.ndarray | None = None
+
+
+def _draw(ax, layers: MapLayers):
+    estimate_xy, landmark_xy, landmark_cov, truth_xy, true_landmarks, dr_xy, loops, tentative = (
+        layers
+    )
     if truth_xy is not None:
         ax.plot(truth_xy[:, 0], truth_xy[:, 1], "-", color="green", lw=1.5, label="true path")
     if dr_xy is not None:
@@ -64,41 +83,19 @@ def _draw(
     ax.grid(alpha=0.3)
 
 
-def mission_figure(
-    path,
-    title: str,
-    estimate_xy: np.ndarray,
-    landmark_xy: np.ndarray,
-    landmark_cov: np.ndarray,
-    truth_xy: np.ndarray | None = None,
-    true_landmarks: np.ndarray | None = None,
-    dead_reckoning_xy: np.ndarray | None = None,
-    loop_landmarks: np.ndarray | None = None,
-    zoom: float | None = None,
-    tentative: np.ndarray | None = None,
-) -> None:
+def mission_figure(path, title: str, layers: MapLayers, zoom: float | None = None) -> None:
     """The whole mission (left) and a zoom of ``zoom`` metres around the final estimate (right),
     where the 95% ellipses are visible. ``None``: 30 m, or a quarter of the mission's extent
-    when that is smaller (an indoor arena of a few metres). ``tentative`` (a mask over the
-    landmarks): those drawn apart, without ellipses, as landmarks seen once so far."""
+    when that is smaller (an indoor arena of a few metres)."""
     fig, (ax, az) = plt.subplots(
         1, 2, figsize=(14, 6.5), dpi=100, gridspec_kw={"width_ratios": [1.4, 1]}
     )
-    args = (
-        estimate_xy,
-        landmark_xy,
-        landmark_cov,
-        truth_xy,
-        true_landmarks,
-        dead_reckoning_xy,
-        loop_landmarks,
-        tentative,
-    )
-    _draw(ax, *args)
+    estimate_xy = layers.estimate_xy
+    _draw(ax, layers)
     ax.set_title(title)
     # Below the axes, so it never hides landmarks.
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, fontsize=8)
-    _draw(az, *args)
+    _draw(az, layers)
     cx, cy = estimate_xy[-1]
     if zoom is None:
         extent = np.ptp(estimate_xy, axis=0).max() if len(estimate_xy) else 0.0

@@ -177,9 +177,7 @@ def _write_figure(path: Path, run: RunResult) -> str | None:
     ok_pose = _finite_rows(pose[:, :2])
     ok_lm = _finite_rows(lm_xy) & _finite_rows(lm_cov.reshape(len(lm_cov), 4))
     try:
-        plotting.mission_figure(
-            path,
-            run.title,
+        layers = plotting.MapLayers(
             pose[ok_pose, :2] if ok_pose.any() else np.zeros((1, 2)),
             lm_xy[ok_lm],
             lm_cov[ok_lm],
@@ -189,6 +187,7 @@ def _write_figure(path: Path, run: RunResult) -> str | None:
             loop_landmarks=None if loop_xy is None else loop_xy[_finite_rows(loop_xy)],
             tentative=run.tentative[ok_lm],
         )
+        plotting.mission_figure(path, run.title, layers)
     except (ValueError, OverflowError, FloatingPointError, np.linalg.LinAlgError) as e:
         Path(path).unlink(missing_ok=True)
         return f"not drawn: {_one_line(e)}"

@@ -112,7 +112,7 @@ def _assert_same(a_tree, b_tree, rtol=1e-9, atol=1e-12):
 
 @pytest.mark.parametrize("segment", [6, 40])  # 40: rungs fill inside a segment (run again)
 def test_growing_run_equals_the_full_capacity_run(monkeypatch, segment):
-    seeds, steps, ceiling = (0, 1, 2), 120, 40
+    seeds, steps, ceiling = (0, 1, 2), 120, 24
     inputs = _batch(seeds, steps, 30)
     b0 = jax.tree.map(
         lambda *a: jnp.stack(a), *[init_belief(np.zeros(5), np.full(5, 0.1), ceiling)] * 3
@@ -124,7 +124,7 @@ def test_growing_run_equals_the_full_capacity_run(monkeypatch, segment):
     # the map fills even the ceiling in some missions: that must be reproduced as well
     assert int(np.asarray(full_final.counts.landmark_overflow).sum()) > 0
     used = capacity.slots_in_use(full_final)
-    assert used > 16  # the missions cross the rungs 4, 8 and 16
+    assert used > 16  # the missions cross the rungs 8, 12 and 16
 
     calls, real = [], runner.run_batch
     before = real._cache_size()
@@ -134,12 +134,12 @@ def test_growing_run_equals_the_full_capacity_run(monkeypatch, segment):
         return real(params, belief, inputs, options=options, mode=mode)
 
     monkeypatch.setattr(runner, "run_batch", record)
-    final, out = runner.run_segments(params, b0, inputs, options, "map", segment, first_rung=4)
+    final, out = runner.run_segments(params, b0, inputs, options, "map", segment, first_rung=8)
     _assert_same(full_out, out)
     _assert_same(full_final, final)
     rungs = sorted(set(calls))
-    assert rungs[0] == 4 and rungs[-1] >= capacity.rung_for(used, ceiling, 4)
-    assert len(rungs) >= 4
+    assert rungs[0] == 8 and rungs[-1] >= capacity.rung_for(used, ceiling, 8)
+    assert len(rungs) == 4  # 8, 12, 16, 24
     assert real._cache_size() - before == len(rungs)  # one compile per rung, none within
     if segment == 40:  # a rung filled inside a segment: that segment ran again
         assert len(calls) > steps // segment
@@ -147,8 +147,10 @@ def test_growing_run_equals_the_full_capacity_run(monkeypatch, segment):
     assert calls == sorted(calls)
 
 
-def test_growing_run_under_grad():
-    steps, ceiling = 60, 24
+def test_growing_run_under_grad(monkeypatch):
+    """Two rungs (8, then the ceiling 12): each rung's forward and reverse programs compile
+    for the segments, and the gradient through the growth equals the full-capacity one."""
+    steps, ceiling = 40, 12
     inputs = _batch((3, 4), steps, 14)
     b0 = jax.tree.map(
         lambda *a: jnp.stack(a), *[init_belief(np.zeros(5), np.full(5, 0.1), ceiling)] * 2
@@ -164,14 +166,23 @@ def test_growing_run_under_grad():
     def full(params):
         return runner.run_batch(params, b0, inputs, options, "vmap")
 
+    calls, real = [], runner.run_batch
+
+    def record(params, belief, inputs, options, mode):
+        calls.append(belief.n_max)
+        return real(params, belief, inputs, options=options, mode=mode)
+
     def grown(params):
-        return runner.run_segments(params, b0, inputs, options, "vmap", 10, first_rung=4)
+        with monkeypatch.context() as m:
+            m.setattr(runner, "run_batch", record)
+            return runner.run_segments(params, b0, inputs, options, "vmap", 10, first_rung=8)
 
     r = jnp.asarray(0.5)
     g_full = jax.grad(loss)(r, full)
     g_grown = jax.grad(loss)(r, grown)
     assert np.isfinite(float(g_full)) and abs(float(g_full)) > 0
     np.testing.assert_allclose(float(g_grown), float(g_full), rtol=1e-8)
+    assert sorted(set(calls)) == [8, 12]  # the maps outgrew the first rung
     # and the gradient is the derivative: central differences of the growing run
     h = 1e-5
     fd = (float(loss(r + h, grown)) - float(loss(r - h, grown))) / (2 * h)

@@ -92,10 +92,10 @@ def read_missions(out: Path) -> np.ndarray:
     return np.genfromtxt(out / "missions.csv", delimiter=",", names=True)
 
 
-# issue 18 item 28 (SIGTERM: exit 143; temporaries a kill leaves are removed by the next run)
-@pytest.mark.parametrize(
-    "sig", [signal.SIGKILL, signal.SIGINT, signal.SIGTERM], ids=["SIGKILL", "SIGINT", "SIGTERM"]
-)
+# issue 18 item 28 (SIGTERM: exit 143; temporaries a kill leaves are removed by the next run).
+# SIGINT takes the same handler as SIGTERM (its exit status and one line are checked at every
+# stage of start-up in test_issue18_outputs.py).
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
 def test_montecarlo_killed_and_resumed_equals_an_uninterrupted_run(
     tmp_path, env, montecarlo_uninterrupted, sig
 ):

@@ -430,6 +430,20 @@ def test_item28_an_interrupt_an_import_turned_into_an_import_error_is_one_line(c
     err = capsys.readouterr().err
     assert err.strip().startswith("jaxslam: interrupted") and "Traceback" not in err
 
+    def cut_chain_import():  # what numpy's C import does: print the error, raise a new one
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(5)
+        except KeyboardInterrupt:
+            sys.excepthook(*sys.exc_info())  # PyErr_Print
+        raise ImportError("numpy._core.multiarray failed to import")
+
+    assert outputs.run_interruptible(cut_chain_import) == 128 + signal.SIGINT
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [
+        "jaxslam: interrupted (SIGINT); nothing half-written was kept"
+    ], err
+
     def broken_import():
         raise ImportError("no module named x")
 

@@ -170,6 +170,7 @@ def test_chunk_size_respects_the_memory_budget():
 
 
 SHARDED = """
+import json
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 from jaxslam import montecarlo, sim
@@ -182,21 +183,9 @@ two = montecarlo.run_montecarlo(default_params(), "no_loop", 5, devices=2, **kw)
 for k in montecarlo.SCALARS:
     np.testing.assert_allclose(two.missions[k], one.missions[k], rtol=1e-12, err_msg=k)
 np.testing.assert_allclose(two.series.nees, one.series.nees, rtol=1e-12)
-print("sharded ok")
+print("RESULT " + json.dumps({"ate": one.missions["ate"].tolist(),
+                              "nees": one.series.nees.tolist()}))
 """
-
-
-def test_sharded_over_two_host_devices_equals_one_device():
-    env = {
-        **os.environ,
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-        "PYTHONPATH": str(ROOT),
-    }
-    proc = subprocess.run(
-        [sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=600
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "sharded ok" in proc.stdout
 
 
 def test_cli_montecarlo_writes_summary_missions_and_plots(tmp_path):
@@ -250,8 +239,21 @@ print("RESULT " + json.dumps({"ate": r.missions["ate"].tolist(),
 """
 
 
-def test_two_processes_with_jax_distributed_agree_with_one(tmp_path):
+def test_sharded_over_two_devices_and_two_processes_equal_one_device(tmp_path):
+    """One process with two host devices: the sweep sharded over both equals it on one; two
+    processes joined by jax.distributed (one device each) both see that same sweep."""
     import socket
+
+    env = {
+        **os.environ,
+        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "PYTHONPATH": str(ROOT),
+    }
+    proc = subprocess.run(
+        [sys.executable, "-c", SHARDED], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    one = json.loads(proc.stdout.split("RESULT ", 1)[1])
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -275,19 +277,9 @@ def test_two_processes_with_jax_distributed_agree_with_one(tmp_path):
         out, err = p.communicate(timeout=600)
         assert p.returncode == 0, err[-3000:]
         outs.append(json.loads(out.split("RESULT ", 1)[1]))
-    single = montecarlo.run_montecarlo(
-        default_params(),
-        "no_loop",
-        5,
-        seed=3,
-        n_max=16,
-        chunk=4,
-        sim_config=sim.SimConfig(max_duration=30.0),
-        devices=1,
-    )
     for o in outs:  # every process sees the whole sweep
-        np.testing.assert_allclose(o["ate"], single.missions["ate"], rtol=1e-12)
-        np.testing.assert_allclose(o["nees"], single.series.nees, rtol=1e-12)
+        np.testing.assert_allclose(o["ate"], one["ate"], rtol=1e-12)
+        np.testing.assert_allclose(o["nees"], one["nees"], rtol=1e-12)
 
 
 def test_gate_mode_with_nothing_old_equals_monitor_mode():

@@ -19,9 +19,7 @@ def test_batched_reference_matches_per_mission_reference(n_landmarks):
     valid = rng.random(batch["ids"].shape) > 0.3  # some returns missing, per mission
     names = ("x0", "P0", "dt", "u", "compass", "compass_count", "dvl", "dvl_count")
     # capacity beyond the ids seen: the extra slots stay empty and change nothing
-    x, P = batched_reference(
-        *[batch[k] for k in names], batch["z"], valid, batch["ids"], noise, n_landmarks + 3
-    )
+    x, P = batched_reference({**batch, "valid": valid}, noise, n_landmarks + 3)
     assert x.shape[1] == 5 + 2 * (n_landmarks + 3)
     for b, ms in enumerate(missions):
         ref = run_reference(

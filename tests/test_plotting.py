@@ -31,7 +31,7 @@ def test_tentative_landmarks_are_drawn_apart_without_ellipses():
     tentative = np.array([0, 1, 0, 0, 1, 0, 0], bool)
     path = np.cumsum(rng.normal(size=(30, 2)), axis=0)
     fig, ax = plt.subplots()
-    plotting._draw(ax, path, xy, cov, None, None, None, None, tentative)
+    plotting._draw(ax, plotting.MapLayers(path, xy, cov, tentative=tentative))
     lines = {line.get_label(): np.asarray(line.get_xydata()) for line in ax.get_lines()}
     np.testing.assert_array_equal(lines["estimated landmarks (95% ellipses)"], xy[~tentative])
     np.testing.assert_array_equal(lines["tentative (seen once)"], xy[tentative])
@@ -40,7 +40,7 @@ def test_tentative_landmarks_are_drawn_apart_without_ellipses():
                                   sorted(map(tuple, xy[~tentative])))  # fmt: skip
     plt.close(fig)
     fig, ax = plt.subplots()  # no mask: every landmark mapped
-    plotting._draw(ax, path, xy, cov, None, None, None, None, None)
+    plotting._draw(ax, plotting.MapLayers(path, xy, cov))
     assert "tentative (seen once)" not in {line.get_label() for line in ax.get_lines()}
     assert len(ax.patches) == 7
     plt.close(fig)

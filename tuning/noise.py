@@ -267,10 +267,7 @@ def _fit_round(
     free,
     floor,
     scale,
-    params,
-    inputs,
-    pose0,
-    std0,
+    args,
     n_max,
     max_steps,
     rtol,
@@ -281,13 +278,14 @@ def _fit_round(
     above its ``floor`` by ``theta = floor + softplus(u - floor)``: where the likelihood keeps
     rising as a sigma goes to zero (a reading smoother than the model says, e.g. an AHRS
     heading that is itself a filter output), the search stops there instead of running off
-    to minus infinity. Far above the floor the map is the identity."""
+    to minus infinity. Far above the floor the map is the identity. ``args``: ``(params, inputs,
+    pose0, std0)`` of :func:`_nll`."""
 
     def theta_of_u(u):
         return floor + jax.nn.softplus(u - floor)
 
     def nll_theta(theta):
-        return _nll(jnp.where(free, theta, theta0), params, inputs, pose0, std0, n_max, options)
+        return _nll(jnp.where(free, theta, theta0), *args, n_max, options)
 
     def objective(u):
         return nll_theta(theta_of_u(u))
@@ -418,7 +416,7 @@ def fit_noise(
             free = np.abs(np.asarray(grad)) > 1e-12 * (1.0 + abs(float(value)))
         scale = jnp.asarray(1.0 / max(abs(float(value)), 1.0), dtype)  # well-scaled for BFGS
         theta, final, n_steps, code = _fit_round(
-            theta, jnp.asarray(free), floor, scale, *args, n_max, max_steps, rtol, verbose, known
+            theta, jnp.asarray(free), floor, scale, args, n_max, max_steps, rtol, verbose, known
         )
         steps = int(n_steps)
         outcomes.append(bfgs_outcome(code, steps, max_steps))
