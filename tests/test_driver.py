@@ -214,3 +214,18 @@ def test_config_options():
     )  # fmt: skip
     assert config_mod.merge({}).options() == FilterOptions()
     assert cfg.options(loop_gate=True).loop_gate
+
+
+def test_misspelt_keywords_are_refused_by_name():
+    """run_filter's FilterOptions keywords and step_inputs' readings are checked: a misspelt
+    one is a TypeError naming it, before anything is traced; the right ones are accepted."""
+    _, inputs, b0 = _mission(3)
+    with pytest.raises(TypeError, match="'assocation'"):
+        F.run_filter(PARAMS, b0, inputs, assocation="icnn")
+    with pytest.raises(TypeError, match="'compas'"):
+        contracts.step_inputs(np.ones(3), np.zeros((3, 3)), compas=np.zeros(3))
+    got = contracts.step_inputs(np.ones(3), np.zeros((3, 3)), compass=np.full(3, 0.5))
+    np.testing.assert_array_equal(got.compass, np.full(3, 0.5))
+    np.testing.assert_array_equal(got.compass_count, np.ones(3, np.int32))
+    assert got.sonar.shape == (3, 0, 2) and got.fix_count.dtype == np.int32
+    assert set(F.RUN_FILTER_OVERRIDES) <= {f.name for f in dataclasses.fields(FilterOptions)}
