@@ -159,17 +159,15 @@ def _joint_update(x, P, nu, H, R, wrap_rows=()):
     return x, P
 
 
-BATCH_KEYS = ("x0", "P0", "dt", "u", "compass", "compass_count", "dvl", "dvl_count", "z", "ids")
-
-
 def batched_reference(batch: dict, noise: dict, capacity=None):
     """The tests' float64 reference model (same order: predict, nav update, joint sonar update
     of mapped landmarks, then new landmarks one by one) vectorized over a batch of missions.
 
-    ``batch``: the arrays of :data:`BATCH_KEYS` (and optionally ``valid``, default every
-    return), each with a leading batch axis B, as :func:`jaxslam.benchmark.stack` gives them;
-    ids are known landmark ids < capacity, and the state has a fixed slot per id (slot = id)
-    with an active mask, so all missions share one array of ``capacity`` slots (default: the
+    ``batch``: the arrays ``x0``, ``P0``, ``dt``, ``u``, ``compass``, ``compass_count``, ``dvl``,
+    ``dvl_count``, ``z``, ``ids`` (and optionally ``valid``, default every return), each with
+    a leading batch axis B, as :func:`jaxslam.benchmark.stack` gives them; ids are known
+    landmark ids < capacity, and the state has a fixed slot per id (slot = id) with an active
+    mask, so all missions share one array of ``capacity`` slots (default: the
     largest id + 1; pass the jaxslam run's N_max when timing against it, so both carry the same
     state size). Plain numpy float64, batched matmuls: the way a numpy user would run many
     missions at once. Returns the final means (B, 5 + 2 * capacity) and covariances.
@@ -207,7 +205,8 @@ def batched_reference(batch: dict, noise: dict, capacity=None):
 
 
 def _batch_predict(x, P, h, u, q):
-    """Eq. (2) and the covariance prediction, on every mission of the batch."""
+    """Eq. (2) and the covariance prediction, on every mission of the batch, in place (the
+    arrays are the caller's own: a copy of P would cost as much as the prediction)."""
     B = x.shape[0]
     ax, ay, w = u[:, 0], u[:, 1], u[:, 2]
     phi, vx, vy = x[:, 2], x[:, 3], x[:, 4]
@@ -217,13 +216,11 @@ def _batch_predict(x, P, h, u, q):
     F = np.broadcast_to(np.eye(5), (B, 5, 5)).copy()
     F[:, 0, 2], F[:, 0, 3], F[:, 0, 4] = -a * s - b * c, h * c, -h * s
     F[:, 1, 2], F[:, 1, 3], F[:, 1, 4] = a * c - b * s, h * s, h * c
-    x = x.copy()
     x[:, 0] += a * c - b * s
     x[:, 1] += a * s + b * c
     x[:, 2] = _wrap(phi + w * h)
     x[:, 3] += ax * h
     x[:, 4] += ay * h
-    P = P.copy()
     P[:, :5, :] = F @ P[:, :5, :]
     P[:, :, :5] = P[:, :, :5] @ np.swapaxes(F, 1, 2)
     P[:, :5, :5] += q * h[:, None, None] * np.eye(5)
