@@ -35,7 +35,7 @@ import numpy as np
 
 from jaxslam import montecarlo, sim
 from jaxslam.argtypes import count, finite_float
-from jaxslam.association import associate, gate
+from jaxslam.association import JointModel, Returns, associate, gate
 from jaxslam.ekf import FilterOptions, default_params
 
 METHODS = ("nn", "icnn", "jcbb")
@@ -150,16 +150,12 @@ def cost(repeats: int) -> list[dict]:
         a = associate(
             method,
             g,
-            z,
-            jnp.ones(m, bool),
-            jnp.full(m, -1),
+            Returns(z, jnp.ones(m, bool), jnp.full(m, -1)),
             active,
             jnp.full(active.shape[0], -1),
             params.gate_prob,
             params.new_landmark_prob,
-            cov=cov,
-            r_range=noise.r_range,
-            r_bearing=noise.r_bearing,
+            joint=JointModel(cov, noise.r_range, noise.r_bearing),
         )
         return a.slot, a.nodes
 

@@ -346,28 +346,43 @@ def _known(gating: Gating, usable, ids, active, labels) -> tuple[Array, Array, A
     return jnp.where(fuse, slot, -1), kind, jnp.where(fuse, d2, jnp.inf)
 
 
+class Returns(NamedTuple):
+    """One step's sonar returns as association sees them (M return slots)."""
+
+    z: Float[ArrayLike, "M 2"]  # (range, bearing)
+    valid: Bool[ArrayLike, " M"]  # a return in this slot
+    ids: Int[ArrayLike, " M"]  # true landmark ids, for ``"known"`` association (else -1)
+
+
+class JointModel(NamedTuple):
+    """What JCBB needs beyond the pairwise gating: the belief's covariance and the sonar
+    noise, for the joint innovation covariance of a hypothesis."""
+
+    cov: Float[ArrayLike, "n n"]
+    r_range: Float[ArrayLike, ""]
+    r_bearing: Float[ArrayLike, ""]
+
+
 def associate(
     method: str,
     gating: Gating,
-    z: Float[ArrayLike, "M 2"],
-    valid: Bool[ArrayLike, " M"],
-    ids: Int[ArrayLike, " M"],
+    returns: Returns,
     active: Bool[ArrayLike, " N"],
     labels: Int[ArrayLike, " N"],
     gate_prob: Float[ArrayLike, ""],
     new_landmark_prob: Float[ArrayLike, ""],
     *,
-    cov: Float[ArrayLike, "n n"] | None = None,
-    r_range: Float[ArrayLike, ""] | None = None,
-    r_bearing: Float[ArrayLike, ""] | None = None,
+    joint: JointModel | None = None,
     max_nodes: Int[ArrayLike, ""] | int = 1000,
     max_candidates: int = MAX_CANDIDATES,
 ) -> Association:
     """Pair the returns of one step with landmark slots; see the module docstring.
 
-    ``cov``, ``r_range`` and ``r_bearing`` are needed by ``"jcbb"`` only (joint innovation
-    covariances); ``max_nodes`` may be traced, ``max_candidates`` is static.
+    ``active`` and ``labels`` are the map's slots (in use; their true ids for ``"known"``).
+    ``joint`` is needed by ``"jcbb"`` only (joint innovation covariances); ``max_nodes`` may be
+    traced, ``max_candidates`` is static.
     """
+    z, valid, ids = returns
     finite = jnp.all(jnp.isfinite(z), axis=1) & (z[:, 0] > 0)
     usable = valid & finite
     nodes = jnp.zeros((), jnp.int32)
@@ -380,8 +395,9 @@ def associate(
         elif method == "icnn":
             paired = _icnn(gating, usable, gate_prob)
         else:
-            if cov is None or r_range is None or r_bearing is None:
-                raise ValueError("association 'jcbb' needs cov, r_range and r_bearing")
+            if joint is None:
+                raise ValueError("association 'jcbb' needs joint (a JointModel)")
+            cov, r_range, r_bearing = joint
             paired, nodes, truncated = _jcbb(
                 gating, cov, usable, gate_prob, r_range, r_bearing, max_nodes, max_candidates
             )

@@ -36,7 +36,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxslam import loop_closure, models, small_linalg
-from jaxslam.association import associate, chi2_2dof, gate
+from jaxslam.association import JointModel, Returns, associate, chi2_2dof, gate
 from jaxslam.contracts import JACOBIANS as JACOBIANS
 from jaxslam.contracts import (
     RESULT_MEANINGS,
@@ -837,16 +837,12 @@ def _step(params, belief, inputs, options: FilterOptions, loop):
     assoc = associate(
         options.association,
         gating,
-        z,
-        inputs.sonar_valid,
-        inputs.sonar_id,
+        Returns(z, inputs.sonar_valid, inputs.sonar_id),
         belief.active,
         belief.label,
         params.gate_prob,
         params.new_landmark_prob,
-        cov=belief.cov,
-        r_range=noise.r_range,
-        r_bearing=noise.r_bearing,
+        joint=JointModel(belief.cov, noise.r_range, noise.r_bearing),
         max_nodes=options.max_nodes,
     )
     loop_detected = jnp.zeros((), bool)

@@ -185,21 +185,11 @@ def _scored_run(params, belief0, inputs, true_pose, options, detector=None, prog
     )
 
 
-def _one_mission(
-    packed,
-    key,
-    scenario,
-    sim_config,
-    n_max,
-    options,
-    initial_std,
-    compass=True,
-    initial_error=False,
-    progress_every=0,
-):
+def _one_mission(packed, key, program: ChunkProgram, initial_std):
     # detector: thresholds of gate mode (options.loop_gate) or of the detector run beside the
     # filter in monitor mode (scored per mission), or None
     params, detector = packed
+    scenario, sim_config, n_max, options, _, _, compass, initial_error, progress_every = program
     mission = sim.simulate(key, scenario, sim_config)
     inputs = mission.inputs
     if not compass:
@@ -301,64 +291,37 @@ def _bias_scores(final, mission, model) -> dict:
     return out
 
 
-@partial(
-    jax.jit,
-    static_argnames=(
-        "scenario",
-        "sim_config",
-        "n_max",
-        "options",
-        "mode",
-        "mesh",
-        "compass",
-        "initial_error",
-        "progress_every",
-    ),
-)
-def run_chunk(
-    params,
-    indices,
-    n_real,
-    seed,
-    initial_std,
-    *,
-    scenario,
-    sim_config,
-    n_max,
-    options,
-    mode,
-    mesh,
-    compass=True,
-    initial_error=False,
-    progress_every=0,
-):
+class ChunkProgram(NamedTuple):
+    """The static settings of :func:`run_chunk`: one compiled program for each."""
+
+    scenario: str
+    sim_config: sim.SimConfig
+    n_max: int
+    options: ekf.FilterOptions
+    mode: str  # "vmap" or "map" within a device, see :mod:`jaxslam.batching`
+    mesh: Mesh
+    compass: bool = True
+    initial_error: bool = False
+    progress_every: int = 0  # a progress callback every this many steps (0: none)
+
+
+@partial(jax.jit, static_argnames=("program",))
+def run_chunk(params, indices, n_real, seed, initial_std, program: ChunkProgram):
     """Score the missions ``indices`` (mission i uses ``fold_in(key(seed), i)``); returns
     (per-mission scalars, Series summed over the missions with index below ``n_real``; the
     others are padding; per-mission, per-step loop detections). ``params`` packs the
     :class:`jaxslam.ekf.FilterParams` and the detector thresholds (or None); ``options``: the
     filter's :class:`jaxslam.ekf.FilterOptions`.
 
-    The mission axis is split over ``mesh`` with ``shard_map``; each device maps its share
-    (``mode``: ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) and the sums are
-    reduced across devices with ``psum``.
+    The mission axis is split over ``program.mesh`` with ``shard_map``; each device maps its
+    share (``program.mode``) and the sums are reduced across devices with ``psum``.
     """
 
     def local(params, indices, n_real, seed, initial_std):
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(indices)
         weights = indices < n_real
-        one = partial(
-            _one_mission,
-            params,
-            scenario=scenario,
-            sim_config=sim_config,
-            n_max=n_max,
-            options=options,
-            initial_std=initial_std,
-            compass=compass,
-            initial_error=initial_error,
-            progress_every=progress_every,
-        )
-        scalars, series, detected = batching.over_missions(one, mode)(keys)
+        one = partial(_one_mission, params, program=program, initial_std=initial_std)
+        scalars, series, detected = batching.over_missions(one, program.mode)(keys)
         w = weights.astype(series[0].dtype)
         sums = [jax.lax.psum(jnp.einsum("b,bt->t", w, s), "missions") for s in series]
         count = jnp.full_like(sums[0], jax.lax.psum(jnp.sum(w), "missions"))
@@ -367,7 +330,7 @@ def run_chunk(
     spec = PartitionSpec("missions")
     return jax.shard_map(
         local,
-        mesh=mesh,
+        mesh=program.mesh,
         in_specs=(PartitionSpec(), spec, PartitionSpec(), PartitionSpec(), PartitionSpec()),
         out_specs=(spec, PartitionSpec(), spec),
         check_vma=False,  # the filter's skip branches return unreplicated constants
@@ -416,31 +379,64 @@ def mission_mesh(devices: int | None = None) -> Mesh:
 MAP_MARGIN = 1.25  # the first chunk's capacity: this many times the scenario's landmarks
 
 
+class Study(NamedTuple):
+    """What a Monte-Carlo study simulates, filters and scores: with the params, the scenario
+    and the number of missions, everything its results depend on (see
+    :func:`run_montecarlo`)."""
+
+    seed: int = 0
+    sim_config: sim.SimConfig | None = None  # None: sim.SimConfig()
+    n_max: int = 128  # the landmark capacity's ceiling
+    options: ekf.FilterOptions | None = None  # None: ekf.FilterOptions()
+    initial_std: tuple[float, ...] | jax.Array = _INITIAL_STD
+    compass: bool = True
+    initial_error: bool = False
+    detector: loop_closure.DetectorParams | None = None  # None: the default detector
+    score_loops: bool = True
+    tol: float = 15.0  # [s] loop detection scoring tolerance
+
+
+class Execution(NamedTuple):
+    """How a Monte-Carlo study runs: none of it changes the results (see
+    :func:`run_montecarlo`)."""
+
+    memory_gb: float = 2.0
+    chunk: int | None = None  # missions per chunk (None: as many as memory_gb holds)
+    devices: int | None = 1  # None: all
+    batch: str = "auto"  # "vmap", "map" or "auto", see jaxslam.batching
+    grow: bool = True
+    checkpoint: str | Path | None = None
+    progress: Callable[[int, int, float], None] | None = None
+    progress_seconds: float = 2.0
+
+
+def _study_settings(study, execution, settings) -> tuple[Study, Execution]:
+    """``study`` and ``execution`` (defaults for None) with the keyword ``settings`` (fields of
+    either) put in; a keyword that is neither is a TypeError naming it."""
+    study = Study() if study is None else study
+    execution = Execution() if execution is None else execution
+    unknown = sorted(set(settings) - set(Study._fields) - set(Execution._fields))
+    if unknown:
+        known = ", ".join(Study._fields + Execution._fields)
+        raise TypeError(f"run_montecarlo got unknown keyword {unknown[0]!r}; known: {known}")
+    study = study._replace(**{k: v for k, v in settings.items() if k in Study._fields})
+    execution = execution._replace(**{k: v for k, v in settings.items() if k in Execution._fields})
+    return study, execution
+
+
 def run_montecarlo(
     params: ekf.FilterParams,
     scenario: str,
     missions: int,
-    *,
-    seed: int = 0,
-    sim_config: sim.SimConfig | None = None,
-    n_max: int = 128,
-    options: ekf.FilterOptions | None = None,
-    initial_std=_INITIAL_STD,
-    memory_gb: float = 2.0,
-    chunk: int | None = None,
-    devices: int | None = 1,
-    batch: str = "auto",
-    progress: Callable[[int, int, float], None] | None = None,
-    compass: bool = True,
-    initial_error: bool = False,
-    checkpoint: str | Path | None = None,
-    detector: loop_closure.DetectorParams | None = None,
-    score_loops: bool = True,
-    tol: float = 15.0,
-    progress_seconds: float = 2.0,
-    grow: bool = True,
+    study: Study | None = None,
+    execution: Execution | None = None,
+    **settings,
 ) -> MonteCarloResult:
     """Simulate, filter and score ``missions`` missions of ``scenario``.
+
+    The settings are the fields of ``study`` (:class:`Study`: what is simulated and scored)
+    and of ``execution`` (:class:`Execution`: how it runs), or keywords of the same names
+    that replace them (``run_montecarlo(params, "one_loop", 100, seed=3, chunk=20)``).
 
     ``options``: the filter's :class:`jaxslam.ekf.FilterOptions` (association, Jacobians,
     ``max_nodes``, ``nav_gate_streak``, loop gate, anchor, buffer; default
@@ -478,6 +474,10 @@ def run_montecarlo(
     chunk size or the device count. ``devices`` shards each chunk's mission axis over a mesh
     of that many devices (``None``: all); ``batch`` chooses vmap or lax.map within a device.
     """
+    study, execution = _study_settings(study, execution, settings)
+    seed, sim_config, n_max, options, initial_std, compass, initial_error = study[:7]
+    detector, score_loops, tol = study[7:]
+    memory_gb, chunk, devices, batch, grow, checkpoint, progress, progress_seconds = execution
     sim_config = sim.SimConfig() if sim_config is None else sim_config
     mesh = mission_mesh(devices)
     d = mesh.devices.size
@@ -493,16 +493,16 @@ def run_montecarlo(
     steps = sim.path_of(scenario, sim_config).control.shape[0]
     inside = progress is not None and chunk * steps >= PROGRESS_MIN_STEPS
     every = max(1, -(-steps // PROGRESS_TICKS)) if inside else 0
-    kwargs = dict(
-        scenario=scenario,
-        sim_config=sim_config,
-        n_max=n_max,
-        options=options,
-        mode=batching.resolve(batch, n_max),
-        mesh=mesh,
-        compass=compass,
-        initial_error=initial_error,
-        progress_every=every,
+    program = ChunkProgram(
+        scenario,
+        sim_config,
+        n_max,
+        options,
+        batching.resolve(batch, n_max),
+        mesh,
+        compass,
+        initial_error,
+        every,
     )
     std = jnp.asarray(initial_std, dtype)
     thresholds = None
@@ -516,7 +516,7 @@ def run_montecarlo(
     start = time.perf_counter()
     compile_s = 0.0
     done = 0
-    static = _static_settings(kwargs, options, initial_error, score_loops, tol)
+    static = _static_settings(program, score_loops, tol)
     fingerprint = _fingerprint((params, gate, monitor), std, missions, seed, chunk, static)
     local = len(mesh.local_devices)
     if checkpoint is not None and Path(checkpoint).exists():
@@ -528,8 +528,8 @@ def run_montecarlo(
     expected = math.ceil(MAP_MARGIN * sim.n_landmarks(scenario, sim_config))
     cap = capacity.rung_for(expected, n_max) if grow else n_max
 
-    def at(cap):  # the chunk's settings at capacity cap
-        return {**kwargs, "n_max": cap, "mode": batching.resolve(batch, cap)}
+    def at(cap):  # the chunk's program at capacity cap
+        return program._replace(n_max=cap, mode=batching.resolve(batch, cap))
 
     while done < missions:
         n = min(chunk, missions - done)
@@ -540,10 +540,10 @@ def run_montecarlo(
         args = ((params, thresholds), idx, np.int32(done + n), np.int32(seed), std)
         if first:
             t0 = time.perf_counter()
-            run_chunk.lower(*args, **at(cap)).compile()
+            run_chunk.lower(*args, program=at(cap)).compile()
             compile_s = time.perf_counter() - t0
             first = False
-        scans = padded * local // d if at(cap)["mode"] == "map" else local
+        scans = padded * local // d if at(cap).mode == "map" else local
         listener = None
         if every:
             expected = scans * -(-steps // every)
@@ -587,9 +587,9 @@ _TICK: dict = {"count": 0, "listener": None}
 def _chunk_at_rung(args, n, cap, ceiling, at):
     """One chunk at capacity ``cap``; while one of its ``n`` missions filled its map below the
     ``ceiling``, again at the next rung. Returns (the rung it ran at, its results); ``at(cap)``
-    gives :func:`run_chunk`'s settings at a capacity."""
+    gives :func:`run_chunk`'s program at a capacity."""
     while True:
-        result = run_chunk(*args, **at(cap))
+        result = run_chunk(*args, program=at(cap))
         jax.block_until_ready(result[1])
         if cap >= ceiling or not np.any(_gather(result[0])["landmark_overflow"][:n] > 0):
             return cap, result
@@ -643,10 +643,12 @@ def _chunk_listener(progress, done, n, missions, expected, start, every_s=2.0):
     return listener
 
 
-def _static_settings(kwargs, options, initial_error, score_loops, tol) -> dict:
+def _static_settings(program: ChunkProgram, score_loops, tol) -> dict:
     """The static settings of a run that its checkpoint's fingerprint covers."""
     # the settings as named before FilterOptions, so that older checkpoints still resume
-    static = {k: kwargs[k] for k in ("scenario", "sim_config", "n_max", "mode", "compass")}
+    options, initial_error = program.options, program.initial_error
+    static = {k: getattr(program, k) for k in ("scenario", "sim_config", "n_max", "mode")}
+    static["compass"] = program.compass
     static.update({k: getattr(options, k) for k in ("association", "anchor", "jacobians")})
     static.update({k: getattr(options, k) for k in ("max_nodes", "nav_gate_streak", "buffer")})
     static.update(initial_error=initial_error, score_loops=score_loops, tol=float(tol))

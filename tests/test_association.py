@@ -14,6 +14,8 @@ import pytest
 
 from jaxslam.association import (
     Assoc,
+    JointModel,
+    Returns,
     associate,
     chi2_2dof,
     chi2_even_quantiles,
@@ -42,16 +44,12 @@ def _associate_batch(method, batch, max_nodes, max_candidates):
         return associate(
             method,
             g,
-            z,
-            valid,
-            jnp.full(m, -1),
+            Returns(z, valid, jnp.full(m, -1)),
             active,
             jnp.full(n, -1),
             gate_prob,
             jnp.asarray(NEW_PROB),
-            cov=cov,
-            r_range=r_range,
-            r_bearing=r_bearing,
+            joint=JointModel(cov, r_range, r_bearing),
             max_nodes=max_nodes,
             max_candidates=max_candidates,
         ), g.d2
@@ -161,6 +159,22 @@ def test_icnn_and_nn_exclusion():
 
     assert not any(dup(icnn.slot))
     assert any(dup(nn.slot))
+
+
+def test_jcbb_without_its_joint_model_and_an_unknown_method_are_refused():
+    """JCBB needs the belief's covariance and the sonar noise; without them, or with a method
+    that does not exist, associate raises (at trace time) instead of guessing."""
+    _, batch = _problems(1, 1, 3, 4, 0.0, False)
+    b = {k: jnp.asarray(v[0]) for k, v in batch.items()}
+    g = gate(b["mean"], b["cov"], b["active"], b["z"], b["r_range"], b["r_bearing"])
+    returns = Returns(b["z"], b["valid"], jnp.full(3, -1))
+    labels = jnp.full(4, -1)
+    with pytest.raises(ValueError, match="needs joint"):
+        associate("jcbb", g, returns, b["active"], labels, b["gate_prob"], NEW_PROB)
+    with pytest.raises(ValueError, match="unknown association method 'jcb'"):
+        associate("jcb", g, returns, b["active"], labels, b["gate_prob"], NEW_PROB)
+    ok = associate("icnn", g, returns, b["active"], labels, b["gate_prob"], NEW_PROB)
+    assert ok.slot.shape == (3,)
 
 
 @pytest.mark.parametrize("prob", [0.5, 0.9, 0.99, 0.999, 0.9999])

@@ -72,7 +72,7 @@ def test_capacity_growth_gives_the_full_capacity_results(result, monkeypatch):
         lower = staticmethod(real.lower)
 
         def __call__(self, *args, **kw):
-            seen.append(kw["n_max"])
+            seen.append(kw["program"].n_max)
             return real(*args, **kw)
 
     monkeypatch.setattr(montecarlo, "run_chunk", Recorder())
@@ -84,6 +84,19 @@ def test_capacity_growth_gives_the_full_capacity_results(result, monkeypatch):
         np.testing.assert_allclose(grown.missions[k], v, rtol=1e-9, atol=1e-12, err_msg=k)
     for name, a, b in zip(result.series._fields, result.series, grown.series, strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12, err_msg=name)
+
+
+def test_study_and_execution_objects_equal_the_keywords_and_misspelt_ones_are_refused(result):
+    """Settings passed as Study / Execution run the same study as the same keywords (the same
+    compiled chunk), and a keyword that is neither is a TypeError naming it."""
+    study = montecarlo.Study(seed=5, sim_config=CFG, n_max=N_MAX, initial_std=STD)
+    res = montecarlo.run_montecarlo(
+        default_params(), "one_loop", 3, study, montecarlo.Execution(chunk=2)
+    )
+    for k, v in result.missions.items():
+        np.testing.assert_array_equal(res.missions[k], v, err_msg=k)
+    with pytest.raises(TypeError, match="'chunks'"):
+        montecarlo.run_montecarlo(default_params(), "one_loop", 3, study, chunks=2)
 
 
 def test_per_mission_scores_match_an_independent_recomputation(result):
