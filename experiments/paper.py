@@ -32,8 +32,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import shutil
 import sys
+import threading
 import time
 import warnings
 from functools import partial
@@ -113,9 +115,13 @@ def bias_figure(seed: int, out: Path, name: str = "fig_bias_three_loops") -> dic
     runs = {}
     for model, options in (("paper", ()), ("bias", ("--config", cfg))):
         run = out / "work" / f"{name}_{model}_run"
-        if run.exists():
-            shutil.rmtree(run)
-        jaxslam("run", log, "--out", run, *options)
+        fig5_run = out / "work" / "fig5_three_loops_run"
+        if model == "paper" and _finished_run(fig5_run):
+            run = fig5_run  # Fig. 5 filtered this log with the defaults already
+        else:
+            if run.exists():
+                shutil.rmtree(run)
+            jaxslam("run", log, "--out", run, *options)
         (folder,) = [p for p in run.iterdir() if p.is_dir()]
         runs[model] = {
             "tum": np.loadtxt(folder / "trajectory.tum", ndmin=2),
@@ -134,6 +140,12 @@ def bias_figure(seed: int, out: Path, name: str = "fig_bias_three_loops") -> dic
         "dr_ate": runs["paper"]["report"]["dead_reckoning"]["ate_rmse"],
         "biases": runs["bias"]["report"].get("biases"),
     }
+
+
+def _finished_run(run: Path) -> bool:
+    """Whether ``run`` holds one finished ``jaxslam run`` (its report written)."""
+    folders = [p for p in run.iterdir() if p.is_dir()] if run.is_dir() else []
+    return len(folders) == 1 and (folders[0] / "report.json").is_file()
 
 
 def _bias_figure(runs: dict, truth: dict, path: Path) -> None:
@@ -650,6 +662,13 @@ def _parser():
     ap.add_argument("--size", choices=tuple(SIZES), default="demo", help="how many missions")
     ap.add_argument("--missions", type=count(1), default=None, help="override the size's count")
     ap.add_argument("--out", default=None, help="default: experiments/results/paper")
+    ap.add_argument(
+        "--jobs",
+        type=count(1),
+        default=min(2, os.cpu_count() or 1),
+        help="steps run side by side: the single missions beside the Monte-Carlo runs "
+        "(default: 2 where there are two cores; JAX compiles and runs release the GIL)",
+    )
     common.add_seed(ap)
     ap.add_argument(
         "--readme",
@@ -716,6 +735,32 @@ def _load_progress(saved: Path, job: dict) -> dict | None:
     return earlier
 
 
+def side_by_side(background, foreground) -> None:
+    """``background()`` in a thread beside ``foreground()`` here. An error of either is raised
+    once both have finished (the steps each finished are saved), the foreground's first. The
+    thread is a daemon: an interrupt here ends the process without waiting for it."""
+    errors: list[BaseException] = []
+
+    def guarded():
+        try:
+            background()
+        except BaseException as e:  # raised again below, in the main thread
+            errors.append(e)
+
+    thread = threading.Thread(target=guarded, name="paper-lane", daemon=True)
+    thread.start()
+    try:
+        foreground()
+    except KeyboardInterrupt:
+        raise
+    except BaseException:
+        thread.join()
+        raise
+    thread.join()
+    if errors:
+        raise errors[0]
+
+
 def _mc_key(scenario: str, realistic: bool) -> str:
     return f"monte_carlo{'_realistic' if realistic else ''}/{scenario}"
 
@@ -754,8 +799,9 @@ def main(argv=None) -> None:
         bar = common.progress("paper", key, missions)
 
         def keep(state):
-            progress["partial"][key] = state
-            save()
+            with lock:
+                progress["partial"][key] = state
+                save()
             bar.update(state["next"])
 
         state = progress["partial"].get(key)
@@ -765,17 +811,29 @@ def main(argv=None) -> None:
             seed = args.seed + 1000
             return monte_carlo(scenario, missions, realistic, seed, state=state, save=keep)
 
-    steps = list(single_steps(out, args.seed).items())
-    steps += [(_mc_key(sc, False), partial(mc, sc)) for sc in size["scenarios"]]
-    steps += [(_mc_key(sc, True), partial(mc, sc, True)) for sc in size["realistic"]]
-    for key, fn in steps:
-        if key in progress["done"]:
-            continue
-        t = time.perf_counter()
-        progress["done"][key] = fn()
-        progress["partial"].pop(key, None)
-        save()
-        print(f"[paper] {key}: {time.perf_counter() - t:.0f} s", flush=True)
+    lock = threading.Lock()
+
+    def run_lane(lane) -> None:
+        for key, fn in lane:
+            if key in progress["done"]:
+                continue
+            t = time.perf_counter()
+            result = fn()
+            with lock:
+                progress["done"][key] = result
+                progress["partial"].pop(key, None)
+                save()
+            print(f"[paper] {key}: {time.perf_counter() - t:.0f} s", flush=True)
+
+    singles = list(single_steps(out, args.seed).items())
+    mcs = [(_mc_key(sc, False), partial(mc, sc)) for sc in size["scenarios"]]
+    mcs += [(_mc_key(sc, True), partial(mc, sc, True)) for sc in size["realistic"]]
+    if args.jobs > 1:
+        # two lanes: the single missions in a thread, the Monte-Carlo runs here (where a
+        # Ctrl-C lands); each step's result is saved when it ends
+        side_by_side(partial(run_lane, singles), partial(run_lane, mcs))
+    else:
+        run_lane(singles + mcs)
     done = progress["done"]
     res: dict = {"size": args.size, "missions": missions}
     res.update({k: v for k, v in done.items() if not k.startswith("monte_carlo")})

@@ -27,14 +27,18 @@ def run_batch(params, belief0, inputs, options: FilterOptions, mode: str):
 
 # Steps per segment of the time axis: the filter runs segment by segment (one compiled
 # function, the belief carried across) so that progress can be reported between segments.
-# About SEGMENTS segments per run, at least MIN_SEGMENT steps each.
-SEGMENTS = 100
+# At least SEGMENTS segments per run (at most twice as many), at least MIN_SEGMENT steps each;
+# a power of two, so that logs of different lengths share one compiled segment.
+SEGMENTS = 50
 MIN_SEGMENT = 64
 
 
 def segment_length(steps: int) -> int:
-    """Steps per segment of :func:`run_segments` (a progress report per segment)."""
-    return max(MIN_SEGMENT, -(-steps // SEGMENTS))
+    """Steps per segment of :func:`run_segments` (a progress report per segment): the smallest
+    power of two of at least :data:`MIN_SEGMENT` steps that cuts ``steps`` into at most
+    ``2 * SEGMENTS`` segments."""
+    need = max(MIN_SEGMENT, -(-steps // (2 * SEGMENTS)))
+    return 1 << (need - 1).bit_length()
 
 
 def run_segments(

@@ -16,6 +16,23 @@ from tests.test_hostile import tiny_log
 SMALL = {"filter": {"n_max": 32, "m_max": 2}}
 
 
+def test_segment_length_is_a_power_of_two_giving_50_to_100_segments():
+    """Logs of different lengths share one compiled segment: a power of two, at least
+    MIN_SEGMENT steps, and a long log cut into 50-100 segments (a progress report each)."""
+    from jaxslam import runner
+
+    for steps in (1, 63, 600, 6400, 6401, 6937, 8070, 16408, 60_000, 10**6 + 1):
+        seg = runner.segment_length(steps)
+        assert seg >= runner.MIN_SEGMENT and seg & (seg - 1) == 0, (steps, seg)
+        pieces = -(-steps // seg)
+        if seg > runner.MIN_SEGMENT:
+            assert 50 <= pieces <= 100, (steps, seg, pieces)
+            assert -(-steps // (seg // 2)) > 100
+        else:
+            assert pieces <= 100
+    assert runner.segment_length(6937) == runner.segment_length(8070)  # Figs. 2 and 3
+
+
 @pytest.fixture(scope="module")
 def log_dir(tmp_path_factory):
     path = tmp_path_factory.mktemp("i18") / "short"

@@ -151,3 +151,41 @@ def test_readme_without_results_is_a_one_line_error(tmp_path):
     assert str(err.value) == f"paper: {tmp_path / 'paper.json'}: no results to write " + (
         "(run the same without --readme)"
     )
+
+
+def test_two_lanes_run_side_by_side_and_an_error_of_either_is_raised_after_both():
+    """``make demo``'s two lanes: the background lane runs while the foreground one does (it
+    waits for an event only the foreground sets); an error of either comes out after both
+    have finished their work."""
+    import threading
+
+    import pytest
+
+    paper = _paper()
+    started, seen, done = threading.Event(), [], []
+
+    def background():
+        seen.append(started.wait(timeout=10))
+        raise RuntimeError("lane failed")
+
+    def foreground():
+        started.set()
+        done.append(True)
+
+    with pytest.raises(RuntimeError, match="lane failed"):
+        paper.side_by_side(background, foreground)
+    assert seen == [True] and done == [True]
+
+    def failing_foreground():
+        raise ValueError("foreground failed")
+
+    finished = []
+
+    def slow_background():
+        started.clear()
+        started.wait(timeout=0.5)  # still running when the foreground fails
+        finished.append(1)
+
+    with pytest.raises(ValueError, match="foreground failed"):
+        paper.side_by_side(slow_background, failing_foreground)
+    assert finished == [1]  # the background's step was waited for, not abandoned
