@@ -61,7 +61,7 @@ def run_segments(
     With ``grow`` (the default) the landmark capacity follows the map: the batch runs at the
     smallest rung of :func:`jaxslam.capacity.ladder` (up to ``belief0.n_max``, the ceiling)
     that holds it; a segment in which a map filled its rung is run again from its start at
-    the next rung (a segment is about 1 % of a run, so a rerun costs less than growing
+    the next rung (a segment is 1-2 % of a run, so a rerun costs less than growing
     early would). The result equals the run at full capacity (a padded belief filters
     exactly as the smaller one), the final belief is returned at ``belief0.n_max`` slots, and
     each rung compiles once.
