@@ -185,21 +185,21 @@ def _scored_run(params, belief0, inputs, true_pose, options, detector=None, prog
     )
 
 
-def _one_mission(packed, key, program: ChunkProgram, initial_std):
+def _one_mission(packed, key, program: ChunkProgram, start):
     # detector: thresholds of gate mode (options.loop_gate) or of the detector run beside the
     # filter in monitor mode (scored per mission), or None
     params, detector = packed
-    scenario, sim_config, n_max, options, _, _, compass, initial_error, progress_every = program
+    # traced, so that one program serves with and without them
+    initial_std, compass, initial_error = start
+    scenario, sim_config, n_max, options, _, _, progress_every = program
     mission = sim.simulate(key, scenario, sim_config)
     inputs = mission.inputs
-    if not compass:
-        inputs = inputs._replace(compass_count=jnp.zeros_like(inputs.compass_count))
+    inputs = inputs._replace(compass_count=jnp.where(compass, inputs.compass_count, 0))
     dtype = mission.true_pose.dtype
     std = jnp.asarray(initial_std, dtype)
-    pose0 = mission.initial_pose
-    if initial_error:  # the filter starts from a draw of N(truth, diag(std^2))
-        noise = jax.random.normal(jax.random.fold_in(key, 0x1E), (5,), dtype)
-        pose0 = pose0 + std * noise
+    # with initial_error the filter starts from a draw of N(truth, diag(std^2))
+    noise = jax.random.normal(jax.random.fold_in(key, 0x1E), (5,), dtype)
+    pose0 = jnp.where(initial_error, mission.initial_pose + std * noise, mission.initial_pose)
     model = dict(model=options.model, noise=params.noise)
     belief0 = ekf.init_belief(pose0, std, n_max, dtype, **model)
     final, ys = _scored_run(
@@ -300,27 +300,26 @@ class ChunkProgram(NamedTuple):
     options: ekf.FilterOptions
     mode: str  # "vmap" or "map" within a device, see :mod:`jaxslam.batching`
     mesh: Mesh
-    compass: bool = True
-    initial_error: bool = False
     progress_every: int = 0  # a progress callback every this many steps (0: none)
 
 
 @partial(jax.jit, static_argnames=("program",))
-def run_chunk(params, indices, n_real, seed, initial_std, program: ChunkProgram):
+def run_chunk(params, indices, n_real, seed, start, program: ChunkProgram):
     """Score the missions ``indices`` (mission i uses ``fold_in(key(seed), i)``); returns
     (per-mission scalars, Series summed over the missions with index below ``n_real``; the
     others are padding; per-mission, per-step loop detections). ``params`` packs the
-    :class:`jaxslam.ekf.FilterParams` and the detector thresholds (or None); ``options``: the
-    filter's :class:`jaxslam.ekf.FilterOptions`.
+    :class:`jaxslam.ekf.FilterParams` and the detector thresholds (or None); ``start`` is
+    ``(initial_std, compass, initial_error)`` (traced: one program serves either setting);
+    ``program.options``: the filter's :class:`jaxslam.ekf.FilterOptions`.
 
     The mission axis is split over ``program.mesh`` with ``shard_map``; each device maps its
     share (``program.mode``) and the sums are reduced across devices with ``psum``.
     """
 
-    def local(params, indices, n_real, seed, initial_std):
+    def local(params, indices, n_real, seed, start):
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(seed), i))(indices)
         weights = indices < n_real
-        one = partial(_one_mission, params, program=program, initial_std=initial_std)
+        one = partial(_one_mission, params, program=program, start=start)
         scalars, series, detected = batching.over_missions(one, program.mode)(keys)
         w = weights.astype(series[0].dtype)
         sums = [jax.lax.psum(jnp.einsum("b,bt->t", w, s), "missions") for s in series]
@@ -334,7 +333,7 @@ def run_chunk(params, indices, n_real, seed, initial_std, program: ChunkProgram)
         in_specs=(PartitionSpec(), spec, PartitionSpec(), PartitionSpec(), PartitionSpec()),
         out_specs=(spec, PartitionSpec(), spec),
         check_vma=False,  # the filter's skip branches return unreplicated constants
-    )(params, indices, n_real, seed, initial_std)
+    )(params, indices, n_real, seed, start)
 
 
 def bytes_per_mission(scenario: str, config: sim.SimConfig, n_max: int, itemsize: int) -> int:
@@ -500,8 +499,6 @@ def run_montecarlo(
         options,
         batching.resolve(batch, n_max),
         mesh,
-        compass,
-        initial_error,
         every,
     )
     std = jnp.asarray(initial_std, dtype)
@@ -516,7 +513,7 @@ def run_montecarlo(
     start = time.perf_counter()
     compile_s = 0.0
     done = 0
-    static = _static_settings(program, score_loops, tol)
+    static = _static_settings(program, compass, initial_error, score_loops, tol)
     fingerprint = _fingerprint((params, gate, monitor), std, missions, seed, chunk, static)
     local = len(mesh.local_devices)
     if checkpoint is not None and Path(checkpoint).exists():
@@ -537,7 +534,8 @@ def run_montecarlo(
         host_idx = np.arange(done, done + padded, dtype=np.int32)
         # Each process fills only its own devices' shards (works across hosts too).
         idx = jax.make_array_from_callback((padded,), sharding, host_idx.__getitem__)
-        args = ((params, thresholds), idx, np.int32(done + n), np.int32(seed), std)
+        start_of = (std, np.bool_(compass), np.bool_(initial_error))
+        args = ((params, thresholds), idx, np.int32(done + n), np.int32(seed), start_of)
         if first:
             t0 = time.perf_counter()
             run_chunk.lower(*args, program=at(cap)).compile()
@@ -643,12 +641,12 @@ def _chunk_listener(progress, done, n, missions, expected, start, every_s=2.0):
     return listener
 
 
-def _static_settings(program: ChunkProgram, score_loops, tol) -> dict:
-    """The static settings of a run that its checkpoint's fingerprint covers."""
+def _static_settings(program: ChunkProgram, compass, initial_error, score_loops, tol) -> dict:
+    """The settings of a run, besides its arrays, that its checkpoint's fingerprint covers."""
     # the settings as named before FilterOptions, so that older checkpoints still resume
-    options, initial_error = program.options, program.initial_error
+    options = program.options
     static = {k: getattr(program, k) for k in ("scenario", "sim_config", "n_max", "mode")}
-    static["compass"] = program.compass
+    static["compass"] = compass
     static.update({k: getattr(options, k) for k in ("association", "anchor", "jacobians")})
     static.update({k: getattr(options, k) for k in ("max_nodes", "nav_gate_streak", "buffer")})
     static.update(initial_error=initial_error, score_loops=score_loops, tol=float(tol))

@@ -132,13 +132,16 @@ def test_results_do_not_depend_on_chunking_or_batch_mode(result, batch):
 
 def test_without_compass_and_with_fej(result):
     """compass=False drops every compass reading (none fused, heading drifts more); FEJ runs
-    the same missions through the first-estimates filter (a different, finite estimate)."""
+    the same missions through the first-estimates filter (a different, finite estimate). The
+    compass and initial-error switches are traced: both runs use one compiled chunk."""
     blind = sweep(chunk=3, compass=False)
+    programs = montecarlo.run_chunk._cache_size()
     assert np.all(blind.series.dof_compass == 0) and np.all(result.series.dof_compass[1:] >= 0)
     assert result.series.dof_compass.sum() > 0
     assert np.all(blind.series.dof_dvl == result.series.dof_dvl)
     assert not np.allclose(blind.missions["ate"], result.missions["ate"])
     drawn = sweep(chunk=3, initial_error=True)  # filters start from a draw of the prior
+    assert montecarlo.run_chunk._cache_size() == programs  # traced flags: the same program
     assert np.all(np.isfinite(drawn.missions["ate"]))
     assert not np.allclose(drawn.missions["dr_ate"], result.missions["dr_ate"])
     fej = sweep(chunk=3, options=FilterOptions(jacobians="fej"))
