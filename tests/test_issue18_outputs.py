@@ -438,7 +438,14 @@ def test_item28_an_interrupt_an_import_turned_into_an_import_error_is_one_line(c
             sys.excepthook(*sys.exc_info())  # PyErr_Print
         raise ImportError("numpy._core.multiarray failed to import")
 
-    assert outputs.run_interruptible(cut_chain_import) == 128 + signal.SIGINT
+    # a background job (`make test &`, nohup) starts with SIGINT ignored, and an ignored
+    # SIGINT stays ignored (by design): give this process Python's default handler meanwhile
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        status = outputs.run_interruptible(cut_chain_import)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert status == 128 + signal.SIGINT
     err = capsys.readouterr().err
     assert err.strip().splitlines() == [
         "jaxslam: interrupted (SIGINT); nothing half-written was kept"
