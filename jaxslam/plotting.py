@@ -5,15 +5,15 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
+from matplotlib.patches import Ellipse
 
-matplotlib.use("Agg")  # files only; no display needed
+from jaxslam.metrics import CHI2_95
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.patches import Ellipse  # noqa: E402
-
-from jaxslam.metrics import CHI2_95  # noqa: E402
+# Figures are made with matplotlib's object interface (Figure, saved to a file) and never
+# through pyplot: importing this module leaves the user's backend and pyplot's figures alone,
+# and figures can be drawn from several threads at once.
 
 
 def ellipse_params(cov: np.ndarray, chi2: float = CHI2_95[2]) -> tuple[float, float, float]:
@@ -87,9 +87,8 @@ def mission_figure(path, title: str, layers: MapLayers, zoom: float | None = Non
     """The whole mission (left) and a zoom of ``zoom`` metres around the final estimate (right),
     where the 95% ellipses are visible. ``None``: 30 m, or a quarter of the mission's extent
     when that is smaller (an indoor arena of a few metres)."""
-    fig, (ax, az) = plt.subplots(
-        1, 2, figsize=(14, 6.5), dpi=100, gridspec_kw={"width_ratios": [1.4, 1]}
-    )
+    fig = Figure(figsize=(14, 6.5), dpi=100)
+    ax, az = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1]})
     estimate_xy = layers.estimate_xy
     _draw(ax, layers)
     ax.set_title(title)
@@ -106,12 +105,12 @@ def mission_figure(path, title: str, layers: MapLayers, zoom: float | None = Non
     az.set_title(f"zoom: {2 * zoom:.3g} m around the final position")
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
 
 
 def montecarlo_figures(out_dir, title: str, ate, dr_ate, t, anees, lo, hi) -> None:
     """ATE histogram (SLAM and dead reckoning) and average NEES over time with 95% bounds."""
-    fig, ax = plt.subplots(figsize=(7, 4.5), dpi=100)
+    fig = Figure(figsize=(7, 4.5), dpi=100)
+    ax = fig.subplots()
     bins = np.histogram_bin_edges(np.concatenate([ate, dr_ate]), bins=30)
     ax.hist(dr_ate, bins=bins, color="0.7", label="dead reckoning")
     ax.hist(ate, bins=bins, color="black", alpha=0.7, label="EKF-SLAM")
@@ -121,9 +120,9 @@ def montecarlo_figures(out_dir, title: str, ate, dr_ate, t, anees, lo, hi) -> No
     ax.legend()
     fig.tight_layout()
     fig.savefig(f"{out_dir}/ate_hist.png")
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=100)
+    fig = Figure(figsize=(8, 4.5), dpi=100)
+    ax = fig.subplots()
     ax.plot(t, anees, color="black", lw=1, label="average NEES (x, y, heading)")
     ax.axhline(lo, color="red", ls="--", lw=1, label="95% chi-square bounds")
     ax.axhline(hi, color="red", ls="--", lw=1)
@@ -139,4 +138,3 @@ def montecarlo_figures(out_dir, title: str, ate, dr_ate, t, anees, lo, hi) -> No
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(f"{out_dir}/nees.png")
-    plt.close(fig)
