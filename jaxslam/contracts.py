@@ -274,6 +274,17 @@ class StepOutputs(NamedTuple):
     status: Int[Array, ""]
 
 
+def refuse_unknown_keywords(function: str, given, known) -> None:
+    """Raise a TypeError, worded as Python words it, naming the first of the keywords
+    ``given`` (in sorted order) that is not one of ``known``, with the known ones."""
+    unknown = sorted(set(given) - set(known))
+    if unknown:
+        raise TypeError(
+            f"{function}() got an unexpected keyword argument {unknown[0]!r} "
+            f"(known: {', '.join(known)})"
+        )
+
+
 def step_inputs(dt, control, *, dtype=None, **readings) -> StepInputs:
     """The one constructor of :class:`StepInputs`, for one step or a leading time axis.
 
@@ -291,9 +302,7 @@ def step_inputs(dt, control, *, dtype=None, **readings) -> StepInputs:
     (the gridder works on the host); any JAX array (or tracer) among the inputs gives JAX
     arrays.
     """
-    unknown = sorted(set(readings) - set(StepInputs._fields[2:]))
-    if unknown:
-        raise TypeError(f"step_inputs() got an unexpected keyword argument {unknown[0]!r}")
+    refuse_unknown_keywords("step_inputs", readings, StepInputs._fields[2:])
     given = (dt, control, *readings.values())
     xp = jax.numpy if any(isinstance(a, jax.Array) for a in given) else np
     dt = xp.asarray(dt)

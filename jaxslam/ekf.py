@@ -47,6 +47,7 @@ from jaxslam.contracts import (
     NavModel,
     StepInputs,
     StepOutputs,
+    refuse_unknown_keywords,
 )
 from jaxslam.defaults import ASSOCIATION as _A
 from jaxslam.defaults import BIAS_NOISE as _BN
@@ -1332,9 +1333,7 @@ def run_filter(
     :class:`StepOutputs`), with ``extra``, per-step data of the same leading length handed
     to it.
     """
-    unknown = sorted(set(overrides) - set(RUN_FILTER_OVERRIDES))
-    if unknown:
-        raise TypeError(f"run_filter() got an unexpected keyword argument {unknown[0]!r}")
+    refuse_unknown_keywords("run_filter", overrides, RUN_FILTER_OVERRIDES)
     if isinstance(overrides.get("loop_gate"), loop_closure.DetectorParams):
         detector, overrides["loop_gate"] = overrides["loop_gate"], True
     options = _with(options, **overrides, checkpoint=checkpoint)

@@ -26,7 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxslam import batching, capacity, ekf, loop_closure, memory, models, outputs, sim
-from jaxslam.contracts import BIAS_STATES, Assoc
+from jaxslam.contracts import BIAS_STATES, Assoc, refuse_unknown_keywords
 from jaxslam.logs import read_npz_arrays
 from jaxslam.stats import chi2_ppf
 
@@ -191,8 +191,8 @@ def _one_mission(packed, key, program: ChunkProgram, start):
     params, detector = packed
     # traced, so that one program serves with and without them
     initial_std, compass, initial_error = start
-    scenario, sim_config, n_max, options, _, _, progress_every = program
-    mission = sim.simulate(key, scenario, sim_config)
+    options = program.options
+    mission = sim.simulate(key, program.scenario, program.sim_config)
     inputs = mission.inputs
     inputs = inputs._replace(compass_count=jnp.where(compass, inputs.compass_count, 0))
     dtype = mission.true_pose.dtype
@@ -201,9 +201,9 @@ def _one_mission(packed, key, program: ChunkProgram, start):
     noise = jax.random.normal(jax.random.fold_in(key, 0x1E), (5,), dtype)
     pose0 = jnp.where(initial_error, mission.initial_pose + std * noise, mission.initial_pose)
     model = dict(model=options.model, noise=params.noise)
-    belief0 = ekf.init_belief(pose0, std, n_max, dtype, **model)
+    belief0 = ekf.init_belief(pose0, std, program.n_max, dtype, **model)
     final, ys = _scored_run(
-        params, belief0, inputs, mission.true_pose, options, detector, progress_every
+        params, belief0, inputs, mission.true_pose, options, detector, program.progress_every
     )
     nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
     # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
@@ -414,10 +414,7 @@ def _study_settings(study, execution, settings) -> tuple[Study, Execution]:
     either) put in; a keyword that is neither is a TypeError naming it."""
     study = Study() if study is None else study
     execution = Execution() if execution is None else execution
-    unknown = sorted(set(settings) - set(Study._fields) - set(Execution._fields))
-    if unknown:
-        known = ", ".join(Study._fields + Execution._fields)
-        raise TypeError(f"run_montecarlo got unknown keyword {unknown[0]!r}; known: {known}")
+    refuse_unknown_keywords("run_montecarlo", settings, Study._fields + Execution._fields)
     study = study._replace(**{k: v for k, v in settings.items() if k in Study._fields})
     execution = execution._replace(**{k: v for k, v in settings.items() if k in Execution._fields})
     return study, execution
@@ -502,6 +499,7 @@ def run_montecarlo(
         every,
     )
     std = jnp.asarray(initial_std, dtype)
+    start_of = (std, np.bool_(compass), np.bool_(initial_error))  # traced: one program for all
     thresholds = None
     if options.loop_gate or score_loops:
         thresholds = loop_closure.cast_params(
@@ -534,7 +532,6 @@ def run_montecarlo(
         host_idx = np.arange(done, done + padded, dtype=np.int32)
         # Each process fills only its own devices' shards (works across hosts too).
         idx = jax.make_array_from_callback((padded,), sharding, host_idx.__getitem__)
-        start_of = (std, np.bool_(compass), np.bool_(initial_error))
         args = ((params, thresholds), idx, np.int32(done + n), np.int32(seed), start_of)
         if first:
             t0 = time.perf_counter()
