@@ -408,6 +408,20 @@ def _watch(fd: int, grace: float) -> None:
             deadline = time.monotonic() + grace
 
 
+def _start_unsignalled(thread: threading.Thread) -> None:
+    """Start ``thread`` with SIGINT and SIGTERM held back: a handler that raises inside
+    ``Thread.start``'s wait would break the lock it waits on (``release unlocked lock``).
+    A signal that comes meanwhile is delivered as soon as the start returns."""
+    if not hasattr(signal, "pthread_sigmask"):
+        thread.start()
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        thread.start()  # the new thread inherits the mask: signals go to the main thread
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 @contextmanager
 def interrupt_handling(grace: float = GRACE_S):
     """Within the block, SIGINT and SIGTERM raise :class:`Interrupted` and are guaranteed to
@@ -440,7 +454,7 @@ def interrupt_handling(grace: float = GRACE_S):
         for sig in (signal.SIGINT, signal.SIGTERM):
             if signal.getsignal(sig) is not signal.SIG_IGN:
                 previous[sig] = signal.signal(sig, _handler)
-        watcher.start()  # after the handlers: a signal before this waits in the pipe
+        _start_unsignalled(watcher)  # after the handlers: a signal before this waits in the pipe
         yield
     finally:
         for sig, h in previous.items():

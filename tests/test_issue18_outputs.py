@@ -363,6 +363,42 @@ def test_item28_a_signal_during_start_up_is_one_line(tmp_path, sig, delay):
     assert not (tmp_path / "x").exists()
 
 
+LATE_START = """
+import os, signal, threading, time
+from jaxslam import outputs
+
+where = []
+
+def handler(signum, frame):
+    where.append(os.path.basename(frame.f_code.co_filename))
+    raise KeyboardInterrupt
+
+class Late(threading.Thread):  # a signal comes while the main thread waits in start()
+    def _bootstrap_inner(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.3)
+        super()._bootstrap_inner()
+
+signal.signal(signal.SIGTERM, handler)
+thread = Late(target=lambda: None, daemon=True)
+try:
+    outputs._start_unsignalled(thread)
+except KeyboardInterrupt:
+    pass
+thread.join(timeout=5)
+print(len(where), where[0] != "threading.py", thread.is_alive())
+"""
+
+
+# the CI failure of stop 30: SIGTERM inside Thread.start's wait broke its lock
+def test_a_signal_while_the_watchdog_starts_is_handled_outside_threading():
+    out = subprocess.run(
+        [sys.executable, "-c", LATE_START], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["1", "True", "False"], out.stdout + out.stderr
+
+
 BLOCKED = """
 import sys, time
 import jax, jax.numpy as jnp
