@@ -36,16 +36,18 @@ test: $(BIN)/.installed lint
 	@$(MAKE) --no-print-directory test-suite test-mc-tuning
 
 test-suite: $(BIN)/.installed
-	$(PYTEST) --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
+	$(PYTEST) --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py \
+		--ignore=tests/test_joint_tuning.py
 
 test-mc-tuning: export JAX_COMPILATION_CACHE_DIR = $(CURDIR)/.pytest_cache/jax-compilation-cache-mc
 test-mc-tuning: $(BIN)/.installed
-	$(PYTEST) tests/test_montecarlo.py tests/test_tuning_cli.py
+	$(PYTEST) tests/test_montecarlo.py tests/test_tuning_cli.py tests/test_joint_tuning.py
 
 # The inner loop for development (under 3 minutes): lint and the tests not marked slow
 # (tests/conftest.py names the slow ones).
 test-fast: $(BIN)/.installed lint
-	$(PYTEST) -m "not slow" --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py
+	$(PYTEST) -m "not slow" --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py \
+		--ignore=tests/test_joint_tuning.py
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .

@@ -14,10 +14,18 @@ from jaxslam import batching, capacity, grid
 from jaxslam.ekf import FilterOptions, run_filter
 
 
-@partial(jax.jit, static_argnames=("options", "mode"))
-def run_batch(params, belief0, inputs, options: FilterOptions, mode: str):
+@partial(jax.jit, static_argnames=("options", "mode", "per_mission_params"))
+def run_batch(
+    params, belief0, inputs, options: FilterOptions, mode: str, per_mission_params: bool = False
+):
     """``run_filter(params, belief, inputs, options)`` over a leading mission axis (``mode``:
-    see :mod:`jaxslam.batching`)."""
+    see :mod:`jaxslam.batching`). With ``per_mission_params`` every leaf of ``params`` has the
+    leading mission axis too: mission ``i`` runs with ``params[i]`` (K settings x B missions
+    in one call, the tuner's joint search)."""
+    if per_mission_params:
+        return batching.over_missions(lambda p, b, i: run_filter(p, b, i, options), mode)(
+            params, belief0, inputs
+        )
 
     def one(belief, inp):
         return run_filter(params, belief, inp, options)
@@ -51,6 +59,7 @@ def run_segments(
     progress=None,
     grow: bool = True,
     first_rung: int | None = None,
+    per_mission_params: bool = False,
 ):
     """:func:`run_batch` over the time axis (axis 1 of ``inputs``) in segments of ``segment``
     steps, the belief carried from one to the next; the outputs concatenated (a last, partial
@@ -67,7 +76,7 @@ def run_segments(
     each rung compiles once.
     ``mode`` (``"auto"``, ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) is resolved
     per rung; ``first_rung`` is the ladder's smallest capacity (default
-    :data:`jaxslam.capacity.FIRST_RUNG`)."""
+    :data:`jaxslam.capacity.FIRST_RUNG`); ``per_mission_params``: see :func:`run_batch`."""
     steps = inputs.dt.shape[1]
     if segment < 1:
         raise ValueError(f"segment must be at least 1 step, got {segment}")
@@ -80,6 +89,8 @@ def run_segments(
 
     def run(belief, k):
         batch_mode = batching.resolve(mode, belief.n_max)
+        if per_mission_params:
+            return run_batch(params, belief, piece(k), options, batch_mode, True)
         return run_batch(params, belief, piece(k), options=options, mode=batch_mode)
 
     if progress is not None:

@@ -92,6 +92,7 @@ SLOW_MODULES = frozenset(
         "test_issue18_library.py",
         "test_issue18_options.py",
         "test_issue18_outputs.py",
+        "test_joint_tuning.py",
         "test_montecarlo.py",
         "test_nav_gate_default.py",
         "test_reliability.py",

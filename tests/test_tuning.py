@@ -5,6 +5,7 @@ equals an uninterrupted run)."""
 
 from __future__ import annotations
 
+import math
 from functools import partial
 
 import jax
@@ -12,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxslam import config as config_mod
 from jaxslam import loop_closure as lc
 from tests.test_loop_closure import _inputs, random_timeline
 from tuning import problem as problem_mod
@@ -185,3 +187,63 @@ def test_pad_tables_keeps_detections(synthetic):
     assert merged.t.shape[1] == prob.tables.t.shape[1]
     d = jax.vmap(lc.detect_table, (None, 0))(BASE, jax.tree.map(jnp.asarray, merged))
     assert d.shape[0] == 6 and not np.any(np.asarray(d)[~np.asarray(merged.valid)])
+
+
+# ---------------------------------------------------------------------------------------------
+# The filter settings' space (issue 22)
+
+
+def _moved_reference(kind, value, span, u):
+    """Written from FilterSpace's docstring: a sigma times exp(delta), a probability's logit
+    plus delta, the window plus delta seconds (at least 0), delta = span * (2u - 1)."""
+    delta = span * (2.0 * u - 1.0)
+    if kind == "log":
+        return np.asarray(value, float) * math.exp(delta)
+    if kind == "logit":
+        return 1.0 / (1.0 + math.exp(-(math.log(value / (1.0 - value)) + delta)))
+    return max(0.0, value + delta)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_filter_space_moves_each_setting_as_documented_and_as_the_config_would(seed):
+    cfg = config_mod.merge({"model": {"compass_bias": True}})
+    space = space_mod.FilterSpace.of(model=cfg.model.nav_model())
+    assert "compass_bias_walk" in space.names and "gyro_bias_walk" not in space.names
+    rng = np.random.default_rng(seed)
+    unit = rng.uniform(size=(4, space.dim))
+    unit[0] = 0.5
+    params = space.params(jnp.asarray(unit), cfg.filter_params())
+    assert params.gate_prob.shape == (4,) and params.noise.q_xy.shape == (4, 2)
+    base = cfg.filter_params()
+    # the base point is the base config, bit for bit
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.all(a[0] == b)), params, base))
+    for k in range(1, 4):
+        changes = space.changes(unit[k], cfg)
+        for i, name in enumerate(space.names):
+            kind = space_mod._kind(name)
+            section = cfg.association if kind != "log" else cfg.noise
+            want = _moved_reference(kind, getattr(section, name), space.spans[i], unit[k, i])
+            got = changes["association" if kind != "log" else "noise"][name]
+            if name == "new_landmark_prob":
+                gate = changes["association"]["gate_prob"]
+                want = max(want, gate)
+            np.testing.assert_allclose(got, want, rtol=1e-12)
+        # the config of the written changes filters as the traced settings do
+        again = cfg.updated(changes).filter_params()
+        jax.tree.map(
+            lambda a, b, k=k: np.testing.assert_allclose(np.asarray(a[k]), b, rtol=1e-12),
+            params,
+            again,
+        )
+    assert bool(jnp.all(params.new_landmark_prob >= params.gate_prob))
+
+
+def test_filter_space_refuses_unknown_settings_and_bad_spans():
+    with pytest.raises(ValueError, match="cannot search"):
+        space_mod.FilterSpace.of(["range_std", "sonar_gain"])
+    with pytest.raises(ValueError, match="span"):
+        space_mod.FilterSpace(("range_std",), (0.0,))
+    empty = space_mod.FilterSpace()
+    base = config_mod.merge({}).filter_params()
+    p = empty.params(jnp.zeros((3, 0)), base)
+    assert p.gate_prob.shape == (3,) and bool(jnp.all(p.gate_prob == base.gate_prob))

@@ -25,6 +25,7 @@ from jaxslam import outputs
 from jaxslam.argtypes import SEED, CliError, HelpFormatter, count, finite_float
 from jaxslam.config import Config
 from jaxslam.outputs import write_text_atomic
+from jaxslam.progress import Progress
 
 
 def register(sub) -> None:
@@ -41,7 +42,21 @@ def register(sub) -> None:
         "score is on fresh test missions.",
         formatter_class=HelpFormatter,
     )
-    t.add_argument("--scenario", required=True, choices=sim.SCENARIOS, help="mission shape")
+    source = t.add_mutually_exclusive_group(required=True)
+    source.add_argument("--scenario", choices=sim.SCENARIOS, help="mission shape (simulated)")
+    source.add_argument(
+        "--logs",
+        nargs="+",
+        metavar="LOG_DIR",
+        help="training logs with their true loop events (loops_gt.csv) instead of simulation",
+    )
+    t.add_argument(
+        "--test-logs",
+        nargs="+",
+        metavar="LOG_DIR",
+        default=None,
+        help="held-out logs of --logs (default: the scores are on the training logs only)",
+    )
     t.add_argument("--realistic", action="store_true", help="compass bias and DVL scale error")
     t.add_argument(
         "--clutter", type=finite_float(0), default=None, help="clutter returns per second"
@@ -72,6 +87,44 @@ def register(sub) -> None:
     )
     t.add_argument(
         "--seed", type=SEED, default=0, help="training seed, 0 to 2**31 - 1 (test: seed + 100000)"
+    )
+    t.add_argument(
+        "--search",
+        default="thresholds",
+        choices=("thresholds", "filter", "all"),
+        help="what is searched: the detector thresholds on one filter pass per mission; the "
+        "filter settings (noise sigmas, gate probabilities, tentative window, bias noise) with "
+        "the base thresholds; or both (each filter setting's thresholds searched on its passes)",
+    )
+    t.add_argument(
+        "--filter-candidates",
+        type=count(1),
+        default=16,
+        help="filter settings scored (the base config first); each costs a pass per mission",
+    )
+    t.add_argument(
+        "--filter-method", default="lhs", choices=("lhs", "random", "cem"), help="filter searcher"
+    )
+    t.add_argument(
+        "--per-round", type=count(1), default=8, help="filter settings per round (one batch)"
+    )
+    t.add_argument(
+        "--filter-settings",
+        default=None,
+        help="comma-separated filter settings to search (default: the seven noise sigmas, "
+        "gate_prob, new_landmark_prob, tentative_window and the enabled bias states' noise)",
+    )
+    t.add_argument(
+        "--ate-weight",
+        type=finite_float(0),
+        default=0.0,
+        help="lambda of the combined objective: objective - lambda * mean(ATE / dead reckoning)",
+    )
+    t.add_argument(
+        "--max-ate-ratio",
+        type=finite_float(0, lo_open=True),
+        default=1.05,
+        help="a filter setting whose mean ATE exceeds this times the base config's is not taken",
     )
     t.add_argument("--config", default=None, help="JSON config to start from")
     t.add_argument("--out", required=True, help="tuned config to write (TUNED.json)")
@@ -183,44 +236,37 @@ def _tune_config(args) -> Config:
     return cfg.updated({"sim": s, "detector": detector}, args.config or "config")
 
 
-def cmd_tune(args) -> None:
-    """``jaxslam tune``: search the detector's thresholds on simulated missions."""
-    import jax
+def _tune_fingerprint(args, cfg: Config, test_missions: int) -> str:
+    settings = {
+        "cfg": cfg.to_dict(),
+        "scenario": args.scenario,
+        "missions": args.missions,
+        **({"logs": [args.logs, args.test_logs]} if args.logs else {}),
+        "test_missions": test_missions,
+        "candidates": args.candidates,
+        "method": args.method,
+        "objective": [args.objective, args.beta, args.min_precision],
+        "steps": args.steps,
+        "starts": args.starts,
+        "n_max": args.n_max,
+        "seed": args.seed,
+    }
+    if args.search != "thresholds":  # a threshold search keeps the fingerprint it had
+        settings["joint"] = [
+            args.search,
+            args.filter_candidates,
+            args.filter_method,
+            args.per_round,
+            args.filter_settings,
+            args.ate_weight,
+            args.max_ate_ratio,
+        ]
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
-    out = Path(args.out)
-    _check_out(out)
-    report_path = out.with_name(out.stem + ".report.json")
-    plot_path = out.with_name(out.stem + ".png")
-    _check_writes("jaxslam tune", out, [report_path, plot_path], [args.config])
-    cfg = _tune_config(args)
-    if cfg.filter.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
 
-    from tuning import problem as problem_mod
-    from tuning import search as search_mod
-    from tuning.objectives import Objective
-    from tuning.space import SearchSpace
-
-    objective = Objective(args.objective, args.beta, args.min_precision)
-    test_missions = args.test_missions or args.missions
-    fingerprint = hashlib.sha256(
-        json.dumps(
-            {
-                "cfg": cfg.to_dict(),
-                "scenario": args.scenario,
-                "missions": args.missions,
-                "test_missions": test_missions,
-                "candidates": args.candidates,
-                "method": args.method,
-                "objective": [args.objective, args.beta, args.min_precision],
-                "steps": args.steps,
-                "starts": args.starts,
-                "n_max": args.n_max,
-                "seed": args.seed,
-            },
-            sort_keys=True,
-        ).encode()
-    ).hexdigest()[:16]
+def _work_folder(args, out: Path, fingerprint: str) -> Path:
+    """The work folder of ``out``, checked: refused without ``--resume`` when it holds
+    earlier work, or with it when that work was of other settings."""
     work = out.with_name(out.name + ".work")
     if work.exists() and not args.resume:
         raise CliError(
@@ -236,131 +282,392 @@ def cmd_tune(args) -> None:
             )
         print(f"resuming from {work}", file=sys.stderr)
         outputs.remove_stale_temporaries(work)  # those a kill left behind
+    return work
+
+
+def _filter_space(args, cfg: Config):
+    from tuning.space import FILTER_NAMES, FilterSpace
+
+    if args.filter_settings is None:
+        return FilterSpace.of(model=cfg.model.nav_model())
+    names = tuple(n.strip() for n in args.filter_settings.split(",") if n.strip())
+    unknown = [n for n in names if n not in FILTER_NAMES]
+    if unknown or not names or len(set(names)) != len(names):
+        raise CliError(
+            f"--filter-settings: {', '.join(unknown) or args.filter_settings!r} is not a list "
+            f"of distinct filter settings; searchable: {', '.join(FILTER_NAMES)}"
+        )
+    return FilterSpace.of(names)
+
+
+def _scores(counts, score, ate=None, dr=None) -> dict:
+    tp, fp, fn = (int(x) for x in counts)
+    out = {
+        "objective": float(score),
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "precision": tp / (tp + fp) if tp + fp else 1.0,
+        "recall": tp / (tp + fn) if tp + fn else 1.0,
+        "f1": 2 * tp / (2 * tp + fp + fn) if 2 * tp + fp + fn else 1.0,
+    }
+    if ate is not None:  # null without truth
+        out["ate_m"] = _finite(np.mean(ate))
+        out["ate_over_dr"] = _finite(np.mean(np.asarray(ate) / np.maximum(dr, 1e-12)))
+    return out
+
+
+def _finite(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def cmd_tune(args) -> None:
+    """``jaxslam tune``: search the detector's thresholds (and, with ``--search filter|all``,
+    the filter settings) on simulated missions."""
+    import jax
+
+    out = Path(args.out)
+    _check_out(out)
+    report_path = out.with_name(out.stem + ".report.json")
+    plot_path = out.with_name(out.stem + ".png")
+    logs = [*(args.logs or []), *(args.test_logs or [])]
+    _check_writes("jaxslam tune", out, [report_path, plot_path], [args.config, *logs])
+    if args.test_logs and not args.logs:
+        raise CliError("--test-logs needs --logs (the training logs)")
+    cfg = _tune_config(args)
+    if args.search != "thresholds":
+        space = _filter_space(args, cfg)
+    elif args.logs:  # the thresholds on the logs' own passes: the joint path, filter frozen
+        from tuning.space import FilterSpace
+
+        space = FilterSpace()
+    else:
+        space = None
+    if cfg.filter.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+
+    from tuning.objectives import Objective
+
+    objective = Objective(args.objective, args.beta, args.min_precision)
+    test_missions = args.test_missions or args.missions
+    fingerprint = _tune_fingerprint(args, cfg, test_missions)
+    work = _work_folder(args, out, fingerprint)
     work.mkdir(parents=True, exist_ok=True)
     # What --resume reads back is checked before any work: one line naming a bad file.
     state_path = work / "state.json"
     state = _read_json(state_path, dict) if state_path.is_file() else None
-    if state is not None:
-        why = search_mod.check_state(state, args.method, args.seed)
-        if why:
-            raise CliError(f"{state_path}: {why}; delete it to start afresh")
+    run = _Tuning(args, cfg, objective, work, state_path, test_missions)
+    if space is None:
+        report, tuned = run.thresholds(state)
+    else:
+        report, tuned = run.joint(state, space)
     write_text_atomic(work / "fingerprint.json", json.dumps({"fingerprint": fingerprint}))
-
-    def problem(name: str, missions: int, seed: int):
-        path = work / f"{name}.npz"
-        if path.is_file():
-            try:
-                return problem_mod.load(path)
-            except ValueError as e:  # a corrupt or foreign file: one line, nothing unpickled
-                raise CliError(f"{path}: {_one_line(e)}; delete it to start afresh") from None
-        p = problem_mod.simulate(
-            args.scenario,
-            cfg,
-            missions=missions,
-            seed=seed,
-            n_max=args.n_max,
-            progress=_Progress(f"filtering {name} missions"),
-        )
-        problem_mod.save(p, path)
-        return p
-
-    t0 = time.perf_counter()
-    train = problem("train", args.missions, args.seed)
-    test = problem("test", test_missions, args.seed + 100000)
-    filter_seconds = time.perf_counter() - t0
-    base = cfg.detector_params(cfg.dtype)
-    space = SearchSpace()
-    evaluator = search_mod.Evaluator(train, space, objective, base)
-    result = search_mod.search(
-        evaluator,
-        args.method,
-        search_mod.SearchSettings(
-            candidates=args.candidates, seed=args.seed, starts=args.starts, steps=args.steps
-        ),
-        state=state,
-        checkpoint=lambda s: write_text_atomic(state_path, json.dumps(s)),
-        progress=_Progress(f"{args.method} search rounds"),
-    )
-    tester = search_mod.Evaluator(test, space, objective, base)
-    default_unit = space.unit_of(base)
-    units = np.stack([default_unit, result.best_unit])
-    train_scores, train_counts = evaluator.scores(units)
-    test_scores, test_counts = tester.scores(units)
-
-    tuned = cfg.updated({"detector": result.best}, str(out))  # what we write must load
-
-    def scores(counts, score):
-        tp, fp, fn = (int(x) for x in counts)
-        return {
-            "objective": float(score),
-            "tp": tp,
-            "fp": fp,
-            "fn": fn,
-            "precision": tp / (tp + fp) if tp + fp else 1.0,
-            "recall": tp / (tp + fn) if tp + fn else 1.0,
-            "f1": 2 * tp / (2 * tp + fp + fn) if 2 * tp + fp + fn else 1.0,
-        }
-
-    report = {
-        "scenario": args.scenario,
-        "sim": cfg.to_dict()["sim"],
-        "anchor": cfg.detector.anchor,
-        "objective": {
-            "name": args.objective,
-            "beta": args.beta,
-            "min_precision": args.min_precision,
-        },
-        "method": args.method,
-        "missions": {
-            "train": args.missions,
-            "test": test_missions,
-            "train_seed": args.seed,
-            "test_seed": args.seed + 100000,
-        },
-        "events": {"train": train.n_events, "test": test.n_events},
-        "default": {k: float(getattr(cfg.detector, k)) for k in space.names},
-        "tuned": result.best,
-        "train": {
-            "default": scores(train_counts[0], train_scores[0]),
-            "tuned": scores(train_counts[1], train_scores[1]),
-        },
-        "test": {
-            "default": scores(test_counts[0], test_scores[0]),
-            "tuned": scores(test_counts[1], test_scores[1]),
-        },
-        "evaluations": result.evaluations,
-        "gradient_evaluations": result.gradient_evaluations,
-        "search_seconds": result.seconds,
-        "filter_seconds": filter_seconds,
-        "history": {
-            "score": result.history["score"].tolist(),
-            "best_so_far": result.history["best_so_far"].tolist(),
-            "round": result.history["round"].tolist(),
-            "settings": [space.as_dict(u) for u in result.history["unit"]],
-        },
-    }
     outputs.mark_file(out, "jaxslam tune")  # first: the files below are this command's
-    _plot_search(report, plot_path)
+    (_plot_search if space is None else _plot_joint)(report, plot_path)
     write_text_atomic(report_path, json.dumps(report, indent=2))
-    write_text_atomic(out, tuned.dumps())
+    write_text_atomic(out, cfg.updated(tuned, str(out)).dumps())  # what we write must load
     shutil.rmtree(work, ignore_errors=True)
     tr, te = report["train"], report["test"]
+    best = "tuned" if space is None else "joint"
     print(
         f"wrote {out}: {args.objective} train {tr['default']['objective']:.3f} -> "
-        f"{tr['tuned']['objective']:.3f}, test {te['default']['objective']:.3f} -> "
-        f"{te['tuned']['objective']:.3f} ({result.evaluations} settings scored in "
-        f"{result.seconds:.1f} s; report {report_path}, plot {plot_path})"
+        f"{tr[best]['objective']:.3f}, test {te['default']['objective']:.3f} -> "
+        f"{te[best]['objective']:.3f} ({report['evaluations']} settings scored in "
+        f"{report['search_seconds']:.1f} s; report {report_path}, plot {plot_path})"
     )
+
+
+class _Tuning:
+    """One ``jaxslam tune`` run: its settings, work folder and the two searches."""
+
+    def __init__(self, args, cfg, objective, work, state_path, test_missions):
+        self.args, self.cfg, self.objective = args, cfg, objective
+        self.work, self.state_path, self.test_missions = work, state_path, test_missions
+
+    def _checked(self, state, why) -> None:
+        if state is not None and why:
+            raise CliError(f"{self.state_path}: {why}; delete it to start afresh")
+
+    def _header(self) -> dict:
+        a = self.args
+        return {
+            "scenario": a.scenario,
+            "logs": {"train": a.logs, "test": a.test_logs} if a.logs else None,
+            "sim": self.cfg.to_dict()["sim"],
+            "anchor": self.cfg.detector.anchor,
+            "objective": {"name": a.objective, "beta": a.beta, "min_precision": a.min_precision},
+            "method": a.method,
+            "search": a.search,
+            "missions": {
+                "train": a.missions,
+                "test": self.test_missions,
+                "train_seed": a.seed,
+                "test_seed": a.seed + 100000,
+            },
+        }
+
+    def _search_settings(self):
+        from tuning import search as search_mod
+
+        a = self.args
+        return search_mod.SearchSettings(
+            candidates=a.candidates, seed=a.seed, starts=a.starts, steps=a.steps
+        )
+
+    def thresholds(self, state) -> tuple[dict, dict]:
+        """The threshold search on one filter pass per mission (the filtered missions kept in
+        the work folder)."""
+        from tuning import problem as problem_mod
+        from tuning import search as search_mod
+        from tuning.space import SearchSpace
+
+        a, cfg = self.args, self.cfg
+        if state is not None:
+            self._checked(state, search_mod.check_state(state, a.method, a.seed))
+
+        def problem(name: str, missions: int, seed: int):
+            path = self.work / f"{name}.npz"
+            if path.is_file():
+                try:
+                    return problem_mod.load(path)
+                except ValueError as e:  # a corrupt or foreign file: one line, nothing unpickled
+                    raise CliError(f"{path}: {_one_line(e)}; delete it to start afresh") from None
+            p = problem_mod.simulate(
+                a.scenario,
+                cfg,
+                missions=missions,
+                seed=seed,
+                n_max=a.n_max,
+                progress=_Progress(f"filtering {name} missions"),
+            )
+            problem_mod.save(p, path)
+            return p
+
+        t0 = time.perf_counter()
+        train = problem("train", a.missions, a.seed)
+        test = problem("test", self.test_missions, a.seed + 100000)
+        filter_seconds = time.perf_counter() - t0
+        base = cfg.detector_params(cfg.dtype)
+        space = SearchSpace()
+        evaluator = search_mod.Evaluator(train, space, self.objective, base)
+        result = search_mod.search(
+            evaluator,
+            a.method,
+            self._search_settings(),
+            state=state,
+            checkpoint=lambda s: write_text_atomic(self.state_path, json.dumps(s)),
+            progress=_Progress(f"{a.method} search rounds"),
+        )
+        tester = search_mod.Evaluator(test, space, self.objective, base)
+        units = np.stack([space.unit_of(base), result.best_unit])
+        train_scores, train_counts = evaluator.scores(units)
+        test_scores, test_counts = tester.scores(units)
+        report = {
+            **self._header(),
+            "events": {"train": train.n_events, "test": test.n_events},
+            "default": {k: float(getattr(cfg.detector, k)) for k in space.names},
+            "tuned": result.best,
+            "train": {
+                "default": _scores(train_counts[0], train_scores[0]),
+                "tuned": _scores(train_counts[1], train_scores[1]),
+            },
+            "test": {
+                "default": _scores(test_counts[0], test_scores[0]),
+                "tuned": _scores(test_counts[1], test_scores[1]),
+            },
+            "evaluations": result.evaluations,
+            "gradient_evaluations": result.gradient_evaluations,
+            "search_seconds": result.seconds,
+            "filter_seconds": filter_seconds,
+            "history": {
+                "score": result.history["score"].tolist(),
+                "best_so_far": result.history["best_so_far"].tolist(),
+                "round": result.history["round"].tolist(),
+                "settings": [space.as_dict(u) for u in result.history["unit"]],
+            },
+        }
+        return report, {"detector": result.best}
+
+    def _evaluate(self, missions, space, units, n_max, name):
+        from tuning import joint as joint_mod
+
+        params = space.params(units, self.cfg.filter_params(self.cfg.dtype))
+        total = units.shape[0] * missions.count
+        with Progress(total, f"filtering {name} missions", "filter passes") as bar:
+            bar.phase("filtering")
+            return joint_mod.evaluate(
+                missions,
+                params,
+                self.cfg,
+                n_max=n_max,
+                progress=lambda done, total, sec: _update(bar, done, total),
+            )
+
+    def _missions(self):
+        """The training and test missions: simulated (the test ones from seed + 100000), or
+        read from --logs / --test-logs (without test logs the training logs are scored)."""
+        from jaxslam.logs import read_log
+        from tuning import joint as joint_mod
+
+        a, cfg = self.args, self.cfg
+        if a.logs:
+            train_logs = [read_log(p) for p in a.logs]
+            test_logs = [read_log(p) for p in a.test_logs] if a.test_logs else None
+            try:
+                train = joint_mod.from_logs(train_logs, cfg)
+                test = joint_mod.from_logs(test_logs, cfg) if test_logs else train
+            except ValueError as e:
+                raise CliError(_one_line(e)) from None
+            return train, test
+        print(f"simulating {a.missions} training missions", file=sys.stderr)
+        train = joint_mod.simulate(a.scenario, cfg, missions=a.missions, seed=a.seed)
+        print(f"simulating {self.test_missions} test missions", file=sys.stderr)
+        test = joint_mod.simulate(
+            a.scenario, cfg, missions=self.test_missions, seed=a.seed + 100000
+        )
+        return train, test
+
+    def joint(self, state, space) -> tuple[dict, dict]:
+        """Filter settings searched (with the thresholds of each, for ``--search all``); the
+        missions are simulated again on resume (deterministic), the search state kept after
+        every round."""
+        from tuning import joint as joint_mod
+        from tuning import problem as problem_mod
+        from tuning import search as search_mod
+        from tuning.space import SearchSpace
+
+        a, cfg = self.args, self.cfg
+        settings = joint_mod.JointSettings(
+            search="all" if a.search == "thresholds" else a.search,
+            method=a.filter_method,
+            candidates=a.filter_candidates,
+            per_round=a.per_round,
+            seed=a.seed,
+            threshold_method=a.method,
+            thresholds=self._search_settings(),
+            ate_weight=a.ate_weight,
+            max_ate_ratio=a.max_ate_ratio,
+        )
+        if state is not None:
+            self._checked(state, joint_mod.check_state(state, settings))
+        train, test = self._missions()
+        if a.logs:
+            n_max = a.n_max or cfg.filter.n_max
+        else:
+            n_max = a.n_max or problem_mod.auto_n_max(a.scenario, cfg.sim)
+        passes = a.filter_candidates * a.missions
+        with Progress(passes, f"{a.search} search", "filter passes") as bar:
+            bar.phase("filtering")
+            result = joint_mod.search(
+                train,
+                cfg,
+                space,
+                self.objective,
+                settings,
+                n_max=n_max,
+                state=state,
+                checkpoint=lambda s: write_text_atomic(self.state_path, json.dumps(s)),
+                progress=lambda done, total, sec: _update(bar, done, total),
+            )
+        tspace = SearchSpace()
+        base_det = cfg.detector_params(cfg.dtype)
+        base_t = tspace.unit_of(base_det)
+        # thresholds only: the threshold search on the base config's passes (in "all", the
+        # inner search of the base setting, which is the first scored)
+        if settings.search == "all":
+            thr_unit = result.threshold_unit[0]
+        else:
+            print("thresholds-only search on the base config's passes", file=sys.stderr)
+            base_ev = self._evaluate(train, space, space.base_unit()[None, :], n_max, "train")
+            ev = search_mod.Evaluator(base_ev.problems[0], tspace, self.objective, base_det)
+            thr_unit = search_mod.search(ev, a.method, self._search_settings()).best_unit
+        best = result.best
+        units = np.stack([space.base_unit(), result.unit[best]])
+        t_ev = self._evaluate(test, space, units, n_max, "test")
+
+        def scored(problem, t_unit, ate, dr):
+            e = search_mod.Evaluator(problem, tspace, self.objective, base_det)
+            s, c = e.scores(np.asarray(t_unit)[None, :])
+            return _scores(c[0], s[0], ate, dr)
+
+        tr_base = self._evaluate(train, space, units, n_max, "train")
+        rows = {
+            "default": (0, base_t),
+            "thresholds_only": (0, thr_unit),
+            "joint": (1, result.threshold_unit[best]),
+        }
+        filter_best = space.changes(result.unit[best], cfg)
+        thresholds_best = tspace.as_dict(result.threshold_unit[best])
+        report = {
+            **self._header(),
+            "filter_method": a.filter_method,
+            "missions": {
+                **self._header()["missions"],
+                "train": train.count,
+                "test": test.count,
+                "names": {"train": train.names, "test": test.names},
+            },
+            "filter_settings": list(space.names),
+            "ate_weight": a.ate_weight,
+            "max_ate_ratio": a.max_ate_ratio,
+            "events": {
+                "train": int(sum(len(e) for e in train.events)),
+                "test": int(sum(len(e) for e in test.events)),
+            },
+            "default": {
+                "filter": space.as_dict(space.base_unit(), cfg),
+                "detector": tspace.as_dict(base_t),
+            },
+            "thresholds_only": {"detector": tspace.as_dict(thr_unit)},
+            "joint": {"filter": space.as_dict(result.unit[best], cfg), "detector": thresholds_best},
+            "train": {
+                k: scored(tr_base.problems[i], u, tr_base.ate[i], train.dr_ate)
+                for k, (i, u) in rows.items()
+            },
+            "test": {
+                k: scored(t_ev.problems[i], u, t_ev.ate[i], test.dr_ate)
+                for k, (i, u) in rows.items()
+            },
+            "dead_reckoning_ate_m": {
+                "train": _finite(np.mean(train.dr_ate)),
+                "test": _finite(np.mean(test.dr_ate)),
+            },
+            "evaluations": int(result.unit.shape[0]),
+            "threshold_evaluations": result.threshold_evaluations,
+            "filter_passes": result.filter_passes + units.shape[0] * (train.count + test.count),
+            "search_seconds": result.seconds,
+            "history": {
+                "score": result.score.tolist(),
+                "objective": result.objective.tolist(),
+                "ate_m": [_finite(x) for x in result.ate.mean(axis=1)],
+                "round": result.rounds.tolist(),
+                "settings": [space.as_dict(u, cfg) for u in result.unit],
+            },
+        }
+        return report, {**filter_best, "detector": thresholds_best}
+
+
+def _update(bar, done: int, total: int) -> None:
+    bar.total = float(total)
+    bar.update(done)
+
+
+def _figure(size):
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=size)
+
+
+def _save(fig, path: Path) -> None:
+    with outputs.atomic_file(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110)
 
 
 def _plot_search(report: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     h = report["history"]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig = _figure((11, 4))
+    axes = fig.subplots(1, 2)
     ax = axes[0]
     ax.plot(h["score"], ".", ms=3, alpha=0.5, label="candidate")
     ax.plot(h["best_so_far"], "-", color="C3", label="best so far")
@@ -385,9 +692,43 @@ def _plot_search(report: dict, path: Path) -> None:
     ax.legend(fontsize=8)
     fig.colorbar(sc, ax=ax, label="score")
     fig.tight_layout()
-    with outputs.atomic_file(path, suffix=".png") as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
+
+
+def _plot_joint(report: dict, path: Path) -> None:
+    h = report["history"]
+    fig = _figure((11, 4))
+    axes = fig.subplots(1, 2)
+    ax = axes[0]
+    best = np.maximum.accumulate(np.asarray(h["score"], float))
+    ax.plot(h["objective"], ".", ms=5, alpha=0.6, label="filter setting (its best thresholds)")
+    ax.plot(best, "-", color="C3", label="best ranked so far")
+    ax.axhline(report["train"]["default"]["objective"], color="k", ls="--", lw=1, label="default")
+    ax.axhline(
+        report["train"]["thresholds_only"]["objective"],
+        color="C2",
+        ls=":",
+        lw=1,
+        label="thresholds only",
+    )
+    ax.set_xlabel("filter settings scored")
+    ax.set_ylabel(f"{report['objective']['name']} (train)")
+    where = report["scenario"] or f"{len(report['missions']['names']['train'])} logs"
+    ax.set_title(f"{report['search']} search ({report['filter_method']}), {where}")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    ate = [np.nan if v is None else v for v in h["ate_m"]]  # no truth: nothing to draw
+    ax.scatter(ate, h["objective"], c=h["round"], s=12, cmap="viridis")
+    ax.plot(ate[0], h["objective"][0], "k+", ms=12, label="base config")
+    i = int(np.argmax(h["score"]))
+    ax.plot(ate[i], h["objective"][i], "r*", ms=12, label="chosen")
+    ax.set_xlabel("mean ATE [m] (train)")
+    ax.set_ylabel(f"{report['objective']['name']} (train)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, path)
 
 
 # ---------------------------------------------------------------------------------------------

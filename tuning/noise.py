@@ -174,7 +174,14 @@ def associate(prep: Prepared, cfg: Config, noise: NoiseParams) -> np.ndarray:
         cfg.options(),
         cfg.filter.n_max,
     )
-    kind, uid = np.asarray(kind), np.asarray(uid)
+    return labels_from(np.asarray(kind), np.asarray(uid))
+
+
+def labels_from(kind: np.ndarray, uid: np.ndarray) -> np.ndarray:
+    """Landmark label of every sonar return (L, T, M) of a pass's association codes and
+    landmark numbers (``StepOutputs.assoc_kind``, ``assoc_uid``): the landmark a return was
+    fused with or started, -1 for the others and for landmarks seen only once (they carry no
+    information about the noise, nor a loop)."""
     labels = np.where((kind == Assoc.FUSED) | (kind == Assoc.NEW), uid, -1)
     for i in range(labels.shape[0]):  # per log
         ids, counts = np.unique(labels[i][labels[i] >= 0], return_counts=True)
