@@ -77,10 +77,17 @@ def main() -> None:
     args = ap.parse_args()
     common.enable_x64()
     folder = Path(args.out) / "joint"
-    rows, table = [], []
     for scenario in args.scenarios:
         for method in args.methods:
-            r = run_one(folder, scenario, method, args)
+            run_one(folder, scenario, method, args)
+    rows, table = [], []
+    # the table: every run in the folder (earlier invocations' too), in scenario order
+    for scenario in SCENARIOS:
+        for method in ("lhs", "cem"):
+            path = folder / f"{scenario}_{method}.report.json"
+            if not path.is_file():
+                continue
+            r = json.loads(path.read_text())
             row = {
                 "scenario": scenario,
                 "method": method,
@@ -100,6 +107,7 @@ def main() -> None:
                 [
                     scenario,
                     method,
+                    f"{r['missions']['train']} + {r['missions']['test']}",
                     f"{te['default']['f1']:.3f}",
                     f"{te['thresholds_only']['f1']:.3f}",
                     f"{te['joint']['f1']:.3f}",
@@ -115,6 +123,7 @@ def main() -> None:
     header = [
         "scenario",
         "filter searcher",
+        "missions",
         "F1 default (test)",
         "thresholds only",
         "joint",
@@ -127,9 +136,9 @@ def main() -> None:
         "wall [min]",
     ]
     lines = [
-        f"Realistic sensors, {args.missions} training and {args.missions} fresh test missions "
-        "per scenario, `jaxslam tune --search all` (F1 of loop events; ATE: mean over the "
-        "test missions):",
+        "Realistic sensors, B training and B fresh test missions per scenario (`missions`), "
+        "`jaxslam tune --search all` (F1 of loop events pooled over the missions; ATE: mean "
+        "over the test missions):",
         "",
         *common.md_table(header, table),
     ]

@@ -262,3 +262,43 @@ def test_tune_on_logs_splits_train_and_test_by_log(tmp_path, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "loops_gt.csv" in err[0], err
+
+
+def test_tune_interrupted_after_a_round_resumes_to_the_uninterrupted_result(
+    tmp_path, monkeypatch, capsys
+):
+    from tuning import cli as tuning_cli
+
+    def argv(out):
+        return [
+            *_tune_argv(out, "compass_std,gate_prob")[:-2],
+            "--search",
+            "filter",
+            "--filter-candidates",
+            "4",
+            "--out",
+            str(out),
+        ]
+
+    whole = tmp_path / "whole.json"
+    assert cli.main(argv(whole)) == 0
+    out = tmp_path / "cut.json"
+    real = tuning_cli.write_text_atomic
+
+    def cut(path, text):
+        real(path, text)
+        if path.name == "state.json":
+            raise KeyboardInterrupt  # as Ctrl-C right after the first round was saved
+
+    monkeypatch.setattr(tuning_cli, "write_text_atomic", cut)
+    assert cli.main(argv(out)) != 0
+    monkeypatch.setattr(tuning_cli, "write_text_atomic", real)
+    state = json.loads((tmp_path / "cut.json.work" / "state.json").read_text())
+    assert state["round"] == 1 and len(state["score"]) == 2
+    assert cli.main(argv(out)) == 2  # the saved work is not thrown away without --resume
+    assert cli.main([*argv(out), "--resume"]) == 0
+    a = json.loads((tmp_path / "whole.report.json").read_text())
+    b = json.loads((tmp_path / "cut.report.json").read_text())
+    assert a["history"]["score"] == b["history"]["score"]
+    assert a["joint"] == b["joint"] and a["test"] == b["test"]
+    capsys.readouterr()

@@ -126,6 +126,12 @@ def register(sub) -> None:
         default=1.05,
         help="a filter setting whose mean ATE exceeds this times the base config's is not taken",
     )
+    t.add_argument(
+        "--memory-gb",
+        type=finite_float(0, lo_open=True),
+        default=1.0,
+        help="filter outputs held by one batched call of the joint search [GiB]",
+    )
     t.add_argument("--config", default=None, help="JSON config to start from")
     t.add_argument("--out", required=True, help="tuned config to write (TUNED.json)")
     t.add_argument("--resume", action="store_true", help="continue an interrupted search")
@@ -357,12 +363,12 @@ def cmd_tune(args) -> None:
     # What --resume reads back is checked before any work: one line naming a bad file.
     state_path = work / "state.json"
     state = _read_json(state_path, dict) if state_path.is_file() else None
+    write_text_atomic(work / "fingerprint.json", json.dumps({"fingerprint": fingerprint}))
     run = _Tuning(args, cfg, objective, work, state_path, test_missions)
     if space is None:
         report, tuned = run.thresholds(state)
     else:
         report, tuned = run.joint(state, space)
-    write_text_atomic(work / "fingerprint.json", json.dumps({"fingerprint": fingerprint}))
     outputs.mark_file(out, "jaxslam tune")  # first: the files below are this command's
     (_plot_search if space is None else _plot_joint)(report, plot_path)
     write_text_atomic(report_path, json.dumps(report, indent=2))
@@ -501,6 +507,7 @@ class _Tuning:
                 params,
                 self.cfg,
                 n_max=n_max,
+                memory_gb=self.args.memory_gb,
                 progress=lambda done, total, sec: _update(bar, done, total),
             )
 
@@ -548,6 +555,7 @@ class _Tuning:
             thresholds=self._search_settings(),
             ate_weight=a.ate_weight,
             max_ate_ratio=a.max_ate_ratio,
+            memory_gb=a.memory_gb,
         )
         if state is not None:
             self._checked(state, joint_mod.check_state(state, settings))
