@@ -68,7 +68,7 @@ def run_one(folder: Path, scenario: str, method: str, args) -> dict:
 def main() -> None:
     ap = common.parser(__doc__)
     ap.add_argument("--scenarios", nargs="+", default=["one_loop"], choices=SCENARIOS)
-    ap.add_argument("--methods", nargs="+", default=["lhs", "cem"], choices=("lhs", "cem"))
+    ap.add_argument("--methods", nargs="+", default=["lhs", "cem"], choices=("lhs", "cem", "grad"))
     ap.add_argument("--missions", type=count(1), default=32, help="training = test missions")
     ap.add_argument("--filter-candidates", type=count(1), default=24)
     ap.add_argument("--per-round", type=count(1), default=8)
@@ -83,7 +83,7 @@ def main() -> None:
     rows, table = [], []
     # the table: every run in the folder (earlier invocations' too), in scenario order
     for scenario in SCENARIOS:
-        for method in ("lhs", "cem"):
+        for method in ("lhs", "cem", "grad"):
             path = folder / f"{scenario}_{method}.report.json"
             if not path.is_file():
                 continue

@@ -17,6 +17,7 @@ from jaxslam import cli, logs, pipeline, runner, sim
 from jaxslam import config as config_mod
 from jaxslam import loop_closure as lc
 from tuning import gradient, joint
+from tuning import noise as noise_mod
 from tuning import problem as problem_mod
 from tuning import search as search_mod
 from tuning.objectives import Objective
@@ -180,7 +181,8 @@ def test_tune_searches_filter_settings_and_writes_the_whole_config(tmp_path, cap
 
 def test_smooth_objective_gradient_through_the_filter_matches_finite_differences(missions):
     _, _, out = pipeline.simulate_and_filter(CFG, "one_loop", np.arange(2), 3, n_max=N_MAX)
-    labelled = gradient.label(missions, out, CFG)
+    labels = noise_mod.labels_from(np.asarray(out.assoc_kind), np.asarray(out.assoc_uid))
+    labelled = gradient.label(missions, labels, CFG)
     names = ("compass_std", "bearing_std")
     objective = Objective("f1")
     st = gradient.statics(names, CFG, labelled, objective)
@@ -302,3 +304,36 @@ def test_tune_interrupted_after_a_round_resumes_to_the_uninterrupted_result(
     assert a["history"]["score"] == b["history"]["score"]
     assert a["joint"] == b["joint"] and a["test"] == b["test"]
     capsys.readouterr()
+
+
+def test_gradient_searcher_steps_along_the_gradient_of_its_own_labels(missions):
+    names = ("compass_std", "bearing_std")
+    space = FilterSpace.of(names)
+    objective = Objective("f1")
+    settings = joint.JointSettings(
+        search="filter", method="grad", candidates=2, learning_rate=0.05, temperature=0.5
+    )
+    saved = []
+    result = joint.search(
+        missions,
+        CFG,
+        space,
+        objective,
+        settings,
+        n_max=N_MAX,
+        checkpoint=lambda s: saved.append(json.loads(json.dumps(s))),
+    )
+    assert result.unit.shape == (2, 2) and result.gradient_evaluations == 1
+    np.testing.assert_array_equal(result.unit[0], space.base_unit())
+    # the gradient it stepped on: that of the base config's own labels, in the unit box
+    _, _, out = pipeline.simulate_and_filter(CFG, "one_loop", np.arange(2), 3, n_max=N_MAX)
+    labels = noise_mod.labels_from(np.asarray(out.assoc_kind), np.asarray(out.assoc_uid))
+    labelled = gradient.label(missions, labels, CFG)
+    st = gradient.statics(names, CFG, labelled, objective)
+    args = (CFG.filter_params(), CFG.detector_params(), gradient.arrays(labelled), 0.5)
+    _, g = gradient.value_and_grad(np.zeros(2), *args, st)
+    want = 2.0 * np.asarray(space.spans) * np.asarray(g)
+    np.testing.assert_allclose(saved[0]["gradient"], want, rtol=1e-6, atol=1e-12)
+    # Adam's first step is the learning rate along the sign of the gradient (ascent)
+    step = np.where(np.abs(want) > 0, 0.05 * np.sign(want), 0.0)
+    np.testing.assert_allclose(result.unit[1], np.clip(0.5 + step, 0, 1), atol=1e-6)

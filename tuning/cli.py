@@ -103,7 +103,10 @@ def register(sub) -> None:
         help="filter settings scored (the base config first); each costs a pass per mission",
     )
     t.add_argument(
-        "--filter-method", default="lhs", choices=("lhs", "random", "cem"), help="filter searcher"
+        "--filter-method",
+        default="lhs",
+        choices=("lhs", "random", "cem", "grad"),
+        help="filter searcher (grad: Adam on the smooth objective through the filter)",
     )
     t.add_argument(
         "--per-round", type=count(1), default=8, help="filter settings per round (one batch)"
@@ -643,6 +646,7 @@ class _Tuning:
             },
             "evaluations": int(result.unit.shape[0]),
             "threshold_evaluations": result.threshold_evaluations,
+            "gradient_evaluations": result.gradient_evaluations,
             "filter_passes": result.filter_passes + units.shape[0] * (train.count + test.count),
             "search_seconds": result.seconds,
             "history": {

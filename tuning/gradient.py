@@ -76,12 +76,11 @@ class Statics(NamedTuple):
     objective: Objective
 
 
-def label(missions, outputs, cfg: Config) -> Labelled:
-    """The returns of ``missions`` (:class:`tuning.joint.Missions`) labelled by ``outputs``
-    (their filter pass with the config's association, a leading mission axis)."""
-    labels = noise_mod.canonical(
-        noise_mod.labels_from(np.asarray(outputs.assoc_kind), np.asarray(outputs.assoc_uid))
-    )
+def label(missions, labels: np.ndarray, cfg: Config) -> Labelled:
+    """The returns of ``missions`` (:class:`tuning.joint.Missions`) labelled by ``labels``
+    ((B, T, M), :func:`tuning.noise.labels_from` of their pass with the config's
+    association)."""
+    labels = noise_mod.canonical(np.asarray(labels))
     inp = missions.inputs
     valid = np.asarray(inp.sonar_valid) & (labels >= 0)
     inputs = inp._replace(sonar_valid=valid, sonar_id=np.where(valid, labels, -1))
@@ -163,16 +162,15 @@ def smooth_objective(theta, base, detector, labelled: Labelled, temperature, st:
         intensity = lc.smooth_table(detector, table, temperature)
         return jnp.stack(lc.smooth_counts(intensity, table.t, ev, ev_valid, labelled.tol))
 
-    counts = jnp.sum(
-        jax.vmap(one)(
-            labelled.inputs,
-            jnp.asarray(labelled.pose0),
-            jnp.asarray(labelled.std0),
-            jnp.asarray(labelled.events),
-            jnp.asarray(labelled.event_valid),
-        ),
-        axis=0,
+    per_mission = (
+        labelled.inputs,
+        jnp.asarray(labelled.pose0),
+        jnp.asarray(labelled.std0),
+        jnp.asarray(labelled.events),
+        jnp.asarray(labelled.event_valid),
     )
+    # one mission after another (lax.map): the reverse pass holds one mission's segments
+    counts = jnp.sum(jax.lax.map(lambda a: one(*a), per_mission), axis=0)
     return st.objective.soft(counts[0], counts[1], counts[2])
 
 

@@ -11,7 +11,9 @@ passes (:class:`tuning.problem.LoopProblem`), never by filtering again:
   flattened, each with its own :class:`jaxslam.ekf.FilterParams`, in chunks sized to
   memory; one compiled program per capacity rung whatever K and the values);
 - :func:`search` proposes K filter settings a round (Latin hypercube, random or the
-  cross-entropy method in :class:`tuning.space.FilterSpace`, the base config first), and for
+  cross-entropy method in :class:`tuning.space.FilterSpace`, the base config first; or one a
+  round by Adam on the smooth objective, differentiated through the filter with the
+  associations held fixed, :mod:`tuning.gradient`), and for
   each runs the threshold searcher of :func:`tuning.search.search` on its tables
   (``search="all"``) or scores the base thresholds (``"filter"``). A setting's score is its
   best loop objective minus ``ate_weight`` times its mean ATE over dead reckoning; a setting
@@ -34,11 +36,14 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from jaxslam import pipeline, runner, sim
 from jaxslam.config import Config
 from jaxslam.contracts import StepInputs
 from jaxslam.ekf import FilterParams, init_belief, no_sonar
+from tuning import gradient as gradient_mod
+from tuning import noise as noise_mod
 from tuning import problem as problem_mod
 from tuning import search as search_mod
 from tuning import space as space_mod
@@ -46,7 +51,7 @@ from tuning.objectives import Objective
 from tuning.space import FilterSpace, SearchSpace
 
 SEARCHES = ("thresholds", "filter", "all")
-FILTER_METHODS = ("lhs", "random", "cem")
+FILTER_METHODS = ("lhs", "random", "cem", "grad")
 INFEASIBLE = -3.0  # below every objective's range: feasible settings always rank first
 
 
@@ -148,6 +153,7 @@ class Evaluation(NamedTuple):
     problems: list  # K LoopProblems (B missions each)
     ate: np.ndarray  # (K, B) [m]
     seconds: float
+    labels: list | None = None  # with keep_labels: K arrays (B, T, M) of return labels
 
 
 def evaluate(
@@ -158,11 +164,14 @@ def evaluate(
     n_max: int,
     memory_gb: float = 1.0,
     progress: Callable[[int, int, float], None] | None = None,
+    keep_labels: bool = False,
 ) -> Evaluation:
     """Filter every mission of ``ms`` with every setting of ``params`` (a leading K axis): the
     ``K * B`` runs flattened (setting-major) into batched calls of at most ``memory_gb`` of
     outputs, each run with its own parameters (``runner.run_segments(...,
-    per_mission_params=True)``, capacity following the maps up to ``n_max``)."""
+    per_mission_params=True)``, capacity following the maps up to ``n_max``). With
+    ``keep_labels`` the landmark label of every return (:func:`tuning.noise.labels_from`) is
+    kept too, for the gradient (:mod:`tuning.gradient`)."""
     t0 = time.perf_counter()
     k = int(jnp.shape(params.gate_prob)[0])
     b = ms.count
@@ -175,7 +184,7 @@ def evaluate(
     chunk = max(1, min(k * b, int(memory_gb * 2**30 // per)))
     flat_k = np.repeat(np.arange(k), b)
     flat_b = np.tile(np.arange(b), k)
-    tables, ate = [], np.zeros(k * b)
+    tables, ate, labels = [], np.zeros(k * b), []
     segment = runner.segment_length(steps)
     for lo in range(0, k * b, chunk):
         ks, bs = flat_k[lo : lo + chunk], flat_b[lo : lo + chunk]
@@ -203,6 +212,10 @@ def evaluate(
             tol=cfg.detector.tol,
         )
         tables.append(part.tables)
+        if keep_labels:
+            labels.append(
+                noise_mod.labels_from(np.asarray(out.assoc_kind), np.asarray(out.assoc_uid))
+            )
         ate[lo : lo + len(bs)] = mission_ate(np.asarray(out.pose)[..., :2], ms.true_xy[bs])
         if progress is not None:
             progress(lo + len(bs), k * b, time.perf_counter() - t0)
@@ -215,7 +228,11 @@ def evaluate(
         )
         for i in range(k)
     ]
-    return Evaluation(problems, ate.reshape(k, b), time.perf_counter() - t0)
+    kept = None
+    if keep_labels:
+        flat = np.concatenate(labels)
+        kept = [flat[i * b : (i + 1) * b] for i in range(k)]
+    return Evaluation(problems, ate.reshape(k, b), time.perf_counter() - t0, kept)
 
 
 class _Ticks:
@@ -245,12 +262,15 @@ class JointSettings:
     """What the joint search spends and how it ranks settings.
 
     ``search``: ``"all"`` (thresholds searched on every filter setting's tables) or
-    ``"filter"`` (the base thresholds only); ``method``: ``lhs``, ``random`` or ``cem`` over
-    the filter space; ``candidates``: filter settings scored in all, ``per_round`` a round
-    (one batched call; ``cem``'s population); ``thresholds``: the inner threshold searcher's
-    method and budget (:class:`tuning.search.SearchSettings`); ``ate_weight``: lambda of
-    ``objective - lambda * mean(ATE / DR)``; ``max_ate_ratio``: a setting whose mean ATE
-    exceeds this times the base setting's is infeasible (``inf``: no limit)."""
+    ``"filter"`` (the base thresholds only); ``method``: ``lhs``, ``random``, ``cem`` over
+    the filter space, or ``grad`` (Adam from the base config on the smooth objective, its
+    gradient through the filter, ``learning_rate`` in the unit box, ``temperature`` of the
+    smooth detector; one setting a round); ``candidates``: filter settings scored in all,
+    ``per_round`` a round (one batched call; ``cem``'s population); ``thresholds``: the
+    inner threshold searcher's method and budget (:class:`tuning.search.SearchSettings`);
+    ``ate_weight``: lambda of ``objective - lambda * mean(ATE / DR)``; ``max_ate_ratio``: a
+    setting whose mean ATE exceeds this times the base setting's is infeasible (``inf``: no
+    limit); ``memory_gb``: filter outputs held per batched call (:func:`evaluate`)."""
 
     search: str = "all"
     method: str = "lhs"
@@ -262,6 +282,8 @@ class JointSettings:
     ate_weight: float = 0.0
     max_ate_ratio: float = 1.05
     memory_gb: float = 1.0  # outputs held per batched filter call
+    learning_rate: float = 0.05  # grad: Adam step in the unit box
+    temperature: float = 0.5  # grad: the smooth detector's
 
     def __post_init__(self):
         if self.search not in ("filter", "all"):
@@ -288,6 +310,7 @@ class JointResult(NamedTuple):
     threshold_evaluations: int  # threshold settings scored in all
     filter_passes: int  # mission filter passes in all
     seconds: float
+    gradient_evaluations: int = 0  # grad: gradients through the filter (each over B missions)
 
 
 def _candidates(space: FilterSpace, settings: JointSettings) -> np.ndarray:
@@ -393,18 +416,13 @@ def search(
     base_det = cfg.detector_params(cfg.dtype)
     t_start = time.perf_counter() - state["seconds"]
     fixed = _candidates(space, settings)
-    if settings.method == "cem":
-        total = max(1, math.ceil(settings.candidates / settings.per_round)) if space.dim else 1
-    else:
-        total = math.ceil(fixed.shape[0] / settings.per_round)
-    per = settings.per_round if settings.method == "cem" else fixed.shape[0]
-    passes = (total * per if settings.method == "cem" else per) * ms.count
+    method = settings.method
+    total, per_round = _budget(space, settings, fixed)
+    sampled = method in ("lhs", "random")
+    passes = (fixed.shape[0] if sampled else total * per_round) * ms.count
     while state["round"] < total:
         r = state["round"]
-        if settings.method == "cem":
-            units = _cem_round(state, space, settings, r)
-        else:
-            units = fixed[r * settings.per_round : (r + 1) * settings.per_round]
+        units = _propose(state, space, settings, fixed, r)
 
         done0 = len(state["score"]) * ms.count
 
@@ -419,6 +437,7 @@ def search(
             n_max=n_max,
             memory_gb=settings.memory_gb,
             progress=tick,
+            keep_labels=method == "grad",
         )
         ate0 = float(np.mean(state["ate"][0])) if state["ate"] else float(np.mean(ev.ate[0]))
         for i in range(units.shape[0]):
@@ -433,14 +452,83 @@ def search(
             state["counts"].append(np.asarray(counts, int).tolist())
             state["rounds"].append(r)
             state["threshold_evaluations"] += int(n_eval)
-        if settings.method == "cem":
+        if method == "cem":
             _cem_refit(state, settings, r)
+        elif method == "grad" and r + 1 < total:
+            _grad_step(
+                state, space, settings, (ms, cfg, ev.labels[0]), (tspace, base_det, objective)
+            )
         state["round"] += 1
         state["seconds"] = time.perf_counter() - t_start
         if checkpoint is not None:
             checkpoint(state)
     state["done"] = True
     return result_of(state, ms.count)
+
+
+def _budget(space: FilterSpace, settings: JointSettings, fixed) -> tuple[int, int]:
+    """Rounds, and settings per round."""
+    if settings.method == "cem":
+        return (
+            max(1, math.ceil(settings.candidates / settings.per_round)) if space.dim else 1,
+            settings.per_round,
+        )
+    if settings.method == "grad":  # one setting a round: the iterate
+        return (settings.candidates if space.dim else 1), 1
+    return math.ceil(fixed.shape[0] / settings.per_round), settings.per_round
+
+
+def _propose(state, space: FilterSpace, settings: JointSettings, fixed, r: int) -> np.ndarray:
+    """The unit points of round ``r``."""
+    if settings.method == "cem":
+        return _cem_round(state, space, settings, r)
+    if settings.method == "grad":
+        return np.asarray(state.setdefault("current", space.base_unit().tolist()))[None, :]
+    return fixed[r * settings.per_round : (r + 1) * settings.per_round]
+
+
+def _grad_step(state, space: FilterSpace, settings: JointSettings, data, scoring) -> None:
+    """One Adam (optax) ascent step of the iterate on the smooth detector's objective, its
+    gradient through the filter with the associations of the iterate's own pass held fixed
+    (:mod:`tuning.gradient`) and the thresholds the inner search found for it; the sigmas move,
+    the probabilities and the window keep their values."""
+    ms, cfg, labels = data
+    tspace, base_det, objective = scoring
+    unit = np.asarray(state["current"], float)
+    names = tuple(n for n in space.names if space_mod._kind(n) == "log")
+    idx = [space.names.index(n) for n in names]
+    gu = np.zeros(space.dim)
+    if names:
+        params = jax.tree.map(
+            lambda a: a[0], space.params(unit[None, :], cfg.filter_params(cfg.dtype))
+        )
+        labelled = gradient_mod.label(ms, labels, cfg)
+        st = gradient_mod.statics(names, cfg, labelled, objective)
+        t_unit = np.asarray(state["threshold_unit"][-1], float)[None, :]
+        det = jax.tree.map(lambda a: a[0], tspace.settings(jnp.asarray(t_unit), base_det))
+        _, g = gradient_mod.value_and_grad(
+            jnp.zeros(len(names), cfg.dtype),
+            params,
+            det,
+            gradient_mod.arrays(labelled),
+            settings.temperature,
+            st,
+        )
+        # d objective / d unit = 2 span d objective / d log sigma (delta = span (2u - 1))
+        gu[idx] = 2.0 * np.asarray(space.spans)[idx] * np.where(np.isfinite(g), g, 0.0)
+    opt = optax.adam(settings.learning_rate)
+    u = jnp.asarray(unit)
+    opt_state = opt.init(u)
+    if state.get("opt") is not None:
+        leaves, tree = jax.tree.flatten(opt_state)
+        opt_state = jax.tree.unflatten(
+            tree, [jnp.asarray(a, x.dtype) for a, x in zip(state["opt"], leaves, strict=True)]
+        )
+    updates, opt_state = opt.update(-jnp.asarray(gu), opt_state, u)  # ascent
+    state["current"] = np.clip(np.asarray(optax.apply_updates(u, updates)), 0.0, 1.0).tolist()
+    state["opt"] = [np.asarray(a).tolist() for a in jax.tree.leaves(opt_state)]
+    state["gradient"] = gu.tolist()
+    state["gradient_evaluations"] = state.get("gradient_evaluations", 0) + 1
 
 
 def _cem_round(state, space: FilterSpace, settings: JointSettings, r: int) -> np.ndarray:
@@ -483,4 +571,5 @@ def result_of(state: dict, missions: int) -> JointResult:
         threshold_evaluations=int(state["threshold_evaluations"]),
         filter_passes=n * missions,
         seconds=float(state["seconds"]),
+        gradient_evaluations=int(state.get("gradient_evaluations", 0)),
     )
