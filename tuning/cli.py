@@ -584,17 +584,17 @@ class _Tuning:
         tspace = SearchSpace()
         base_det = cfg.detector_params(cfg.dtype)
         base_t = tspace.unit_of(base_det)
+        best = result.best
+        units = np.stack([space.base_unit(), result.unit[best]])
+        tr_base = self._evaluate(train, space, units, n_max, "train")
         # thresholds only: the threshold search on the base config's passes (in "all", the
         # inner search of the base setting, which is the first scored)
         if settings.search == "all":
             thr_unit = result.threshold_unit[0]
         else:
             print("thresholds-only search on the base config's passes", file=sys.stderr)
-            base_ev = self._evaluate(train, space, space.base_unit()[None, :], n_max, "train")
-            ev = search_mod.Evaluator(base_ev.problems[0], tspace, self.objective, base_det)
+            ev = search_mod.Evaluator(tr_base.problems[0], tspace, self.objective, base_det)
             thr_unit = search_mod.search(ev, a.method, self._search_settings()).best_unit
-        best = result.best
-        units = np.stack([space.base_unit(), result.unit[best]])
         t_ev = self._evaluate(test, space, units, n_max, "test")
 
         def scored(problem, t_unit, ate, dr):
@@ -602,7 +602,6 @@ class _Tuning:
             s, c = e.scores(np.asarray(t_unit)[None, :])
             return _scores(c[0], s[0], ate, dr)
 
-        tr_base = self._evaluate(train, space, units, n_max, "train")
         rows = {
             "default": (0, base_t),
             "thresholds_only": (0, thr_unit),

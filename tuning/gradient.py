@@ -34,6 +34,7 @@ from jaxslam.ekf import FilterParams, Observe, init_belief, run_filter
 from tuning import noise as noise_mod
 from tuning import space as space_mod
 from tuning.objectives import Objective
+from tuning.problem import pad_events
 
 CHUNK = noise_mod.CHUNK  # steps per checkpointed segment of the reverse pass
 
@@ -85,7 +86,7 @@ def label(missions, labels: np.ndarray, cfg: Config) -> Labelled:
     valid = np.asarray(inp.sonar_valid) & (labels >= 0)
     inputs = inp._replace(sonar_valid=valid, sonar_id=np.where(valid, labels, -1))
     placed = np.any(valid, axis=-1)  # the replay places exactly the labelled returns
-    ev, ev_valid = _events(missions.events)
+    ev, ev_valid = pad_events(missions.events)
     return Labelled(
         jax.tree.map(jnp.asarray, inputs),
         np.asarray(missions.pose0),
@@ -96,12 +97,6 @@ def label(missions, labels: np.ndarray, cfg: Config) -> Labelled:
         noise_mod.labelled_slots(labels),
         max(1, int(np.max(np.sum(placed, axis=-1)))),
     )
-
-
-def _events(events):
-    from tuning.problem import pad_events
-
-    return pad_events(events)
 
 
 def statics(names, cfg: Config, labelled: Labelled, objective: Objective) -> Statics:

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxslam import pipeline, runner, sim
+from jaxslam import memory, pipeline, runner, sim
 from jaxslam.config import Config
 from jaxslam.contracts import StepInputs
 from jaxslam.ekf import FilterParams, init_belief, no_sonar
@@ -180,7 +180,7 @@ def evaluate(
     inputs = ms.inputs
     steps = int(inputs.dt.shape[1])
     m_max = int(inputs.sonar_valid.shape[-1])
-    per = (steps * ((3 * m_max + 12) + (6 * m_max + 45)) + 2 * (5 + 2 * n_max) ** 2) * 8
+    per = memory.run_bytes(1, steps, m_max, n_max, cfg.filter.itemsize)
     chunk = max(1, min(k * b, int(memory_gb * 2**30 // per)))
     flat_k = np.repeat(np.arange(k), b)
     flat_b = np.tile(np.arange(b), k)

@@ -16,8 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from jaxslam.config import NOISE_ALIASES
 from jaxslam.ekf import FilterParams
 from jaxslam.loop_closure import DetectorParams
+from tuning.noise import BIAS_PARAMETERS
 
 NAMES = ("dt1", "dt2", "dt3", "dist", "dist_fraction")
 UNITS = {"dt1": "s", "dt2": "s", "dt3": "s", "dist": "m", "dist_fraction": "1"}
@@ -118,25 +120,9 @@ def grid_points(k: int, dim: int) -> np.ndarray:
 # Filter settings: what changes the estimate (searched with ``jaxslam tune --search filter|all``)
 
 # the seven noise sigmas (config name -> NoiseParams field), scaled in log
-NOISE_FIELDS = {
-    "position_process_std": "q_xy",
-    "heading_process_std": "q_phi",
-    "velocity_process_std": "q_v",
-    "range_std": "r_range",
-    "bearing_std": "r_bearing",
-    "compass_std": "r_heading",
-    "dvl_std": "r_vel",
-}
-# the bias states' noise (config name = NoiseParams field; the model's state), scaled in log
-BIAS_FIELDS = {
-    "gyro_bias_walk": "gyro_bias",
-    "gyro_bias_std": "gyro_bias",
-    "compass_bias_walk": "compass_bias",
-    "compass_bias_std": "compass_bias",
-    "dvl_scale_walk": "dvl_scale",
-    "dvl_scale_std": "dvl_scale",
-    "dvl_misalignment_std": "dvl_misalignment",
-}
+NOISE_FIELDS = dict(NOISE_ALIASES)
+# the bias states' noise (config name = NoiseParams field -> the model's state), scaled in log
+BIAS_FIELDS = {name: state for name, (_, _, state) in BIAS_PARAMETERS.items()}
 PROBABILITIES = ("gate_prob", "new_landmark_prob")  # association section, in logit
 WINDOW = "tentative_window"  # association section, in seconds
 FILTER_NAMES = (*NOISE_FIELDS, *PROBABILITIES, WINDOW, *BIAS_FIELDS)
