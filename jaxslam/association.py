@@ -54,6 +54,9 @@ class Gating(NamedTuple):
     innovation: Float[Array, "M N 2"]
     innovation_cov: Float[Array, "N 2 2"]
     d2: Float[Array, "M N"]  # squared Mahalanobis distance, +inf for inactive slots
+    # Student-t returns' degrees of freedom (the gates are then the t's quantiles); None: the
+    # Gaussian (chi-square gates)
+    dof: Float[Array, ""] | None = None
 
 
 class Association(NamedTuple):
@@ -69,6 +72,45 @@ class Association(NamedTuple):
 def chi2_2dof(prob: ArrayLike) -> Array:
     """Chi-square quantile for 2 degrees of freedom (closed form, differentiable)."""
     return -2.0 * jnp.log1p(-prob)
+
+
+def gate_quantile(prob: ArrayLike, dof: ArrayLike | None = None) -> Array:
+    """The gate on a return's D^2 at probability ``prob``: the chi-square quantile for 2
+    degrees of freedom, or with ``dof`` (Student-t returns, traced; inf is the Gaussian) the
+    quantile of D^2 = v' S^-1 v of a bivariate t of scale S, D^2 / 2 ~ F(2, dof), whose CDF
+    ``1 - (1 + x / dof)^(-dof / 2)`` inverts in closed form: ``dof ((1 - prob)^(-2 / dof) -
+    1)``. Differentiable in both."""
+    chi = chi2_2dof(prob)
+    if dof is None:
+        return chi
+    dof = jnp.asarray(dof)
+    finite = jnp.isfinite(dof)
+    d = jnp.where(finite, dof, 1.0)  # the unused branch stays finite (its gradient too)
+    return jnp.where(finite, d * jnp.expm1(-(2.0 / d) * jnp.log1p(-prob)), chi)
+
+
+def t_even_quantiles(prob: Float[ArrayLike, ""], dof: Float[ArrayLike, ""], k_max: int) -> Array:
+    """The joint gates of Student-t returns: quantiles at ``prob`` of D^2 of a 2k-dimensional
+    multivariate t with ``dof`` degrees of freedom (``D^2 / 2k ~ F(2k, dof)``) for k = 0, 1,
+    ..., k_max (entry 0 is 0); the chi-square ones (:func:`chi2_even_quantiles`) where ``dof``
+    is inf. The CDF is the regularized incomplete beta ``I_u(k, dof / 2)`` at ``u = x / (x +
+    dof)``, inverted by a fixed number of bisections in u (a comparison threshold: no
+    gradient)."""
+    prob = jax.lax.stop_gradient(jnp.asarray(prob))
+    dof = jax.lax.stop_gradient(jnp.asarray(dof, prob.dtype))
+    finite = jnp.isfinite(dof)
+    d = jnp.where(finite, dof, 1.0)
+    k = jnp.arange(1, k_max + 1, dtype=prob.dtype)
+    lo = jnp.zeros_like(k)
+    hi = jnp.ones_like(k)
+    for _ in range(60 if prob.dtype == jnp.float64 else 30):  # static bisection steps
+        mid = 0.5 * (lo + hi)
+        below = jax.scipy.special.betainc(k, 0.5 * d, mid) < prob
+        lo, hi = jnp.where(below, mid, lo), jnp.where(below, hi, mid)
+    u = 0.5 * (lo + hi)
+    t = d * u / (1.0 - u)
+    chi = chi2_even_quantiles(prob, k_max)
+    return jnp.where(finite, jnp.concatenate([jnp.zeros(1, prob.dtype), t]), chi)
 
 
 def chi2_even_quantiles(prob: Float[ArrayLike, ""], k_max: int) -> Float[Array, " K"]:
@@ -125,8 +167,12 @@ def gate(
     r_range: Float[ArrayLike, ""],
     r_bearing: Float[ArrayLike, ""],
     linearize_at: tuple[Float[ArrayLike, " 3"], Float[ArrayLike, "N 2"]] | None = None,
+    dof: Float[ArrayLike, ""] | None = None,
 ) -> Gating:
     """Innovations, covariances S and D^2 = v' S^-1 v (eq. 5) of all return-landmark pairs.
+
+    ``dof``: the degrees of freedom of Student-t returns (``r_range`` and ``r_bearing`` their
+    scale), kept in the result for :func:`associate`'s gates; None: Gaussian returns.
 
     The Jacobians are evaluated at the current estimate, or at ``linearize_at = (pose,
     landmarks)`` (first-estimates Jacobians); the predicted returns always at the estimate.
@@ -154,35 +200,35 @@ def gate(
     v0, v1 = innovation[..., 0], innovation[..., 1]
     d2 = (c[None, :] * v0 * v0 - 2.0 * b[None, :] * v0 * v1 + a[None, :] * v1 * v1) / det[None, :]
     d2 = jnp.where(active[None, :], d2, jnp.inf)
-    return Gating(predicted, h_pose, h_lm, innovation, s, d2)
+    return Gating(predicted, h_pose, h_lm, innovation, s, d2, dof)
 
 
-def _finish(gating: Gating, usable, slot, new_landmark_prob) -> tuple[Array, Array, Array]:
+def _finish(gating: Gating, usable, slot, new_landmark_prob, dof) -> tuple[Array, Array, Array]:
     """(slot, kind, d2) of returns paired in ``slot`` (or -1): unpaired returns beyond the
     second gate of every landmark start one, the rest are ambiguous and rejected."""
     m = slot.shape[0]
     dmin = jnp.min(gating.d2, axis=1)
     fuse = usable & (slot >= 0)
-    new = usable & ~fuse & (dmin > chi2_2dof(new_landmark_prob))
+    new = usable & ~fuse & (dmin > gate_quantile(new_landmark_prob, dof))
     kind = jnp.where(fuse, Assoc.FUSED, jnp.where(new, Assoc.NEW, Assoc.REJECTED))
     chosen = gating.d2[jnp.arange(m), jnp.clip(slot, 0, gating.d2.shape[1] - 1)]
     return jnp.where(fuse, slot, -1), kind, jnp.where(fuse, chosen, dmin)
 
 
-def _compatible(gating: Gating, usable, gate_prob) -> Array:
-    return usable[:, None] & (gating.d2 < chi2_2dof(gate_prob))
+def _compatible(gating: Gating, usable, gate_prob, dof) -> Array:
+    return usable[:, None] & (gating.d2 < gate_quantile(gate_prob, dof))
 
 
-def _nearest_neighbour(gating: Gating, usable, gate_prob):
+def _nearest_neighbour(gating: Gating, usable, gate_prob, dof):
     best = jnp.argmin(gating.d2, axis=1)
-    fuse = jnp.any(_compatible(gating, usable, gate_prob), axis=1)
+    fuse = jnp.any(_compatible(gating, usable, gate_prob, dof), axis=1)
     return jnp.where(fuse, best, -1)
 
 
-def _icnn(gating: Gating, usable, gate_prob):
+def _icnn(gating: Gating, usable, gate_prob, dof):
     """Greedy global nearest neighbour with mutual exclusion (m passes over the M x N gate)."""
     m, n = gating.d2.shape
-    d2 = jnp.where(_compatible(gating, usable, gate_prob), gating.d2, jnp.inf)
+    d2 = jnp.where(_compatible(gating, usable, gate_prob, dof), gating.d2, jnp.inf)
 
     def take(_, carry):
         d2, slot = carry
@@ -207,11 +253,13 @@ class _Search(NamedTuple):
     nodes: Int[Array, ""]
 
 
-def _jcbb(gating: Gating, cov, usable, gate_prob, r_range, r_bearing, max_nodes, max_candidates):
+def _jcbb(
+    gating: Gating, cov, usable, gate_prob, r_range, r_bearing, max_nodes, max_candidates, dof
+):
     """JCBB; a step where at most one return has a compatible landmark needs no search (the
     joint test is then the individual one), and ``lax.cond`` skips the search's setup too
     (under ``vmap`` both branches run; under ``lax.map`` and for one mission only one)."""
-    compat = _compatible(gating, usable, gate_prob)
+    compat = _compatible(gating, usable, gate_prob, dof)
     trivial = jnp.sum(jnp.any(compat, axis=1)) <= 1
 
     def nearest(_):
@@ -221,13 +269,15 @@ def _jcbb(gating: Gating, cov, usable, gate_prob, r_range, r_bearing, max_nodes,
 
     def search(_):
         return _jcbb_search(
-            gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, max_candidates
+            gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, max_candidates, dof
         )
 
     return jax.lax.cond(trivial, nearest, search, None)
 
 
-def _jcbb_search(gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, max_candidates):
+def _jcbb_search(
+    gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, max_candidates, dof
+):
     m, n_max = gating.d2.shape
     k = min(max_candidates, n_max)
     dtype = gating.d2.dtype
@@ -237,7 +287,10 @@ def _jcbb_search(gating, cov, compat, gate_prob, r_range, r_bearing, max_nodes, 
     # Returns after level d that still have a candidate: the bound's optimistic remainder.
     has = (n_cand > 0).astype(jnp.int32)
     remaining = jnp.sum(has) - jnp.cumsum(has)
-    thresholds = chi2_even_quantiles(gate_prob, m)
+    if dof is None:
+        thresholds = chi2_even_quantiles(gate_prob, m)
+    else:
+        thresholds = t_even_quantiles(gate_prob, dof, m)
 
     # Innovation covariances between all candidate pairs, once per step: (C, 2, C, 2), C = m k,
     # S_ab = H_a P H_b' with H = [H_pose | H_landmark] touching 3 pose and 2 landmark columns.
@@ -380,8 +433,11 @@ def associate(
 
     ``active`` and ``labels`` are the map's slots (in use; their true ids for ``"known"``).
     ``joint`` is needed by ``"jcbb"`` only (joint innovation covariances); ``max_nodes`` may be
-    traced, ``max_candidates`` is static.
+    traced, ``max_candidates`` is static. ``gating.dof`` (Student-t returns, see :func:`gate`)
+    makes every gate the t's quantile of its probability (:func:`gate_quantile`,
+    :func:`t_even_quantiles`).
     """
+    dof = gating.dof
     z, valid, ids = returns
     finite = jnp.all(jnp.isfinite(z), axis=1) & (z[:, 0] > 0)
     usable = valid & finite
@@ -391,17 +447,17 @@ def associate(
         slot, kind, d2 = _known(gating, usable, ids, active, labels)
     elif method in ("nn", "icnn", "jcbb"):
         if method == "nn":
-            paired = _nearest_neighbour(gating, usable, gate_prob)
+            paired = _nearest_neighbour(gating, usable, gate_prob, dof)
         elif method == "icnn":
-            paired = _icnn(gating, usable, gate_prob)
+            paired = _icnn(gating, usable, gate_prob, dof)
         else:
             if joint is None:
                 raise ValueError("association 'jcbb' needs joint (a JointModel)")
             cov, r_range, r_bearing = joint
             paired, nodes, truncated = _jcbb(
-                gating, cov, usable, gate_prob, r_range, r_bearing, max_nodes, max_candidates
+                gating, cov, usable, gate_prob, r_range, r_bearing, max_nodes, max_candidates, dof
             )
-        slot, kind, d2 = _finish(gating, usable, paired, new_landmark_prob)
+        slot, kind, d2 = _finish(gating, usable, paired, new_landmark_prob, dof)
     else:
         raise ValueError(f"unknown association method {method!r}; expected one of {METHODS}")
     kind = jnp.where(valid & ~finite, Assoc.INVALID, kind)

@@ -13,7 +13,8 @@ values live in :mod:`jaxslam.defaults`, which the library's defaults read too:
                 "gyro_bias_std": 0.005, "gyro_bias_walk": 0.0001,
                 "compass_bias_std": 0.08727, "compass_bias_walk": 0.0005,
                 "dvl_scale_std": 0.02, "dvl_scale_walk": 1e-05,
-                "dvl_misalignment_std": 0.03491},
+                "dvl_misalignment_std": 0.03491,
+                "sonar_model": "gaussian", "sonar_dof": 4.0},
       "model": {"compass_bias": false, "dvl_scale": false, "gyro_bias": false,
                 "dvl_misalignment": false},
       "association": {"method": "icnn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
@@ -40,6 +41,11 @@ and ``dvl_misalignment_std`` are their initial standard deviations ([rad/s], [ra
 [rad]), the ``*_walk`` settings their random-walk densities ([rad/s/sqrt(s)],
 [rad/sqrt(s)], [1/sqrt(s)]; 0: a constant), read only where the state is on
 (``docs/model.md``).
+
+``noise.sonar_model`` is ``"gaussian"`` (the paper's eq. 3) or ``"student_t"``: heavy-tailed
+returns of ``sonar_dof`` degrees of freedom, ``range_std`` and ``bearing_std`` then the t's
+scale (its robust sigma), each return weighted in the update and the gates at the t's
+quantiles (``docs/model.md``).
 
 One name per noise number: the long names above (what ``jaxslam fit-noise`` writes; a scalar
 sets both components of a two-component setting). The filter's short names (``q_xy``,
@@ -77,7 +83,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxslam import defaults as _defaults
-from jaxslam.contracts import ANCHORS, JACOBIANS, FilterOptions, NavModel
+from jaxslam.contracts import ANCHORS, JACOBIANS, SONAR_MODELS, FilterOptions, NavModel
 from jaxslam.contracts import ASSOCIATION_METHODS as METHODS
 from jaxslam.ekf import FilterParams, NoiseParams
 from jaxslam.loop_closure import DetectorParams
@@ -110,6 +116,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "noise": {
         **{long: copy.deepcopy(_defaults.NOISE[short]) for long, short in NOISE_ALIASES.items()},
         **copy.deepcopy(_defaults.BIAS_NOISE),
+        **copy.deepcopy(_defaults.SONAR),
     },
     "model": copy.deepcopy(_defaults.MODEL),
     "association": copy.deepcopy(_defaults.ASSOCIATION),
@@ -121,7 +128,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 HELP = {
     "noise": (
         "noise standard deviations (process per sqrt(s)); the bias states' initial stds and "
-        "random walks (read where 'model' enables the state)"
+        "random walks (read where 'model' enables the state); sonar_model 'gaussian' or "
+        "'student_t' (heavy-tailed returns of sonar_dof degrees of freedom)"
     ),
     "model": (
         "bias states of the navigation state (true/false each): compass_bias, dvl_scale, "
@@ -174,6 +182,8 @@ _LIMITS = {"filter.n_max": MAX_N_MAX, "filter.m_max": 1024, "detector.buffer": 1
 # Noise standard deviations and initial_std must lie in [_MIN_STD, _MAX_STD] (initial_std
 # may also be 0): outside it, squares underflow to 0 or overflow the covariance.
 _MIN_STD, _MAX_STD = 1e-9, 1e3
+# noise.sonar_dof in this range (above it the Student-t is the Gaussian to many digits)
+MIN_SONAR_DOF, MAX_SONAR_DOF = 0.5, 1e6
 # filter.dt at most this [s] (sigma**2 * dt must stay finite).
 _MAX_DT = 3600.0
 
@@ -348,7 +358,19 @@ def _validate(cfg: dict, where: str, spelled: dict) -> None:
 
 
 def _validate_noise(noise: dict, where: str, spelled: dict) -> None:
+    if noise["sonar_model"] not in SONAR_MODELS:
+        raise ConfigError(
+            f"{where}: 'noise.sonar_model' must be one of {SONAR_MODELS}, "
+            f"got {_show(noise['sonar_model'])}"
+        )
+    if not MIN_SONAR_DOF <= noise["sonar_dof"] <= MAX_SONAR_DOF:
+        raise ConfigError(
+            f"{where}: 'noise.sonar_dof' must lie in [{MIN_SONAR_DOF:g}, {MAX_SONAR_DOF:g}], "
+            f"got {noise['sonar_dof']!r}"
+        )
     for name, v in noise.items():
+        if name in _defaults.SONAR:
+            continue
         key = spelled.get(name, name)
         if name in _WALKS and v == 0:
             continue  # a constant bias state
@@ -500,6 +522,8 @@ class NoiseConfig(_Section):
     dvl_scale_std: float = _default("noise", "dvl_scale_std")  # [1]
     dvl_scale_walk: float = _default("noise", "dvl_scale_walk")  # [1 / sqrt(s)]
     dvl_misalignment_std: float = _default("noise", "dvl_misalignment_std")  # [rad]
+    sonar_model: str = _default("noise", "sonar_model")  # "gaussian" | "student_t"
+    sonar_dof: float = _default("noise", "sonar_dof")  # Student-t degrees of freedom
 
 
 @dataclasses.dataclass(frozen=True)
@@ -625,6 +649,7 @@ class Config:
         noise = NoiseParams(
             **{short: f(getattr(n, long)) for long, short in NOISE_ALIASES.items()},
             **{name: f(getattr(n, name)) for name in BIAS_NOISE_KEYS},
+            sonar_dof=f(n.sonar_dof),
         )
         a = self.association
         return FilterParams(
@@ -654,6 +679,7 @@ class Config:
             anchor=d.anchor,
             buffer=int(d.buffer),
             model=self.model.nav_model(),
+            sonar_model=self.noise.sonar_model,
         ).replace(**changes)
 
     def detector_params(self, dtype=None) -> DetectorParams:

@@ -19,6 +19,8 @@ from jaxtyping import Array, Bool, Float, Int
 from jaxslam.defaults import ASSOCIATION as _A
 from jaxslam.defaults import DETECTOR as _D
 from jaxslam.defaults import FILTER as _F
+from jaxslam.defaults import SONAR as _S
+from jaxslam.defaults import SONAR_ITERATIONS as _SONAR_ITERATIONS
 
 # ---------------------------------------------------------------------------------------------
 # Status codes
@@ -92,6 +94,7 @@ class FilterError(RuntimeError):
 ASSOCIATION_METHODS = ("nn", "icnn", "jcbb", "known")
 JACOBIANS = ("standard", "fej")
 ANCHORS = ("first", "nearest")
+SONAR_MODELS = ("gaussian", "student_t")
 # The bias states, in the order they follow the pose in the state vector (when enabled).
 BIAS_STATES = ("gyro_bias", "compass_bias", "dvl_scale", "dvl_misalignment")
 
@@ -165,6 +168,9 @@ class FilterOptions:
       ``"nearest"``) and the number of anchor positions kept per landmark;
     - ``model``: the bias states of the navigation state (:class:`NavModel`; all off: the
       paper's model);
+    - ``sonar_model``: ``"gaussian"`` (eq. 3) or ``"student_t"``: heavy-tailed returns, each
+      weighted in the joint update by ``sonar_iterations`` variational-Bayes iterations, the
+      gates at the Student-t quantiles (its dof is the traced ``NoiseParams.sonar_dof``);
     - ``checkpoint``: steps per ``jax.checkpoint`` segment of the scan (0: none), for reverse
       mode over long missions: the backward pass then keeps the belief at the segment
       boundaries and recomputes one segment at a time. The results do not depend on it.
@@ -182,12 +188,15 @@ class FilterOptions:
     buffer: int = _D["buffer"]
     checkpoint: int = 0
     model: NavModel = NavModel()
+    sonar_model: str = _S["sonar_model"]
+    sonar_iterations: int = _SONAR_ITERATIONS
 
     def __post_init__(self):
         for name, allowed in (
             ("association", ASSOCIATION_METHODS),
             ("jacobians", JACOBIANS),
             ("anchor", ANCHORS),
+            ("sonar_model", SONAR_MODELS),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -196,6 +205,7 @@ class FilterOptions:
             ("nav_gate_streak", 0),
             ("buffer", 1),
             ("checkpoint", 0),
+            ("sonar_iterations", 0),
         ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer):

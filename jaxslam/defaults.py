@@ -45,6 +45,15 @@ BIAS_NOISE = {
     "dvl_misalignment_std": 2 * _DEG,  # [rad] (constant)
 }
 
+# The sonar (camera) measurement model: "gaussian" (the paper's eq. 3 noise) or "student_t"
+# (heavy-tailed returns, range and bearing errors a bivariate Student-t of scale
+# diag(range_std, bearing_std)^2 and sonar_dof degrees of freedom: each return is weighted in
+# the update by a fixed number of variational-Bayes iterations and the gates are the t's
+# quantiles; docs/model.md). dof 4: tails that hold the MRCLAM camera's bearing errors (a robust
+# sigma of 0.007 rad, a standard deviation of 0.08 rad) without giving up the Gaussian core.
+SONAR = {"sonar_model": "gaussian", "sonar_dof": 4.0}
+SONAR_ITERATIONS = 3  # variational-Bayes reweighting iterations of the Student-t update
+
 MODEL = {"compass_bias": False, "dvl_scale": False, "gyro_bias": False, "dvl_misalignment": False}
 
 ASSOCIATION = {

@@ -53,6 +53,8 @@ from jaxslam.defaults import ASSOCIATION as _A
 from jaxslam.defaults import BIAS_NOISE as _BN
 from jaxslam.defaults import FILTER as _F
 from jaxslam.defaults import NOISE as _N
+from jaxslam.defaults import SONAR as _SONAR
+from jaxslam.defaults import SONAR_ITERATIONS as _SONAR_ITERATIONS
 
 # ---------------------------------------------------------------------------------------------
 # Pytrees
@@ -77,6 +79,10 @@ class NoiseParams(NamedTuple):
     dvl_scale_std: Float[Array, ""] = _BN["dvl_scale_std"]  # [1]
     dvl_scale_walk: Float[Array, ""] = _BN["dvl_scale_walk"]  # [1 / sqrt(s)]
     dvl_misalignment_std: Float[Array, ""] = _BN["dvl_misalignment_std"]  # [rad]
+    # Degrees of freedom of the Student-t sonar returns (read only with
+    # FilterOptions(sonar_model="student_t"); inf: Gaussian). r_range and r_bearing are then
+    # the t's scale, not its standard deviation.
+    sonar_dof: Float[Array, ""] = _SONAR["sonar_dof"]
 
 
 class FilterParams(NamedTuple):
@@ -186,7 +192,8 @@ def default_noise(dtype=None) -> NoiseParams:
     """Noise levels matching the simulator's nominal sensors (see ``jaxslam.sim``); the values
     are :data:`jaxslam.defaults.NOISE`, as in the run config."""
     f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
-    return NoiseParams(**{k: f(v) for k, v in {**_N, **_BN}.items()})
+    values = {**_N, **_BN, "sonar_dof": _SONAR["sonar_dof"]}
+    return NoiseParams(**{k: f(v) for k, v in values.items()})
 
 
 def default_params(dtype=None) -> FilterParams:
@@ -594,9 +601,24 @@ def update_fix(
 
 
 def update_sonar(
-    noise: NoiseParams, belief: Belief, gating, slot: Array, fuse: Array, z: Array
+    noise: NoiseParams,
+    belief: Belief,
+    gating,
+    slot: Array,
+    fuse: Array,
+    z: Array,
+    sonar_model: str = "gaussian",
+    iterations: int = _SONAR_ITERATIONS,
 ) -> tuple[Belief, Array, Array, Array]:
-    """Eq. (3) for all returns fused this step, jointly; returns (belief, nis, dof, loglik)."""
+    """Eq. (3) for all returns fused this step, jointly; returns (belief, nis, dof, loglik).
+
+    ``sonar_model="student_t"``: each return's noise is a bivariate Student-t of scale
+    ``diag(r_range, r_bearing)^2`` and ``noise.sonar_dof`` degrees of freedom. The update is
+    the Gaussian one with each return's R divided by a weight from ``iterations``
+    variational-Bayes rounds (:func:`student_t_weights`, all in the 2k x 2k innovation space);
+    nis and the log-likelihood are those of the unweighted innovation under the t model
+    (:func:`student_t_loglik`). With ``sonar_dof`` inf it is the Gaussian update.
+    """
     m = z.shape[0]
     s = jnp.clip(slot, 0, belief.n_max - 1)
     h_pose = gating.h_pose[s]  # (M, 2, 3)
@@ -609,10 +631,96 @@ def update_sonar(
     r_diag = jnp.tile(jnp.stack([noise.r_range**2, noise.r_bearing**2]), m)
     mask = jnp.repeat(fuse, 2)
     any_rows = jnp.any(fuse)
-    upd = _maybe_update(any_rows, belief, h_val, h_idx, innovation, r_diag, mask)
+    if sonar_model == "gaussian":
+        upd = _maybe_update(any_rows, belief, h_val, h_idx, innovation, r_diag, mask)
+    else:
+
+        def robust():
+            a = _innovation_space_cov(belief.cov, h_val, h_idx, mask)
+            nu = jnp.where(mask, innovation, 0.0)
+            r = jnp.where(mask, r_diag, 1.0)
+            w, nis0, logdet0 = student_t_weights(a, nu, r, fuse, noise.sonar_dof, iterations)
+            upd = sparse_joseph_update(
+                belief.mean, belief.cov, h_val, h_idx, innovation, r_diag / w, mask
+            )
+            return upd._replace(nis=nis0, logdet=logdet0)
+
+        upd = jax.lax.cond(any_rows, robust, lambda: _skipped(belief.mean, belief.cov))
     belief, nis, logdet, applied = _apply(belief, upd, any_rows)
     dof = jnp.where(applied, 2 * jnp.sum(fuse), 0).astype(jnp.int32)
-    return belief, nis, dof, jnp.where(applied, _gaussian_loglik(nis, logdet, dof), 0.0)
+    if sonar_model == "gaussian":
+        loglik = _gaussian_loglik(nis, logdet, dof)
+    else:
+        loglik = student_t_loglik(nis, logdet, dof, noise.sonar_dof)
+    return belief, nis, dof, jnp.where(applied, loglik, 0.0)
+
+
+def _innovation_space_cov(cov, h_val, h_idx, mask) -> Array:
+    """``H P H'`` of a sparse Jacobian (rows ``sum_c h_val[r, c] e_{h_idx[r, c]}``), masked
+    rows zero: R x R from an R C x R C gather of P."""
+    h = jnp.where(mask[:, None], h_val, 0.0)
+    block = cov[h_idx[:, :, None, None], h_idx[None, None, :, :]]  # (R, C, R, C)
+    return jnp.einsum("rc,rcsd,sd->rs", h, block, h)
+
+
+def student_t_weights(
+    a: Float[Array, "R R"],
+    innovation: Float[Array, " R"],
+    r_diag: Float[Array, " R"],
+    fuse: Bool[Array, " M"],
+    dof: Float[Array, ""],
+    iterations: int,
+) -> tuple[Float[Array, " R"], Array, Array]:
+    """Variational-Bayes weights of Student-t returns (Agamennoni, Nieto and Nebot 2012; Roth,
+    Ozkan and Gustafsson 2013), two rows (range, bearing) per return.
+
+    With ``a = H P H'`` and the weights ``w`` (1 to start), each of ``iterations`` rounds
+    computes the update with ``R / w`` in the innovation space only: ``S = a + R / w``, the
+    posterior residual ``e = nu - a S^-1 nu`` and ``C = a - a S^-1 a`` (= ``H P+ H'``), then
+    ``delta_i = e_i' R_i^-1 e_i + tr(R_i^-1 C_ii)`` and ``w_i = (dof + 2) / (dof + delta_i)``
+    (1 where dof is inf; 1 for absent returns). Returns the per-row weights and the
+    unweighted NIS ``nu' S0^-1 nu`` and ``log det S0``, ``S0 = a + R``. Absent rows must be
+    neutralised by the caller (zero ``a`` rows and innovation, unit R).
+    """
+    m = fuse.shape[0]
+    finite = jnp.isfinite(dof)
+    d = jnp.where(finite, dof, 1.0)
+    s0 = a + jnp.diag(r_diag)
+    chol0 = small_linalg.cholesky(0.5 * (s0 + s0.T))
+    white = small_linalg.forward_substitution(chol0, innovation[:, None])[:, 0]
+    nis0 = jnp.sum(white * white)
+    logdet0 = 2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diag(chol0))))
+    w = jnp.ones(m, a.dtype)
+    for _ in range(iterations):  # static: a fixed number of rounds
+        rows = jnp.repeat(w, 2)
+        s = a + jnp.diag(r_diag / rows)
+        chol = small_linalg.cholesky(0.5 * (s + s.T))
+        x = small_linalg.cho_solve(chol, jnp.concatenate([innovation[:, None], a], axis=1))
+        e = innovation - a @ x[:, 0]
+        c = a - a @ x[:, 1:]
+        delta = jnp.sum(((e * e + jnp.diag(c)) / r_diag).reshape(m, 2), axis=1)
+        w_new = jnp.where(finite, (d + 2.0) / (d + delta), 1.0)
+        # a failed factorisation keeps the last weights (the update then fails on its own)
+        w = jnp.where(fuse & jnp.all(jnp.isfinite(w_new)), w_new, jnp.where(fuse, w, 1.0))
+    return jnp.repeat(w, 2), nis0, logdet0
+
+
+def student_t_loglik(nis: Array, logdet: Array, rows: Array, dof: Array) -> Array:
+    """Log-density of a ``rows``-dimensional multivariate Student-t innovation of scale S
+    (``nis = nu' S^-1 nu``, ``logdet = log det S``) with ``dof`` degrees of freedom; the
+    Gaussian's where dof is inf."""
+    rows = jnp.asarray(rows, nis.dtype)
+    finite = jnp.isfinite(dof)
+    d = jnp.where(finite, dof, 1.0)
+    lgamma = jax.scipy.special.gammaln
+    t = (
+        lgamma(0.5 * (d + rows))
+        - lgamma(0.5 * d)
+        - 0.5 * rows * jnp.log(d * jnp.pi)
+        - 0.5 * logdet
+        - 0.5 * (d + rows) * jnp.log1p(nis / d)
+    )
+    return jnp.where(finite, t, _gaussian_loglik(nis, logdet, rows))
 
 
 def add_landmarks(
@@ -834,7 +942,10 @@ def _step(params, belief, inputs, options: FilterOptions, loop):
     detect_xy = belief.mean[0:2]
     z = inputs.sonar
     fej = (belief.prior_pose[0:3], belief.first_landmarks) if jacobians == "fej" else None
-    gating = gate(belief.mean, belief.cov, belief.active, z, noise.r_range, noise.r_bearing, fej)
+    dof = noise.sonar_dof if options.sonar_model == "student_t" else None
+    gating = gate(
+        belief.mean, belief.cov, belief.active, z, noise.r_range, noise.r_bearing, fej, dof
+    )
     assoc = associate(
         options.association,
         gating,
@@ -851,7 +962,7 @@ def _step(params, belief, inputs, options: FilterOptions, loop):
         assoc, loop_detected, loop = _loop_gate(belief, assoc, detect_xy, loop, options.anchor)
     fuse = assoc.kind == Assoc.FUSED
     belief, nis_sonar, dof_sonar, ll_sonar = update_sonar(
-        noise, belief, gating, assoc.slot, fuse, z
+        noise, belief, gating, assoc.slot, fuse, z, options.sonar_model, options.sonar_iterations
     )
     # A skipped (failed) joint update fused nothing: its returns count as rejected.
     failed = fuse & (dof_sonar == 0)

@@ -41,9 +41,23 @@ def _leaves(params):
 
 
 def test_the_long_noise_names_are_canonical_and_the_short_ones_their_aliases():
-    # the seven of the paper's model, then the bias states' (one name each: the filter's)
-    assert list(config_mod.DEFAULTS["noise"]) == [*LONG, *defaults.BIAS_NOISE]
+    # the seven of the paper's model, then the bias states' (one name each: the filter's), then
+    # the sonar measurement model
+    assert list(config_mod.DEFAULTS["noise"]) == [*LONG, *defaults.BIAS_NOISE, *defaults.SONAR]
     assert dict(zip(SHORT, LONG, strict=True)) == config_mod.DEPRECATED_NOISE_KEYS
+
+
+def test_the_sonar_model_reaches_the_options_and_the_params():
+    cfg = config_mod.merge({"noise": {"sonar_model": "student_t", "sonar_dof": 2.5}})
+    assert cfg.options().sonar_model == "student_t"
+    assert float(cfg.filter_params().noise.sonar_dof) == 2.5
+    assert config_mod.merge({}).options().sonar_model == "gaussian"
+    for bad, word in (
+        ({"sonar_model": "cauchy"}, "sonar_model"),
+        ({"sonar_dof": 0.1}, "sonar_dof"),
+    ):
+        with pytest.raises(config_mod.ConfigError, match=word):
+            config_mod.merge({"noise": bad}, "c.json")
 
 
 @pytest.mark.parametrize("short", list(SHORT))
@@ -71,7 +85,7 @@ def test_all_short_keys_at_once_equal_all_long_keys():
     assert len(record) == len(SHORT)
     new = config_mod.merge({"noise": LONG})
     assert old == new
-    assert old.to_dict()["noise"] == {**LONG, **defaults.BIAS_NOISE}  # the long names
+    assert old.to_dict()["noise"] == {**LONG, **defaults.BIAS_NOISE, **defaults.SONAR}  # long names
     params = new.filter_params()
     for long, short in config_mod.NOISE_ALIASES.items():
         np.testing.assert_array_equal(np.asarray(getattr(params.noise, short)), LONG[long])

@@ -39,7 +39,7 @@ import numpy as np
 import optimistix as optx
 
 from jaxslam import grid, runner
-from jaxslam.config import Config
+from jaxslam.config import MAX_SONAR_DOF, MIN_SONAR_DOF, Config
 from jaxslam.contracts import Assoc
 from jaxslam.ekf import LOGLIK, FilterOptions, NoiseParams, StepInputs, init_belief, run_filter
 from jaxslam.logs import MissionLog
@@ -69,22 +69,32 @@ BIAS_PARAMETERS = {
     "dvl_scale_std": ("dvl_scale_std", "1", "dvl_scale"),
     "dvl_misalignment_std": ("dvl_misalignment_std", "rad", "dvl_misalignment"),
 }
+# With the Student-t sonar model (noise.sonar_model): its degrees of freedom, in log scale too
+# (range_std and bearing_std are then the t's scale); kept within the config's range.
+SONAR_PARAMETERS = {"sonar_dof": ("sonar_dof", "1")}
 UNITS = {
     **{n: u for n, (_, u) in PARAMETERS.items()},
+    **{n: u for n, (_, u) in SONAR_PARAMETERS.items()},
     **{n: u for n, (_, u, _) in BIAS_PARAMETERS.items()},
 }
 FLOOR_RATIO = 1e3  # no standard deviation is fitted below its start value / FLOOR_RATIO
+_LOG_DOF = (math.log(MIN_SONAR_DOF), math.log(MAX_SONAR_DOF))  # the fitted dof's range
 
 
-def names_for(model) -> tuple[str, ...]:
+def names_for(model, sonar_model: str = "gaussian") -> tuple[str, ...]:
     """The fitted parameters under ``model`` (a :class:`jaxslam.NavModel`, or None): the seven
-    of :data:`NAMES`, then the noise of each enabled bias state (:data:`BIAS_PARAMETERS`)."""
+    of :data:`NAMES`, then the noise of each enabled bias state (:data:`BIAS_PARAMETERS`), then
+    with ``sonar_model`` ``"student_t"`` the t's degrees of freedom (:data:`SONAR_PARAMETERS`)."""
     extra = tuple(n for n, (_, _, state) in BIAS_PARAMETERS.items() if getattr(model, state, False))
-    return NAMES + extra
+    sonar = tuple(SONAR_PARAMETERS) if sonar_model == "student_t" else ()
+    return NAMES + extra + sonar
 
 
 def _field(name: str) -> str:
-    return PARAMETERS[name][0] if name in PARAMETERS else BIAS_PARAMETERS[name][0]
+    for table in (PARAMETERS, BIAS_PARAMETERS, SONAR_PARAMETERS):
+        if name in table:
+            return table[name][0]
+    raise KeyError(name)
 
 
 def noise_of(theta: jnp.ndarray, template: NoiseParams, names=NAMES) -> NoiseParams:
@@ -241,7 +251,7 @@ def _nll(theta, params, inputs, pose0, std0, n_max, options=KNOWN):
     compass/DVL outlier gate: a gate would truncate the likelihood it maximizes). ``theta``:
     the log standard deviations of :func:`names_for` ``(options.model)``."""
     p = params._replace(
-        noise=noise_of(theta, params.noise, names_for(options.model)),
+        noise=noise_of(theta, params.noise, names_for(options.model, options.sonar_model)),
         tentative_window=jnp.zeros((), theta.dtype),
         nav_gate_prob=jnp.ones((), theta.dtype),
     )
@@ -402,9 +412,10 @@ def fit_noise(
     pose0 = jnp.asarray(prep.pose0, dtype)
     std0 = jnp.asarray(prep.std0, dtype)
     known = known_options(cfg)
-    names = names_for(known.model)
+    names = names_for(known.model, known.sonar_model)
     theta = jnp.asarray(theta_of(params.noise, names), dtype)
     floor = theta - math.log(FLOOR_RATIO)
+    floor = jnp.where(jnp.asarray([n in SONAR_PARAMETERS for n in names]), _LOG_DOF[0], floor)
     labels = canonical(associate(prep, cfg, params.noise))
     start_nll = None
     converged = False
@@ -459,6 +470,9 @@ def fit_noise(
         se_theta[np.flatnonzero(free)] = np.where(diag > 0, np.sqrt(np.abs(diag)), np.nan)
     except np.linalg.LinAlgError:
         pass
+    # a dof beyond the config's range is the Gaussian to many digits: written at the limit
+    dof = np.asarray([n in SONAR_PARAMETERS for n in names])
+    theta = jnp.where(jnp.asarray(dof), jnp.minimum(theta, _LOG_DOF[1]), theta)
     sig = np.exp(np.asarray(theta, float))
     noise = noise_of(theta, params.noise, names)
     return NoiseFit(
