@@ -142,6 +142,8 @@ def cmd_run(args) -> int:
                     f", ATE {slam['ate_rmse']:.3f} m (dead reckoning {dr['ate_rmse']:.3f} m), "
                     f"final error {slam['final_error']:.3f} m"
                 )
+            if report.get("smoothed"):
+                line += f", smoothed ATE {report['smoothed']['ate_rmse']:.3f} m"
             print(line, flush=True)
             for warning in run_warnings(report):
                 logger.warning("%s: %s", folder, warning)
@@ -229,6 +231,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--force",
         action="store_true",
         help="replace outputs in OUT made with another config (refused otherwise)",
+    )
+    r.add_argument(
+        "--smooth",
+        action="store_true",
+        help="also write trajectory_smoothed.tum: each pose given the whole log (a "
+        "localization pass against the final map, then a Rauch-Tung-Striebel pass)",
     )
     r.set_defaults(func=cmd_run)
     mc = sub.add_parser(

@@ -178,6 +178,7 @@ class RunPlan:
     out: Path
     names: list[str]
     force: bool
+    smooth: bool = False  # also the smoothed track (trajectory_smoothed.tum)
 
 
 def plan_run(args) -> RunPlan:
@@ -198,7 +199,7 @@ def plan_run(args) -> RunPlan:
                 raise CliError(
                     f"{Path(p) / 'sonar.csv'}: association 'known' needs a landmark_id column"
                 )
-    return RunPlan(cfg, logs, Path(args.out), names, args.force)
+    return RunPlan(cfg, logs, Path(args.out), names, args.force, getattr(args, "smooth", False))
 
 
 @contextmanager
@@ -236,7 +237,7 @@ def run(plan: RunPlan) -> Iterator[tuple[Path, dict]]:
     label = f"run ({len(logs)} logs)" if len(logs) > 1 else "run"
     progress = Progress(0, label=label, unit="steps")
     try:
-        results = pipeline.run_logs(logs, cfg, progress=progress)
+        results = pipeline.run_logs(logs, cfg, progress=progress, smooth=plan.smooth)
     except BaseException:
         progress.abandon()  # stop the ticker, end the bar's line
         raise

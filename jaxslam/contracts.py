@@ -279,6 +279,7 @@ class StepOutputs(NamedTuple):
     dof_fix: Int[Array, ""]
     bias: Float[Array, " B"]  # the bias states of options.model (B = 0 when all are off)
     bias_cov: Float[Array, "B B"]
+    pose_bias_cov: Float[Array, "5 B"]  # their cross-covariance with the pose
     loglik: Float[Array, ""]  # innovation log-likelihood of this step's updates
     n_landmarks: Int[Array, ""]
     status: Int[Array, ""]

@@ -1029,6 +1029,7 @@ def _step(params, belief, inputs, options: FilterOptions, loop):
         dof_fix=dof_fix,
         bias=belief.mean[5:nd],
         bias_cov=belief.cov[5:nd, 5:nd],
+        pose_bias_cov=belief.cov[:5, 5:nd],
         loglik=ll_nav + ll_fix + ll_sonar,
         n_landmarks=jnp.sum(belief.active).astype(jnp.int32),
         status=belief.status,

@@ -25,11 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import batching, grid, runner, sim
+from jaxslam import batching, grid, runner, sim, smoother
 from jaxslam.config import Config
 from jaxslam.contracts import Assoc, StepOutputs
 from jaxslam.ekf import Belief, init_belief, is_tentative, no_sonar
 from jaxslam.logs import MissionLog
+from jaxslam.smoother import Smoothed
 
 
 def mission_to_log(
@@ -187,6 +188,7 @@ class LogResult(NamedTuple):
     run_time: float  # seconds for the whole batch (shared)
     initial_pose: np.ndarray  # (5,) the state the filter started from
     initial_std: np.ndarray  # (5,) ... and its standard deviations
+    smoothed: Smoothed | None = None  # numpy (steps, ...): run_logs(..., smooth=True)
 
 
 def initial_state(log: MissionLog, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
@@ -210,9 +212,11 @@ def run_logs(
     batch: str = "auto",
     progress=None,
     segment: int | None = None,
+    smooth: bool = False,
 ) -> list[LogResult]:
     """Filter every log in one batched, compiled call (``batch``: see :mod:`jaxslam.batching`),
-    then its dead-reckoning twin (the same filter without sonar) in another.
+    then its dead-reckoning twin (the same filter without sonar) in another; with ``smooth``,
+    each log's smoothed track too (:func:`jaxslam.smoother.smooth`, all logs in one call).
 
     The time axis runs in segments of ``segment`` steps (default
     :func:`jaxslam.runner.segment_length`; the results are the same for any length);
@@ -261,6 +265,11 @@ def run_logs(
     _, dr = runner.run_batch(
         params, beliefs(1), no_sonar(inputs), dr_options, batching.resolve(batch, 1)
     )
+    smoothed = None
+    if smooth:
+        if progress is not None:
+            progress.phase("smoothing")
+        smoothed = _smooth_batch(params, inputs, out, options)
     final = jax.tree.map(np.asarray, final)
     dr = jax.tree.map(np.asarray, dr)
     results = []
@@ -277,9 +286,18 @@ def run_logs(
                 run_time=elapsed,
                 initial_pose=states[i][0],
                 initial_std=states[i][1],
+                smoothed=None
+                if smoothed is None
+                else jax.tree.map(lambda a, i=i, n=n: a[i, :n], smoothed),
             )
         )
     return results
+
+
+def _smooth_batch(params, inputs, out, options) -> Smoothed:
+    """The smoothed tracks of a batch of logs (numpy, leading log axis)."""
+    run = jax.vmap(smoother.smooth, in_axes=(None, 0, 0, None))
+    return jax.tree.map(np.asarray, run(params, inputs, out, options))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -386,6 +404,8 @@ class RunResult:
     report: dict  # report.json without provenance and output notes
     nonfinite: dict  # report.json "nonfinite_outputs" of the estimates (the figure's: writer)
     title: str  # of the figure
+    smoothed_pose: np.ndarray | None = None  # (T + 1, 5) the initial state, then smoothed
+    smoothed_cov: np.ndarray | None = None  # (T + 1, 5, 5)
 
 
 def _associations(result: LogResult) -> tuple[np.ndarray, np.ndarray]:
@@ -476,6 +496,11 @@ def analyse(result: LogResult, cfg: Config) -> RunResult:
             report["truth_note"] = (
                 "groundtruth.csv does not overlap the log's time span: no ATE/NEES computed"
             )
+        if result.smoothed is not None and report["slam"]:
+            sm = result.smoothed
+            report["smoothed"] = metrics.evaluate(
+                info.t[: result.steps], sm.mean[:, :5], sm.cov[:, :5, :5], log.groundtruth
+            )
     if log.landmarks is not None:
         report["map"] = metrics.map_error(lm_xy, lm_label, log.landmarks)
     if model.n_bias:
@@ -509,7 +534,21 @@ def analyse(result: LogResult, cfg: Config) -> RunResult:
         report=report,
         nonfinite=nonfinite_outputs(pose, pose_cov, dr_pose, lm_xy, lm_cov, bias, bias_std),
         title=f"{log.name}: EKF-SLAM ({cfg.association.method} association)",
+        **_smoothed_track(result, pose0, std0),
     )
+
+
+def _smoothed_track(result: LogResult, pose0, std0) -> dict:
+    """RunResult's smoothed_pose and smoothed_cov (with the initial state first), if any."""
+    if result.smoothed is None:
+        return {}
+    sm = result.smoothed
+    return {
+        "smoothed_pose": np.concatenate([pose0[None], sm.mean[:, :5].astype(float)]),
+        "smoothed_cov": np.concatenate(
+            [np.diag(std0 * std0)[None], sm.cov[:, :5, :5].astype(float)]
+        ),
+    }
 
 
 def _bias_track(o: StepOutputs, model, cfg: Config) -> tuple[np.ndarray, np.ndarray]:

@@ -3,7 +3,8 @@ estimate is computed here, only written.
 
 ``jaxslam run`` (:func:`write_run`, one folder per log): ``trajectory.tum`` (evo's TUM format),
 ``trajectory_cov.csv``, ``map.csv``, ``loops.csv``, ``associations.csv``, ``biases.csv`` (only
-when the config's ``model`` enables a bias state), ``groundtruth.tum`` (when the log has
+when the config's ``model`` enables a bias state), ``trajectory_smoothed.tum`` (``run
+--smooth``), ``groundtruth.tum`` (when the log has
 truth), ``figure.png`` and ``report.json`` (strict JSON: non-finite numbers written as null and
 listed). ``jaxslam montecarlo`` (:func:`write_montecarlo`):
 ``summary.json``, ``missions.csv`` and its figures. The callers write into a fresh temporary
@@ -79,6 +80,9 @@ def write_run(out_dir: Path, run: RunResult, provenance: dict) -> dict:
             )
         ),
     )
+    if run.smoothed_pose is not None:
+        sp = run.smoothed_pose
+        write_tum(out_dir / "trajectory_smoothed.tum", t, sp[:, 0], sp[:, 1], sp[:, 2])
     if run.bias_names:
         write_biases(out_dir / "biases.csv", t, run.bias_names, run.bias, run.bias_std)
     _write_loops(out_dir / "loops.csv", run.loops.table)

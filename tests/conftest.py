@@ -103,6 +103,7 @@ SLOW_TESTS = frozenset(
     {
         "test_association.py::test_candidate_limit_is_reported",
         "test_robust.py::test_a_student_t_run_keeps_p_positive_definite_over_a_million_steps",
+        "test_smoother.py::test_run_smooth_writes_a_smoothed_track_more_accurate_than_the_causal_one",
         "test_capacity.py::test_growing_run_equals_the_full_capacity_run",
         "test_capacity.py::test_growing_run_under_grad",
         "test_association.py::test_gate_icnn_and_jcbb_match_brute_force",
