@@ -95,6 +95,7 @@ SLOW_MODULES = frozenset(
         "test_joint_tuning.py",
         "test_montecarlo.py",
         "test_nav_gate_default.py",
+        "test_odometry_bias.py",
         "test_reliability.py",
         "test_tuning_cli.py",
     }
