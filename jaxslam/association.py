@@ -203,13 +203,23 @@ def gate(
     return Gating(predicted, h_pose, h_lm, innovation, s, d2, dof)
 
 
-def _finish(gating: Gating, usable, slot, new_landmark_prob, dof) -> tuple[Array, Array, Array]:
+def _finish(
+    gating: Gating, usable, slot, new_landmark_prob, dof, exclusive=False
+) -> tuple[Array, Array, Array]:
     """(slot, kind, d2) of returns paired in ``slot`` (or -1): unpaired returns beyond the
-    second gate of every landmark start one, the rest are ambiguous and rejected."""
-    m = slot.shape[0]
+    second gate of every landmark start one, the rest are ambiguous and rejected. With
+    ``exclusive`` (each landmark gives at most one return a step) the landmarks paired with
+    other returns of the step are not counted: a return left over beside them is another
+    landmark."""
+    m, n = gating.d2.shape
     dmin = jnp.min(gating.d2, axis=1)
     fuse = usable & (slot >= 0)
-    new = usable & ~fuse & (dmin > gate_quantile(new_landmark_prob, dof))
+    if exclusive:
+        taken = jnp.zeros(n, bool).at[jnp.where(fuse, slot, n)].set(True, mode="drop")
+        d_new = jnp.min(jnp.where(taken[None, :], jnp.inf, gating.d2), axis=1)
+    else:
+        d_new = dmin
+    new = usable & ~fuse & (d_new > gate_quantile(new_landmark_prob, dof))
     kind = jnp.where(fuse, Assoc.FUSED, jnp.where(new, Assoc.NEW, Assoc.REJECTED))
     chosen = gating.d2[jnp.arange(m), jnp.clip(slot, 0, gating.d2.shape[1] - 1)]
     return jnp.where(fuse, slot, -1), kind, jnp.where(fuse, chosen, dmin)
@@ -405,6 +415,10 @@ class Returns(NamedTuple):
     z: Float[ArrayLike, "M 2"]  # (range, bearing)
     valid: Bool[ArrayLike, " M"]  # a return in this slot
     ids: Int[ArrayLike, " M"]  # true landmark ids, for ``"known"`` association (else -1)
+    # A static Python bool (build Returns inside the traced function): each landmark gives at
+    # most one of these returns (a camera frame, a scan of point features); an unpaired return
+    # beside landmarks taken by the others then starts a landmark (ICNN, JCBB).
+    exclusive: bool = False
 
 
 class JointModel(NamedTuple):
@@ -438,7 +452,7 @@ def associate(
     :func:`t_even_quantiles`).
     """
     dof = gating.dof
-    z, valid, ids = returns
+    z, valid, ids = returns.z, returns.valid, returns.ids
     finite = jnp.all(jnp.isfinite(z), axis=1) & (z[:, 0] > 0)
     usable = valid & finite
     nodes = jnp.zeros((), jnp.int32)
@@ -457,7 +471,9 @@ def associate(
             paired, nodes, truncated = _jcbb(
                 gating, cov, usable, gate_prob, r_range, r_bearing, max_nodes, max_candidates, dof
             )
-        slot, kind, d2 = _finish(gating, usable, paired, new_landmark_prob, dof)
+        slot, kind, d2 = _finish(
+            gating, usable, paired, new_landmark_prob, dof, returns.exclusive and method != "nn"
+        )
     else:
         raise ValueError(f"unknown association method {method!r}; expected one of {METHODS}")
     kind = jnp.where(valid & ~finite, Assoc.INVALID, kind)

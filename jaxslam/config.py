@@ -19,7 +19,8 @@ values live in :mod:`jaxslam.defaults`, which the library's defaults read too:
                 "dvl_misalignment": false},
       "association": {"method": "icnn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
                       "max_nodes": 1000, "tentative_window": 15.0,
-                      "nav_gate_prob": 1.0, "nav_gate_streak": 5},
+                      "nav_gate_prob": 1.0, "nav_gate_streak": 5,
+                      "exclusive_returns": false},
       "detector": {"dt1": 60.0, "dt2": 120.0, "dt3": 300.0, "dist": 0.0,
                    "dist_fraction": 0.005, "anchor": "nearest", "anchor_spacing": 5.0,
                    "buffer": 8, "tol": 15.0},
@@ -138,7 +139,8 @@ HELP = {
     "association": (
         f"method one of {METHODS}; chi-square gate probabilities (2 dof); max_nodes: JCBB "
         "work bound per step; tentative_window [s]: drop landmarks not re-observed (0: off); "
-        "nav_gate_prob: compass/DVL outlier gate (1: off)"
+        "nav_gate_prob: compass/DVL outlier gate (1: off); exclusive_returns: each landmark "
+        "gives at most one return a step (a camera frame)"
     ),
     "detector": (
         "loop-closure rules (jaxslam.loop_closure): dt1, dt2, dt3 [s]; deviation threshold "
@@ -551,6 +553,7 @@ class AssociationConfig(_Section):
     tentative_window: float = _default("association", "tentative_window")
     nav_gate_prob: float = _default("association", "nav_gate_prob")
     nav_gate_streak: int = _default("association", "nav_gate_streak")
+    exclusive_returns: bool = _default("association", "exclusive_returns")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -678,6 +681,7 @@ class Config:
             nav_gate_streak=int(a.nav_gate_streak),
             anchor=d.anchor,
             buffer=int(d.buffer),
+            exclusive_returns=a.exclusive_returns,
             model=self.model.nav_model(),
             sonar_model=self.noise.sonar_model,
         ).replace(**changes)

@@ -171,6 +171,9 @@ class FilterOptions:
     - ``sonar_model``: ``"gaussian"`` (eq. 3) or ``"student_t"``: heavy-tailed returns, each
       weighted in the joint update by ``sonar_iterations`` variational-Bayes iterations, the
       gates at the Student-t quantiles (its dof is the traced ``NoiseParams.sonar_dof``);
+    - ``exclusive_returns``: each landmark gives at most one return a step (a camera frame):
+      a return left unpaired beside landmarks that other returns of the step took starts a
+      landmark instead of being rejected as ambiguous (ICNN, JCBB);
     - ``checkpoint``: steps per ``jax.checkpoint`` segment of the scan (0: none), for reverse
       mode over long missions: the backward pass then keeps the belief at the segment
       boundaries and recomputes one segment at a time. The results do not depend on it.
@@ -190,6 +193,7 @@ class FilterOptions:
     model: NavModel = NavModel()
     sonar_model: str = _S["sonar_model"]
     sonar_iterations: int = _SONAR_ITERATIONS
+    exclusive_returns: bool = _A["exclusive_returns"]
 
     def __post_init__(self):
         for name, allowed in (
@@ -213,8 +217,9 @@ class FilterOptions:
             if v < low:
                 raise ValueError(f"{name} must be at least {low}, got {v}")
             object.__setattr__(self, name, int(v))
-        if not isinstance(self.loop_gate, bool):
-            raise TypeError(f"loop_gate must be True or False, got {self.loop_gate!r}")
+        for name in ("loop_gate", "exclusive_returns"):
+            if not isinstance(getattr(self, name), bool):
+                raise TypeError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if not isinstance(self.model, NavModel):
             raise TypeError(f"model must be a jaxslam.NavModel, got {self.model!r}")
 

@@ -64,6 +64,9 @@ ASSOCIATION = {
     "tentative_window": 15.0,  # [s]; 0: off (the paper)
     "nav_gate_prob": 1.0,  # the compass/DVL outlier gate: off (1 - 1e-6 to switch it on)
     "nav_gate_streak": 5,
+    # each landmark gives at most one return a step (a camera frame): off for sonar, whose
+    # extended targets can return several
+    "exclusive_returns": False,
 }
 
 DETECTOR = {

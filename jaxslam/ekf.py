@@ -949,7 +949,7 @@ def _step(params, belief, inputs, options: FilterOptions, loop):
     assoc = associate(
         options.association,
         gating,
-        Returns(z, inputs.sonar_valid, inputs.sonar_id),
+        Returns(z, inputs.sonar_valid, inputs.sonar_id, options.exclusive_returns),
         belief.active,
         belief.label,
         params.gate_prob,

@@ -193,3 +193,46 @@ def test_jcbb_gate_sweep_compiles_once():
     before = f._cache_size()
     f(jnp.asarray(batch["gate_prob"]) * 0 + 0.95, jnp.asarray(50))
     assert f._cache_size() == before
+
+
+@pytest.mark.parametrize("method", ["icnn", "jcbb"])
+def test_exclusive_returns_start_the_neighbour_a_taken_landmark_hides(method):
+    """Two returns of one step near one mapped landmark (a cluster whose second member is not
+    mapped yet): one fuses; the other is ambiguous (rejected) unless each landmark gives at
+    most one return a step, when it starts the neighbour. A return near a landmark nobody
+    took stays ambiguous either way."""
+    n_max = 3
+    mean = np.zeros(5 + 2 * n_max)
+    mean[5:9] = [4.0, 0.0, 0.0, 6.0]  # landmark 0 ahead, landmark 1 to the left
+    cov = np.eye(5 + 2 * n_max) * 1e-4
+    cov[:5, :5] = np.diag([1e-4, 1e-4, 1e-6, 1e-4, 1e-4])
+    active = np.array([True, True, False])
+    # returns: at landmark 0, 0.3 m beside it (a cluster member), and off landmark 1
+    # (0.8 m: between the gates of 1 alone, which no other return took)
+    z = np.array([[4.0, 0.0], [4.0, 0.3 / 4.0], [6.0, np.pi / 2 + 0.8 / 6.0]])
+    r_range, r_bearing = 0.1, 0.03
+    g = gate(
+        jnp.asarray(mean), jnp.asarray(cov), jnp.asarray(active), jnp.asarray(z), r_range, r_bearing
+    )
+    # the setting the test needs: return 1 inside landmark 0's fuse gate only, return 2
+    # between landmark 1's gates
+    d2 = np.asarray(g.d2)
+    gate_q, new_q = float(chi2_2dof(0.999)), float(chi2_2dof(0.999999))
+    assert d2[1, 0] < gate_q and d2[1, 1] > new_q and gate_q < d2[2, 1] < new_q
+
+    def run(exclusive):
+        return associate(
+            method,
+            g,
+            Returns(jnp.asarray(z), jnp.ones(3, bool), jnp.full(3, -1), exclusive),
+            jnp.asarray(active),
+            jnp.full(n_max, -1),
+            jnp.asarray(0.999),
+            jnp.asarray(0.999999),
+            joint=JointModel(jnp.asarray(cov), r_range, r_bearing),
+        )
+
+    plain, exclusive = run(False), run(True)
+    assert list(np.asarray(plain.kind)) == [Assoc.FUSED, Assoc.REJECTED, Assoc.REJECTED]
+    assert list(np.asarray(exclusive.kind)) == [Assoc.FUSED, Assoc.NEW, Assoc.REJECTED]
+    assert int(plain.slot[0]) == int(exclusive.slot[0]) == 0

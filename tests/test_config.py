@@ -52,6 +52,11 @@ def test_the_sonar_model_reaches_the_options_and_the_params():
     assert cfg.options().sonar_model == "student_t"
     assert float(cfg.filter_params().noise.sonar_dof) == 2.5
     assert config_mod.merge({}).options().sonar_model == "gaussian"
+    exclusive = config_mod.merge({"association": {"exclusive_returns": True}})
+    assert (
+        exclusive.options().exclusive_returns
+        and not config_mod.merge({}).options().exclusive_returns
+    )
     for bad, word in (
         ({"sonar_model": "cauchy"}, "sonar_model"),
         ({"sonar_dof": 0.1}, "sonar_dof"),
