@@ -51,15 +51,23 @@ def _with(config: dict, **sections) -> dict:
 def runs(fitted: dict) -> dict[str, dict]:
     """The configurations compared (name -> config JSON)."""
     wide = json.loads(WIDE.read_text())
+    exclusive = {"exclusive_returns": True}
+    start = json.loads(START.read_text())
     return {
         "Gaussian, wide camera noise (configs/mrclam_wide.json), ICNN": wide,
-        "Student-t, fitted (robot 3, first 200 s), ICNN": fitted,
-        "Student-t, fitted, JCBB": _with(fitted, association={"method": "jcbb"}),
-        "Student-t, fitted, gates 0.99 / 0.99 (no ambiguous zone), ICNN": _with(
-            fitted, association={"gate_prob": 0.99, "new_landmark_prob": 0.99}
+        "Student-t, start (configs/mrclam_student_t.json), ICNN": start,
+        "Student-t, start, known association (barcodes)": _with(
+            start, association={"method": "known"}
         ),
-        "Student-t, fitted, gyro bias state, ICNN": _with(fitted, model={"gyro_bias": True}),
-        "Student-t, fitted, known association (barcodes; the filter's ceiling)": _with(
+        "Student-t, fitted (robot 3, first 200 s), ICNN": fitted,
+        "Student-t, fitted, ICNN, exclusive returns": _with(fitted, association=exclusive),
+        "Student-t, fitted, JCBB, exclusive returns": _with(
+            fitted, association={**exclusive, "method": "jcbb"}
+        ),
+        "Student-t, fitted, ICNN, exclusive returns, gyro bias state": _with(
+            fitted, association=exclusive, model={"gyro_bias": True}
+        ),
+        "Student-t, fitted, known association (barcodes)": _with(
             fitted, association={"method": "known"}
         ),
         "Gaussian, wide, known association": _with(wide, association={"method": "known"}),
@@ -103,17 +111,29 @@ def convert(work: Path) -> dict[int, Path]:
     return dirs
 
 
-def fit(log_dir: Path, work: Path, seconds: float, refit: bool) -> dict:
+def fit(log_dir: Path, work: Path, seconds: float, refit: bool, rounds: int, steps: int) -> dict:
     cached = RESULTS / "mrclam_robots_noise.json"
     if cached.is_file() and not refit:
         return json.loads(cached.read_text())
     short = head(log_dir, work / "fit_excerpt", seconds)
     started = time.perf_counter()
-    jaxslam("fit-noise", short, "--config", START, "--out", cached)
+    jaxslam(
+        "fit-noise",
+        short,
+        "--config",
+        START,
+        "--out",
+        cached,
+        "--max-rounds",
+        rounds,
+        "--max-steps",
+        steps,
+    )
     cfg = json.loads(cached.read_text())
     cfg["comment"] = {
         "by": "experiments/mrclam_robots.py",
-        "fit": f"jaxslam fit-noise on the first {seconds:g} s of MRCLAM 7 robot {FIT_ROBOT}",
+        "fit": f"jaxslam fit-noise on the first {seconds:g} s of MRCLAM 7 robot {FIT_ROBOT}, "
+        f"{rounds} association rounds of at most {steps} BFGS steps",
         "seconds": round(time.perf_counter() - started, 1),
     }
     common.write_json(cached, cfg, indent=1)
@@ -204,7 +224,13 @@ def table(res: dict) -> str:
             ),  # fmt: skip
         )
     fitted = res["fitted_noise"]
-    lines += ["", "Fitted noise: " + ", ".join(f"{k} {_f(v, 4)}" for k, v in fitted.items())]
+    lines += [
+        "",
+        "Fitted noise (robot 3, first 200 s): "
+        + ", ".join(
+            f"{k} {_f(v if not isinstance(v, list) else v[0], 4)}" for k, v in fitted.items()
+        ),
+    ]
     return "\n".join(lines)
 
 
@@ -228,7 +254,14 @@ def main(argv=None) -> None:
         "--fit-seconds", type=finite_float(0, lo_open=True), default=200.0, help="fit excerpt"
     )
     ap.add_argument("--refit", action="store_true", help="fit the noise again")
+    # about 13 s per BFGS step on a 2-core CPU (the Student-t fit of 4000 steps): the
+    # defaults keep the fit near 15 minutes
+    ap.add_argument("--fit-rounds", type=int, default=2, help="fit-noise --max-rounds")
+    ap.add_argument("--fit-steps", type=int, default=20, help="fit-noise --max-steps")
     ap.add_argument("--table", action="store_true", help="no runs: the tables from the JSON")
+    ap.add_argument(
+        "--only", default=None, help="run only the configurations whose name contains this"
+    )
     args = ap.parse_args(argv)
     path = RESULTS / "mrclam_robots.json"
     if args.table:
@@ -237,21 +270,23 @@ def main(argv=None) -> None:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     dirs = convert(work)
-    fitted = fit(dirs[FIT_ROBOT], work, args.fit_seconds, args.refit)
+    fitted = fit(
+        dirs[FIT_ROBOT], work, args.fit_seconds, args.refit, args.fit_rounds, args.fit_steps
+    )
     res = json.loads(path.read_text()) if path.is_file() else {}
     res.update(
         fit_seconds=args.fit_seconds,
-        fitted_noise={
-            k: v for k, v in fitted["noise"].items() if isinstance(v, float | int | list)
-        },
+        fitted_noise={k: fitted["noise"][k] for k in fitted["noise"]["standard_errors"]},
     )
     res.setdefault("runs", {})
     configs = runs(fitted)
     for i, (name, config) in enumerate(configs.items()):
+        if args.only is not None and args.only not in name:
+            continue
         print(f"mrclam_robots: run {i + 1}/{len(configs)}: {name}", flush=True)
         res["runs"][name] = run_all(dirs, config, work / f"run{i}", work)
         common.write_json(path, res, indent=1)  # progress kept after every run
-    res["runs"] = {k: res["runs"][k] for k in configs}
+    res["runs"] = {k: res["runs"][k] for k in configs if k in res["runs"]}
     common.write_json(path, res, indent=1)
     print(write_tables(res))
 
