@@ -27,7 +27,10 @@ Mahalanobis distance D^2 (eq. 5) is below ``chi2_2(gate_prob)``):
 
 For every method, a return left unpaired starts a new landmark when it lies beyond
 ``chi2_2(new_landmark_prob)`` of every landmark; in between the two gates it is ambiguous and
-rejected (so clutter near the map does not spawn duplicates).
+rejected (so clutter near the map does not spawn duplicates). With ``Returns.exclusive`` (each
+landmark gives at most one return a step) the landmarks taken by other returns of the step do
+not count for that test. With Student-t returns (``gate(..., dof=)``) every gate is the t's
+quantile instead of the chi-square's (:func:`gate_quantile`, :func:`t_even_quantiles`).
 """
 
 from __future__ import annotations
