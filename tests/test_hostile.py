@@ -279,6 +279,12 @@ def valid_configs(draw):
     """Settings inside the documented limits (the traced ones: no recompilation)."""
     noise = {}
     for key, default in config_mod.DEFAULTS["noise"].items():
+        if key == "sonar_model":  # a static setting (another program), not a traced one
+            continue
+        if key == "sonar_dof":
+            if draw(st.booleans()):
+                noise[key] = draw(st.floats(0.5, 1e6))
+            continue
         if draw(st.booleans()):
             n = len(default) if isinstance(default, list) else 0
             noise[key] = (

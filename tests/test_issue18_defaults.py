@@ -63,6 +63,8 @@ def _library_defaults() -> dict[tuple[str, str], list]:
         "jacobians": ("filter", "jacobians"),
         "max_nodes": ("association", "max_nodes"),  # static keywords (issue 18 item 2)
         "nav_gate_streak": ("association", "nav_gate_streak"),
+        "sonar_model": ("noise", "sonar_model"),  # issue 23
+        "exclusive_returns": ("association", "exclusive_returns"),
     }
     for field in dataclasses.fields(contracts.FilterOptions):
         if field.name in keyword_section:
