@@ -77,10 +77,10 @@ def rts(forward: ForwardPass, heading: int | None = 2) -> Smoothed:
         chol = small_linalg.cholesky(0.5 * (p_bar_safe + p_bar_safe.T))
         gain = small_linalg.cho_solve(chol, f @ p).T  # P F' Pbar^-1 (Pbar, P symmetric)
         diff = xs_next - x_bar
-        x_s = x + gain @ diff
         if heading is not None:
             diff = diff.at[heading].set(models.wrap_angle(diff[heading]))
-            x_s = x + gain @ diff
+        x_s = x + gain @ diff
+        if heading is not None:
             x_s = x_s.at[heading].set(models.wrap_angle(x_s[heading]))
         p_s = p + gain @ (ps_next - p_bar) @ gain.T
         p_s = 0.5 * (p_s + p_s.T)

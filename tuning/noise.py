@@ -415,7 +415,8 @@ def fit_noise(
     names = names_for(known.model, known.sonar_model)
     theta = jnp.asarray(theta_of(params.noise, names), dtype)
     floor = theta - math.log(FLOOR_RATIO)
-    floor = jnp.where(jnp.asarray([n in SONAR_PARAMETERS for n in names]), _LOG_DOF[0], floor)
+    is_dof = jnp.asarray([n in SONAR_PARAMETERS for n in names])
+    floor = jnp.where(is_dof, _LOG_DOF[0], floor)
     labels = canonical(associate(prep, cfg, params.noise))
     start_nll = None
     converged = False
@@ -471,8 +472,7 @@ def fit_noise(
     except np.linalg.LinAlgError:
         pass
     # a dof beyond the config's range is the Gaussian to many digits: written at the limit
-    dof = np.asarray([n in SONAR_PARAMETERS for n in names])
-    theta = jnp.where(jnp.asarray(dof), jnp.minimum(theta, _LOG_DOF[1]), theta)
+    theta = jnp.where(is_dof, jnp.minimum(theta, _LOG_DOF[1]), theta)
     sig = np.exp(np.asarray(theta, float))
     noise = noise_of(theta, params.noise, names)
     return NoiseFit(
