@@ -14,7 +14,7 @@ values live in :mod:`jaxslam.defaults`, which the library's defaults read too:
                 "compass_bias_std": 0.08727, "compass_bias_walk": 0.0005,
                 "dvl_scale_std": 0.02, "dvl_scale_walk": 1e-05,
                 "dvl_misalignment_std": 0.03491,
-                "sonar_model": "gaussian", "sonar_dof": 4.0},
+                "sonar_model": "gaussian", "sonar_dof": 4.0, "heading_turn_std": 0.0},
       "model": {"compass_bias": false, "dvl_scale": false, "gyro_bias": false,
                 "dvl_misalignment": false},
       "association": {"method": "icnn", "gate_prob": 0.99, "new_landmark_prob": 0.9999,
@@ -46,7 +46,8 @@ and ``dvl_misalignment_std`` are their initial standard deviations ([rad/s], [ra
 ``noise.sonar_model`` is ``"gaussian"`` (the paper's eq. 3) or ``"student_t"``: heavy-tailed
 returns of ``sonar_dof`` degrees of freedom, ``range_std`` and ``bearing_std`` then the t's
 scale (its robust sigma), each return weighted in the update and the gates at the t's
-quantiles (``docs/model.md``).
+quantiles (``docs/model.md``). ``noise.heading_turn_std`` [rad/sqrt(rad)] adds heading noise
+that grows with the angle turned (odometry slip in turns; 0: off, the paper's model).
 
 One name per noise number: the long names above (what ``jaxslam fit-noise`` writes; a scalar
 sets both components of a two-component setting). The filter's short names (``q_xy``,
@@ -110,6 +111,8 @@ DEPRECATED_NOISE_KEYS = {short: long for long, short in NOISE_ALIASES.items()}
 BIAS_NOISE_KEYS = tuple(_defaults.BIAS_NOISE)
 # ... of which the random-walk densities, which may be 0 (a constant state).
 _WALKS = tuple(k for k in BIAS_NOISE_KEYS if k.endswith("_walk"))
+# ... and the settings that may be 0: the walks and the heading noise from turns (off)
+_MAY_BE_ZERO = (*_WALKS, *_defaults.MOTION)
 
 # One set of defaults, shared with the library (jaxslam.defaults): default_params(),
 # default_detector() and the keywords of run_filter / loop_closure.detect read the same values.
@@ -118,6 +121,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         **{long: copy.deepcopy(_defaults.NOISE[short]) for long, short in NOISE_ALIASES.items()},
         **copy.deepcopy(_defaults.BIAS_NOISE),
         **copy.deepcopy(_defaults.SONAR),
+        **copy.deepcopy(_defaults.MOTION),
     },
     "model": copy.deepcopy(_defaults.MODEL),
     "association": copy.deepcopy(_defaults.ASSOCIATION),
@@ -130,7 +134,8 @@ HELP = {
     "noise": (
         "noise standard deviations (process per sqrt(s)); the bias states' initial stds and "
         "random walks (read where 'model' enables the state); sonar_model 'gaussian' or "
-        "'student_t' (heavy-tailed returns of sonar_dof degrees of freedom)"
+        "'student_t' (heavy-tailed returns of sonar_dof degrees of freedom); heading_turn_std "
+        "[rad/sqrt(rad)]: heading noise growing with the angle turned (0: off)"
     ),
     "model": (
         "bias states of the navigation state (true/false each): compass_bias, dvl_scale, "
@@ -374,9 +379,9 @@ def _validate_noise(noise: dict, where: str, spelled: dict) -> None:
         if name in _defaults.SONAR:
             continue
         key = spelled.get(name, name)
-        if name in _WALKS and v == 0:
-            continue  # a constant bias state
-        if name in _WALKS and v < 0:
+        if name in _MAY_BE_ZERO and v == 0:
+            continue  # a constant bias state, no heading noise from turns
+        if name in _MAY_BE_ZERO and v < 0:
             raise ConfigError(f"{where}: 'noise.{key}' must be 0 or positive, got {v!r}")
         if any(x <= 0 for x in (v if isinstance(v, list) else [v])):
             raise ConfigError(f"{where}: 'noise.{key}' must be positive, got {v!r}")
@@ -526,6 +531,7 @@ class NoiseConfig(_Section):
     dvl_misalignment_std: float = _default("noise", "dvl_misalignment_std")  # [rad]
     sonar_model: str = _default("noise", "sonar_model")  # "gaussian" | "student_t"
     sonar_dof: float = _default("noise", "sonar_dof")  # Student-t degrees of freedom
+    heading_turn_std: float = _default("noise", "heading_turn_std")  # [rad / sqrt(rad)]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -653,6 +659,7 @@ class Config:
             **{short: f(getattr(n, long)) for long, short in NOISE_ALIASES.items()},
             **{name: f(getattr(n, name)) for name in BIAS_NOISE_KEYS},
             sonar_dof=f(n.sonar_dof),
+            heading_turn_std=f(n.heading_turn_std),
         )
         a = self.association
         return FilterParams(

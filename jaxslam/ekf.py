@@ -52,6 +52,7 @@ from jaxslam.contracts import (
 from jaxslam.defaults import ASSOCIATION as _A
 from jaxslam.defaults import BIAS_NOISE as _BN
 from jaxslam.defaults import FILTER as _F
+from jaxslam.defaults import MOTION as _MOTION
 from jaxslam.defaults import NOISE as _N
 from jaxslam.defaults import SONAR as _SONAR
 from jaxslam.defaults import SONAR_ITERATIONS as _SONAR_ITERATIONS
@@ -83,6 +84,10 @@ class NoiseParams(NamedTuple):
     # FilterOptions(sonar_model="student_t"); inf: Gaussian). r_range and r_bearing are then
     # the t's scale, not its standard deviation.
     sonar_dof: Float[Array, ""] = _SONAR["sonar_dof"]
+    # Heading noise that grows with the angle turned [rad / sqrt(rad)] (wheel slip in turns):
+    # the heading's variance grows by heading_turn_std^2 |w| dt on top of q_phi^2 dt (w: the
+    # measured yaw rate); 0: the paper's model (jaxslam.models.process_noise_cov).
+    heading_turn_std: Float[Array, ""] = _MOTION["heading_turn_std"]
 
 
 class FilterParams(NamedTuple):
@@ -192,7 +197,7 @@ def default_noise(dtype=None) -> NoiseParams:
     """Noise levels matching the simulator's nominal sensors (see ``jaxslam.sim``); the values
     are :data:`jaxslam.defaults.NOISE`, as in the run config."""
     f = partial(jnp.asarray, dtype=dtype or jnp.asarray(1.0).dtype)
-    values = {**_N, **_BN, "sonar_dof": _SONAR["sonar_dof"]}
+    values = {**_N, **_BN, "sonar_dof": _SONAR["sonar_dof"], **_MOTION}
     return NoiseParams(**{k: f(v) for k, v in values.items()})
 
 
@@ -232,6 +237,17 @@ def bias_noise(noise: NoiseParams, model: NavModel, dtype) -> tuple[Array, Array
     walk = [value(BIAS_NOISE_FIELDS[b][1]) for b in model.biases]
     return jnp.stack(std) if std else jnp.zeros(0, dtype), (
         jnp.stack(walk) if walk else jnp.zeros(0, dtype)
+    )
+
+
+def process_noise(
+    noise: NoiseParams, control: Float[Array, " 3"], dt: Float[Array, ""], walk
+) -> Float[Array, "D D"]:
+    """The process noise Q of one prediction (:func:`jaxslam.models.process_noise_cov`): the
+    navigation sigmas, the heading noise of the measured yaw rate ``control[2]``
+    (``heading_turn_std``) and the bias states' random walks ``walk`` (None: none)."""
+    return models.process_noise_cov(
+        noise.q_xy, noise.q_phi, noise.q_v, dt, walk, noise.heading_turn_std, control[2]
     )
 
 
@@ -360,7 +376,7 @@ def predict(
         fej_col = jnp.stack([-d[1], d[0]])
         # a padding step (dt = 0) stays the identity
         f = f.at[0:2, 2].set(jnp.where(dt > 0, fej_col, f[0:2, 2]))
-    q = models.process_noise_cov(noise.q_xy, noise.q_phi, noise.q_v, dt, walk)
+    q = process_noise(noise, control, dt, walk)
     cov = belief.cov
     p_pp = f @ cov[:nd, :nd] @ f.T + q
     p_pm = f @ cov[:nd, nd:]

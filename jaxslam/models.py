@@ -123,18 +123,31 @@ def process_noise_cov(
     q_v: Float[ArrayLike, " 2"],
     dt: ArrayLike,
     walk: Float[ArrayLike, " B"] | None = None,
+    q_turn: Float[ArrayLike, ""] | None = None,
+    yaw_rate: Float[ArrayLike, ""] | None = None,
 ) -> Float[Array, " ..."]:
     """Q = blockdiag(Q^N, Q^L) for one step of ``dt`` seconds, followed by the bias states'
     random-walk densities ``walk`` (one per bias state, 0 for a constant one) when given.
 
     The sigmas are densities per sqrt(second), so the per-step covariance of eq. (2) is
     ``sigma**2 * dt`` and a setting means the same thing on any time grid.
+
+    ``q_turn`` [rad / sqrt(rad)] adds heading noise that grows with the angle turned (wheel
+    slip in turns, Thrun's odometry alpha_1): the heading's variance grows by
+    ``q_turn**2 * |yaw_rate| * dt`` on top of ``q_phi**2 * dt``, ``yaw_rate`` the measured one
+    (the control, not the estimate). 0 (or None) adds nothing, exactly.
     """
-    parts = [q_xy, q_phi[None], q_v]
+    dtype = jnp.result_type(q_phi)
+    heading = jnp.asarray(q_phi) ** 2
+    if q_turn is not None:
+        q_turn = jnp.asarray(q_turn, dtype)
+        turned = jnp.abs(jnp.asarray(0.0 if yaw_rate is None else yaw_rate, dtype))
+        # where: a non-finite rate with q_turn = 0 must not make the variance NaN
+        heading = heading + jnp.where(q_turn > 0, q_turn * q_turn * turned, 0.0)
+    parts = [jnp.asarray(q_xy) ** 2, heading[None], jnp.asarray(q_v) ** 2]
     if walk is not None:
-        parts.append(jnp.asarray(walk, jnp.result_type(q_phi)).reshape(-1))
-    sig = jnp.concatenate(parts)
-    return jnp.diag(sig * sig * dt)
+        parts.append(jnp.asarray(walk, dtype).reshape(-1) ** 2)
+    return jnp.diag(jnp.concatenate(parts) * dt)
 
 
 def sonar(pose: Float[ArrayLike, " 3"], landmark: Float[ArrayLike, " 2"]) -> Float[Array, " 2"]:

@@ -35,6 +35,7 @@ from jaxslam.contracts import FilterOptions, StepInputs
 from jaxslam.ekf import (
     FilterParams,
     bias_noise,
+    process_noise,
 )
 
 
@@ -143,7 +144,7 @@ def causal_chain(
         else:
             x_bar = models.motion(x, inp.control, inp.dt)
             walk = None
-        q = models.process_noise_cov(noise.q_xy, noise.q_phi, noise.q_v, inp.dt, walk)
+        q = process_noise(noise, inp.control, inp.dt, walk)
         x_bar = x_bar.at[2].set(models.wrap_angle(x_bar[2]))
         return x_bar, jac @ p @ jac.T + q, jac
 

@@ -43,7 +43,12 @@ def _leaves(params):
 def test_the_long_noise_names_are_canonical_and_the_short_ones_their_aliases():
     # the seven of the paper's model, then the bias states' (one name each: the filter's), then
     # the sonar measurement model
-    assert list(config_mod.DEFAULTS["noise"]) == [*LONG, *defaults.BIAS_NOISE, *defaults.SONAR]
+    assert list(config_mod.DEFAULTS["noise"]) == [
+        *LONG,
+        *defaults.BIAS_NOISE,
+        *defaults.SONAR,
+        *defaults.MOTION,
+    ]
     assert dict(zip(SHORT, LONG, strict=True)) == config_mod.DEPRECATED_NOISE_KEYS
 
 
@@ -63,6 +68,18 @@ def test_the_sonar_model_reaches_the_options_and_the_params():
     ):
         with pytest.raises(config_mod.ConfigError, match=word):
             config_mod.merge({"noise": bad}, "c.json")
+
+
+def test_the_heading_noise_from_turns_reaches_the_params_and_may_be_zero():
+    assert float(config_mod.merge({}).filter_params().noise.heading_turn_std) == 0.0
+    cfg = config_mod.merge({"noise": {"heading_turn_std": 0.15}})
+    assert float(cfg.filter_params().noise.heading_turn_std) == 0.15
+    assert (
+        float(config_mod.merge({"noise": {"heading_turn_std": 0}}).filter_params().noise[-1]) == 0
+    )
+    for bad in (-0.1, 1e4):
+        with pytest.raises(config_mod.ConfigError, match="heading_turn_std"):
+            config_mod.merge({"noise": {"heading_turn_std": bad}}, "c.json")
 
 
 @pytest.mark.parametrize("short", list(SHORT))
@@ -90,7 +107,13 @@ def test_all_short_keys_at_once_equal_all_long_keys():
     assert len(record) == len(SHORT)
     new = config_mod.merge({"noise": LONG})
     assert old == new
-    assert old.to_dict()["noise"] == {**LONG, **defaults.BIAS_NOISE, **defaults.SONAR}  # long names
+    # long names
+    assert old.to_dict()["noise"] == {
+        **LONG,
+        **defaults.BIAS_NOISE,
+        **defaults.SONAR,
+        **defaults.MOTION,
+    }
     params = new.filter_params()
     for long, short in config_mod.NOISE_ALIASES.items():
         np.testing.assert_array_equal(np.asarray(getattr(params.noise, short)), LONG[long])

@@ -1081,3 +1081,41 @@ def test_is_tentative_matches_an_elementwise_rule_on_jax_and_numpy():
         np.testing.assert_array_equal(F.is_tentative(active, obs, window), expected)
         got = F.is_tentative(jnp.asarray(active), jnp.asarray(obs), jnp.asarray(window))
         np.testing.assert_array_equal(np.asarray(got), expected)
+
+
+@pytest.mark.parametrize("gyro_bias", [False, True])
+def test_heading_noise_from_turns_adds_q_turn_squared_times_the_measured_rate(gyro_bias):
+    from jaxslam import smoother
+    from jaxslam.contracts import FilterOptions, NavModel
+
+    model = NavModel(gyro_bias=gyro_bias)
+    noise = PARAMS.noise._replace(heading_turn_std=jnp.asarray(0.2))
+    belief = F.init_belief(
+        jnp.array([1.0, -2.0, 0.4, 0.3, 0.05]),
+        jnp.array([0.1, 0.1, 0.05, 0.02, 0.02]),
+        4,
+        model=model,
+        noise=noise,
+    )
+    if gyro_bias:  # a bias estimate far from 0: Q must use the measured rate, not w - b
+        belief = belief._replace(mean=belief.mean.at[5].set(0.5))
+    control, dt = jnp.array([0.1, 0.0, -0.6]), jnp.asarray(0.1)
+    on = F.predict(noise, belief, control, dt, model=model)
+    off = F.predict(
+        noise._replace(heading_turn_std=jnp.asarray(0.0)), belief, control, dt, model=model
+    )
+    np.testing.assert_array_equal(np.asarray(on.mean), np.asarray(off.mean))
+    extra = np.zeros_like(np.asarray(on.cov))
+    extra[2, 2] = 0.2**2 * 0.6 * 0.1  # q_turn^2 |w| dt, w the IMU's (measured) rate
+    np.testing.assert_allclose(np.asarray(on.cov - off.cov), extra, rtol=1e-12, atol=1e-17)
+    # the smoother recomputes the filter's prediction with the same process noise
+    nd = belief.nav_dim
+    steps = step_inputs(jnp.stack([dt, dt]), jnp.stack([control, control]))
+    mean = jnp.stack([belief.mean[:nd], on.mean[:nd]])
+    cov = jnp.stack([belief.cov[:nd, :nd], on.cov[:nd, :nd]])
+    chain = smoother.causal_chain(
+        PARAMS._replace(noise=noise), steps, mean, cov, FilterOptions(model=model)
+    )
+    np.testing.assert_allclose(
+        np.asarray(chain.predicted_cov[1]), np.asarray(on.cov[:nd, :nd]), rtol=1e-12, atol=1e-15
+    )

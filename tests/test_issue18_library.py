@@ -51,8 +51,8 @@ def test_item2_every_leaf_of_the_params_is_floating(dtype):
     for tree in trees:
         leaves = jax.tree.leaves(tree)
         # 7 noise arrays, 7 bias-state noise levels (issue 20), the Student-t dof (issue 23),
-        # 2 gates, tentative window, nav gate
-        assert len(leaves) == 19
+        # the heading noise from turns, 2 gates, tentative window, nav gate
+        assert len(leaves) == 20
         for leaf in leaves:
             assert jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating), leaf
     # the integer settings are static settings of the config instead

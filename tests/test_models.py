@@ -309,6 +309,41 @@ def test_process_noise_cov_linear_in_dt():
     assert np.count_nonzero(q1 - np.diag(np.diag(q1))) == 0
 
 
+def test_process_noise_cov_heading_noise_grows_with_the_angle_turned():
+    q_xy, q_phi, q_v = jnp.array([0.1, 0.2]), jnp.asarray(0.03), jnp.array([0.05, 0.07])
+    plain = np.asarray(models.process_noise_cov(q_xy, q_phi, q_v, jnp.asarray(0.2)))
+    walk = jnp.array([1e-3, 0.0])
+    for w in [-0.7, 0.0, 0.25]:
+        for q_turn in [0.0, 0.15, 2.0]:
+            q = np.asarray(
+                models.process_noise_cov(
+                    q_xy, q_phi, q_v, jnp.asarray(0.2), walk, jnp.asarray(q_turn), jnp.asarray(w)
+                )
+            )
+            # independent: the heading's variance rate is q_phi^2 + q_turn^2 |w|, per second
+            rate = np.array([0.1**2, 0.2**2, 0.03**2 + q_turn**2 * abs(w), 0.05**2, 0.07**2])
+            expect = np.diag(np.concatenate([rate, [1e-6, 0.0]]) * 0.2)
+            np.testing.assert_allclose(q, expect, rtol=1e-14, atol=0)
+    # off (0) is the plain Q bit for bit, even with a non-finite rate
+    for w in [0.3, np.nan, np.inf]:
+        off = models.process_noise_cov(
+            q_xy, q_phi, q_v, jnp.asarray(0.2), None, jnp.asarray(0.0), jnp.asarray(w)
+        )
+        assert np.array_equal(np.asarray(off), plain)
+
+    # finite gradients in q_turn at 0 and above, matching central differences
+    def heading_var(qt):
+        cov = models.process_noise_cov(q_xy, q_phi, q_v, jnp.asarray(0.2), None, qt, 0.4)
+        return cov[2, 2]
+
+    for qt in [0.0, 0.15]:
+        g = float(jax.grad(heading_var)(jnp.asarray(qt)))
+        fd = (
+            float(heading_var(jnp.asarray(qt + 1e-6))) - float(heading_var(jnp.asarray(qt)))
+        ) / 1e-6
+        assert np.isfinite(g) and abs(g - fd) <= 1e-6 + 1e-5 * abs(fd)
+
+
 def test_nav_residual_wraps_heading_only():
     z = jnp.array([PI - 0.05, 1.0, 2.0])
     pred = jnp.array([-PI + 0.05, 0.5, 2.5])

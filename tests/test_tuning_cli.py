@@ -119,7 +119,19 @@ def test_fit_noise_recovers_measurement_noise_within_its_standard_errors(tmp_pat
 
 def test_fit_noise_on_a_navigation_only_log_holds_sonar_noise(tmp_path):
     cfg = config_mod.merge(START)
-    fit = noise_mod.fit_noise([_log(3, 60.0, sonar=False)], cfg, max_rounds=1)
+    phases = []
+    fit = noise_mod.fit_noise(
+        [_log(3, 60.0, sonar=False)],
+        cfg,
+        max_rounds=1,
+        phase=lambda text, done: phases.append((text, done)),
+    )
+    # what runs next, announced before each blocking stage (a ticker prints it meanwhile),
+    # with the stages done so far: association, the BFGS round, then the standard errors
+    assert [d for _, d in phases] == sorted(d for _, d in phases)
+    assert phases[0] == ("association (labels from the starting noise)", 0)
+    assert any(t.startswith("round 1: BFGS") and d == 0 for t, d in phases)
+    assert phases[-1] == ("standard errors (finite-difference Hessian)", 1)
     for name in ("range_std", "bearing_std", "position_process_std"):
         assert not fit.identifiable[name] and fit.std_error[name] is None
         start = math.exp(

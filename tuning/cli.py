@@ -761,17 +761,28 @@ def cmd_fit_noise(args) -> None:
     if cfg.filter.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     logs = [read_log(p) for p in args.logs]
+    from jaxslam.progress import Progress
     from tuning import noise as noise_mod
 
     t0 = time.perf_counter()
-    fit = noise_mod.fit_noise(
-        logs,
-        cfg,
-        max_rounds=args.max_rounds,
-        max_steps=args.max_steps,
-        progress=lambda s: print(f"  {s}", file=sys.stderr),
-        verbose=args.verbose,
-    )
+    # a ticker line at least every few seconds while a round (minutes) runs
+    # stages: the association rounds (at most), then the standard errors
+    with Progress(args.max_rounds + 1, label="fit-noise", unit="stages") as bar:
+
+        def phase(text: str, done: int) -> None:
+            bar.phase(text)
+            bar.update(done)
+
+        fit = noise_mod.fit_noise(
+            logs,
+            cfg,
+            max_rounds=args.max_rounds,
+            max_steps=args.max_steps,
+            progress=bar.note,
+            verbose=args.verbose,
+            phase=phase,
+        )
+        bar.update(args.max_rounds + 1)
     seconds = time.perf_counter() - t0
     written = cfg.to_dict()
     written["noise"] = {

@@ -72,7 +72,11 @@ BIAS_PARAMETERS = {
 # With the Student-t sonar model (noise.sonar_model): its degrees of freedom, in log scale too
 # (range_std and bearing_std are then the t's scale); kept within the config's range.
 SONAR_PARAMETERS = {"sonar_dof": ("sonar_dof", "1")}
+# The heading noise from turns (noise.heading_turn_std): fitted where the config switches it
+# on (a start above 0; log scale).
+MOTION_PARAMETERS = {"heading_turn_std": ("heading_turn_std", "rad/sqrt(rad)")}
 UNITS = {
+    **{n: u for n, (_, u) in MOTION_PARAMETERS.items()},
     **{n: u for n, (_, u) in PARAMETERS.items()},
     **{n: u for n, (_, u) in SONAR_PARAMETERS.items()},
     **{n: u for n, (_, u, _) in BIAS_PARAMETERS.items()},
@@ -81,17 +85,28 @@ FLOOR_RATIO = 1e3  # no standard deviation is fitted below its start value / FLO
 _LOG_DOF = (math.log(MIN_SONAR_DOF), math.log(MAX_SONAR_DOF))  # the fitted dof's range
 
 
-def names_for(model, sonar_model: str = "gaussian") -> tuple[str, ...]:
+def names_for(model, sonar_model: str = "gaussian", turn: bool = False) -> tuple[str, ...]:
     """The fitted parameters under ``model`` (a :class:`jaxslam.NavModel`, or None): the seven
-    of :data:`NAMES`, then the noise of each enabled bias state (:data:`BIAS_PARAMETERS`), then
-    with ``sonar_model`` ``"student_t"`` the t's degrees of freedom (:data:`SONAR_PARAMETERS`)."""
+    of :data:`NAMES`, then with ``turn`` the heading noise from turns
+    (:data:`MOTION_PARAMETERS`), then the noise of each enabled bias state
+    (:data:`BIAS_PARAMETERS`), then with ``sonar_model`` ``"student_t"`` the t's degrees of
+    freedom (:data:`SONAR_PARAMETERS`)."""
     extra = tuple(n for n, (_, _, state) in BIAS_PARAMETERS.items() if getattr(model, state, False))
     sonar = tuple(SONAR_PARAMETERS) if sonar_model == "student_t" else ()
-    return NAMES + extra + sonar
+    motion = tuple(MOTION_PARAMETERS) if turn else ()
+    return NAMES + motion + extra + sonar
+
+
+def fitted_names(options, size: int) -> tuple[str, ...]:
+    """The names of a fit's ``size`` log standard deviations under ``options`` (a
+    :class:`jaxslam.contracts.FilterOptions`): :func:`names_for` its model and sonar model,
+    with the heading noise from turns where ``size`` has room for it."""
+    names = names_for(options.model, options.sonar_model)
+    return names if size == len(names) else names_for(options.model, options.sonar_model, True)
 
 
 def _field(name: str) -> str:
-    for table in (PARAMETERS, BIAS_PARAMETERS, SONAR_PARAMETERS):
+    for table in (PARAMETERS, MOTION_PARAMETERS, BIAS_PARAMETERS, SONAR_PARAMETERS):
         if name in table:
             return table[name][0]
     raise KeyError(name)
@@ -249,9 +264,10 @@ def _loglik_checkpointed(params, inputs, pose0, std0, n_max, options=KNOWN, chun
 def _nll(theta, params, inputs, pose0, std0, n_max, options=KNOWN):
     """Total negative log-likelihood over the logs (known association, no tentative drops, no
     compass/DVL outlier gate: a gate would truncate the likelihood it maximizes). ``theta``:
-    the log standard deviations of :func:`names_for` ``(options.model)``."""
+    the log standard deviations of :func:`fitted_names` (its length says whether the heading
+    noise from turns is among them)."""
     p = params._replace(
-        noise=noise_of(theta, params.noise, names_for(options.model, options.sonar_model)),
+        noise=noise_of(theta, params.noise, fitted_names(options, theta.shape[0])),
         tentative_window=jnp.zeros((), theta.dtype),
         nav_gate_prob=jnp.ones((), theta.dtype),
     )
@@ -401,22 +417,28 @@ def fit_noise(
     rtol: float = 1e-6,
     progress: Callable[[str], None] | None = None,
     verbose: bool = False,
+    phase: Callable[[str, int], None] | None = None,
 ) -> NoiseFit:
     """Fit the noise standard deviations of :func:`names_for` (the config's model) to ``logs``
     (``cfg``: a :class:`jaxslam.config.Config`; its noise is the starting point). ``verbose``
-    prints every BFGS step (optimistix)."""
+    prints every BFGS step (optimistix). ``progress`` gets a line after each round; ``phase``
+    what runs next (association, a BFGS round, the standard errors) and the stages done so far
+    (``max_rounds + 1`` in all: the rounds, then the standard errors), for a progress report
+    that keeps printing while a round (minutes, compilation included) runs."""
     say = progress or (lambda s: None)
+    doing = phase or (lambda s, done: None)
     dtype = _dtype(cfg)
     prep = prepare(logs, cfg)
     params = cfg.filter_params(dtype)
     pose0 = jnp.asarray(prep.pose0, dtype)
     std0 = jnp.asarray(prep.std0, dtype)
     known = known_options(cfg)
-    names = names_for(known.model, known.sonar_model)
+    names = names_for(known.model, known.sonar_model, turn=cfg.noise.heading_turn_std > 0)
     theta = jnp.asarray(theta_of(params.noise, names), dtype)
     floor = theta - math.log(FLOOR_RATIO)
     is_dof = jnp.asarray([n in SONAR_PARAMETERS for n in names])
     floor = jnp.where(is_dof, _LOG_DOF[0], floor)
+    doing("association (labels from the starting noise)", 0)
     labels = canonical(associate(prep, cfg, params.noise))
     start_nll = None
     converged = False
@@ -428,6 +450,7 @@ def fit_noise(
     for rounds in range(1, max_rounds + 1):
         args = (params, labelled_inputs(prep, labels), pose0, std0)
         n_max = labelled_slots(labels)
+        doing(f"round {rounds}: BFGS, at most {max_steps} steps", rounds - 1)
         value, grad = _value_and_grad(theta, *args, n_max, known)
         if start_nll is None:
             start_nll = float(value)
@@ -444,6 +467,7 @@ def fit_noise(
             f"round {rounds}: -loglik {float(value):.3f} -> {float(final):.3f} in {steps} BFGS "
             f"steps{stopped}"
         )
+        doing(f"round {rounds}: association with the fitted noise", rounds - 1)
         new_labels = canonical(associate(prep, cfg, noise_of(theta, params.noise, names)))
         if np.array_equal(new_labels, labels):
             converged = True
@@ -452,6 +476,7 @@ def fit_noise(
         say(f"round {rounds}: {changed} return labels changed; refitting")
         labels = new_labels
         args = None
+    doing("standard errors (finite-difference Hessian)", max_rounds)
     if args is None:  # the labels changed in the last round: score them
         args = (params, labelled_inputs(prep, labels), pose0, std0)
         n_max = labelled_slots(labels)
