@@ -39,6 +39,9 @@ ROBOTS = (1, 2, 3, 4, 5)
 FIT_ROBOT = 3
 START = CONFIGS / "mrclam_student_t.json"
 WIDE = CONFIGS / "mrclam_wide.json"
+# The odometry's heading noise fitted against Vicon on all five robots (docs/model.md): a
+# small density going straight and a part that grows with the angle turned
+TURN = {"heading_process_std": 0.012, "heading_turn_std": 0.15}
 
 
 def _with(config: dict, **sections) -> dict:
@@ -56,8 +59,18 @@ def runs(fitted: dict) -> dict[str, dict]:
     return {
         "Gaussian, wide camera noise (configs/mrclam_wide.json), ICNN": wide,
         "Student-t, start (configs/mrclam_student_t.json), ICNN": start,
+        "Student-t, start, ICNN, exclusive returns": _with(start, association=exclusive),
+        "Student-t, start, ICNN, exclusive returns, FEJ": _with(
+            start, association=exclusive, filter={"jacobians": "fej"}
+        ),
+        "Student-t, start, ICNN, exclusive returns, heading noise from turns": _with(
+            start, association=exclusive, noise=TURN
+        ),
         "Student-t, start, known association (barcodes)": _with(
             start, association={"method": "known"}
+        ),
+        "Student-t, start, known association, heading noise from turns": _with(
+            start, association={"method": "known"}, noise=TURN
         ),
         "Student-t, fitted (robot 3, first 200 s), ICNN": fitted,
         "Student-t, fitted, ICNN, exclusive returns": _with(fitted, association=exclusive),
@@ -157,6 +170,7 @@ def run_all(dirs: dict[int, Path], config: dict, out: Path, work: Path) -> dict:
         per_robot[r] = {
             "ate": rep["slam"]["ate_rmse"],
             "ate_smoothed": rep["smoothed"]["ate_rmse"],
+            "ate_aligned": rep["slam"]["ate_rmse_se2_aligned"],
             "ate_dead_reckoning": rep["dead_reckoning"]["ate_rmse"],
             "map_rmse": rep.get("map", {}).get("map_rmse"),
             "landmarks": rep["landmarks"],
@@ -173,6 +187,7 @@ def run_all(dirs: dict[int, Path], config: dict, out: Path, work: Path) -> dict:
         "robots": per_robot,
         "median_ate": float(np.median(ate)),
         "median_ate_smoothed": float(np.median([v["ate_smoothed"] for v in per_robot.values()])),
+        "median_ate_aligned": float(np.median([v["ate_aligned"] for v in per_robot.values()])),
         "better_than_dead_reckoning": int(
             sum(v["ate"] < v["ate_dead_reckoning"] for v in per_robot.values())
         ),
@@ -190,21 +205,25 @@ def table(res: dict) -> str:
     lines = [
         "MRCLAM dataset 7, robots 1-5 (Leung et al., IJRR 2011): one config for all five, "
         f"noise fitted on robot {FIT_ROBOT}'s first {res['fit_seconds']:g} s; ATE against Vicon "
-        "[m], causal / smoothed (`run --smooth`) / dead reckoning; map RMSE of the mapped "
+        "[m], causal / smoothed (`run --smooth`) / dead reckoning, and the causal track's after "
+        "its least-squares SE(2) alignment onto Vicon (evo's `-a`: the error left once a "
+        "rotation of the whole map and track is taken out); map RMSE of the mapped "
         "landmarks [m]; association precision / recall against the barcodes.",
         "",
     ]
-    head_row = ["run", "median ATE", "median smoothed", "robots better than DR", "time [s]"]
+    head_row = ["run", "median ATE", "median smoothed", "median aligned",
+                "robots better than DR", "time [s]"]  # fmt: skip
     rows = [
         [name, _f(r["median_ate"]), _f(r["median_ate_smoothed"]),
-         f"{r['better_than_dead_reckoning']}/5", _f(r["seconds"], 0)]
+         _f(r.get("median_ate_aligned")), f"{r['better_than_dead_reckoning']}/5",
+         _f(r["seconds"], 0)]
         for name, r in res["runs"].items()
     ]  # fmt: skip
     lines += common.md_table(head_row, rows)
     for name, r in res["runs"].items():
         lines += ["", f"**{name}**", ""]
-        per = ["robot", "ATE", "smoothed", "DR", "map RMSE", "landmarks", "precision", "recall",
-               "wrong: same cluster", "wrong: true one unmapped"]  # fmt: skip
+        per = ["robot", "ATE", "smoothed", "aligned", "DR", "map RMSE", "landmarks", "precision",
+               "recall", "wrong: same cluster", "wrong: true one unmapped"]  # fmt: skip
         lines += common.md_table(
             per,
             (
@@ -212,6 +231,7 @@ def table(res: dict) -> str:
                     k,
                     _f(v["ate"]),
                     _f(v["ate_smoothed"]),
+                    _f(v.get("ate_aligned")),
                     _f(v["ate_dead_reckoning"]),
                     _f(v["map_rmse"]),
                     str(v["landmarks"]),
