@@ -47,7 +47,8 @@ class Progress:
     ``tty`` (default: ``stream.isatty()``) picks the bar; ``every`` overrides the throttle
     (seconds); ``ticker`` (default True) redraws from a background thread between the
     caller's updates (used as a context manager, or between :meth:`open` and :meth:`close`);
-    ``enabled=False`` makes every call a no-op; ``clock`` is for tests.
+    ``enabled=False`` makes every call a no-op; ``clock`` is for tests. Setting the attribute
+    ``time_left`` to False leaves the time-left estimate out (units of very unequal work).
     """
 
     def __init__(
@@ -89,6 +90,7 @@ class Progress:
         self._open_line = False  # a bar is drawn without its newline
         self._lock = threading.RLock()
         self._use_ticker = ticker
+        self.time_left = True  # False: no time-left estimate
         self._stop = threading.Event()
         self._thread = None
 
@@ -182,7 +184,7 @@ class Progress:
         if self._phase and self.done < self.total:
             parts.insert(0, self._phase)
         parts.append(f"{format_seconds(now - self._created)} elapsed")
-        left = self.remaining(now)
+        left = self.remaining(now) if self.time_left else None
         if self.done >= self.total:
             parts.append("done")
         elif left is not None:

@@ -40,6 +40,33 @@ def test_progress_plain_lines_throttled_with_time_left():
     assert lines[-1].startswith("run: 100%") and "done" in lines[-1]
 
 
+def test_progress_without_time_left_still_shows_phase_done_and_elapsed():
+    clock, out = Clock(), io.StringIO()
+    p = Progress(
+        3, label="fit", unit="stages", stream=out, tty=False, every=5.0, ticker=False, clock=clock
+    )
+    p.time_left = False
+    p.phase("round 1: BFGS")
+    p.update(0)
+    clock.t = 6.0
+    p.update(1)
+    clock.t = 12.0
+    p.update(2)
+    p.close()
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "fit: round 1: BFGS,  33%, 1/3 stages, 6 s elapsed", lines
+    assert lines[1].startswith("fit: round 1: BFGS,  67%, 2/3 stages, 12 s elapsed")
+    assert not any("left" in line for line in lines)
+    # the same progress with the estimate on says how long is left
+    clock2, out2 = Clock(), io.StringIO()
+    q = Progress(3, label="fit", unit="stages", stream=out2, tty=False, every=5.0,
+                 ticker=False, clock=clock2)  # fmt: skip
+    q.update(0)
+    clock2.t = 6.0
+    q.update(1)
+    assert "left" in out2.getvalue()
+
+
 # issue 18 item 7
 def test_progress_plain_is_silent_for_work_shorter_than_its_interval():
     clock, out = Clock(), io.StringIO()
