@@ -52,13 +52,13 @@ BIAS_NOISE = {
 # quantiles; docs/model.md). dof 4: tails that hold the MRCLAM camera's bearing errors (a robust
 # sigma of 0.007 rad, a standard deviation of 0.08 rad) without giving up the Gaussian core.
 SONAR = {"sonar_model": "gaussian", "sonar_dof": 4.0}
+SONAR_ITERATIONS = 3  # variational-Bayes reweighting iterations of the Student-t update
 
 # Heading noise that grows with the angle turned, [rad / sqrt(rad)] (wheel slip and gyro
 # scale error in turns, Thrun's odometry alpha_1): the heading's variance grows by
 # heading_turn_std^2 * |w| * dt on top of heading_process_std^2 * dt. 0: the paper's model. The
 # MRCLAM robots' odometry: about 0.15 with a heading_process_std of about 0.012 (docs/model.md).
 MOTION = {"heading_turn_std": 0.0}
-SONAR_ITERATIONS = 3  # variational-Bayes reweighting iterations of the Student-t update
 
 MODEL = {"compass_bias": False, "dvl_scale": False, "gyro_bias": False, "dvl_misalignment": False}
 

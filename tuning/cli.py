@@ -765,9 +765,9 @@ def cmd_fit_noise(args) -> None:
     from tuning import noise as noise_mod
 
     t0 = time.perf_counter()
-    # a ticker line at least every few seconds while a round (minutes) runs
-    # stages: the association rounds (at most), then the standard errors
-    # the stages take very unequal times (a round of BFGS, the Hessian): no time-left guess
+    # A ticker line every few seconds while a round (minutes) runs. The stages: the
+    # association rounds (at most), then the standard errors; they take very unequal times,
+    # so no time-left guess.
     with Progress(args.max_rounds + 1, label="fit-noise", unit="stages") as bar:
         bar.time_left = False
 
