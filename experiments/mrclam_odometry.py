@@ -22,6 +22,8 @@ from __future__ import annotations
 import numpy as np
 from common import RESULTS, ROOT, SHARED, md_table, parser, write_json, write_text
 
+from jaxslam import logs
+
 ROBOTS = (1, 2, 3, 4, 5)
 LAGS = np.round(np.arange(-0.5, 0.501, 0.025), 3)
 
@@ -123,13 +125,7 @@ def main(argv=None) -> None:
     write_json(RESULTS / "mrclam_odometry.json", res, indent=1)
     md = table(res)
     write_text(RESULTS / "mrclam_odometry.md", md + "\n")
-    doc = ROOT / "docs" / "real-data.md"
-    text = doc.read_text()
-    start, end = "<!-- mrclam_odometry -->", "<!-- /mrclam_odometry -->"
-    if start in text and end in text:
-        before, rest = text.split(start, 1)
-        _, after = rest.split(end, 1)
-        write_text(doc, f"{before}{start}\n{md}\n{end}{after}")
+    logs.replace_marked_block(ROOT / "docs" / "real-data.md", "mrclam_odometry", md)
     print(md)
 
 

@@ -257,13 +257,7 @@ def table(res: dict) -> str:
 def write_tables(res: dict) -> str:
     md = table(res)
     logs.write_text_atomic(RESULTS / "mrclam_robots.md", md + "\n")
-    doc = ROOT / "docs" / "real-data.md"
-    text = doc.read_text()
-    start, end = "<!-- mrclam_robots -->", "<!-- /mrclam_robots -->"
-    if start in text and end in text:
-        before, rest = text.split(start, 1)
-        _, after = rest.split(end, 1)
-        logs.write_text_atomic(doc, f"{before}{start}\n{md}\n{end}{after}")
+    logs.replace_marked_block(ROOT / "docs" / "real-data.md", "mrclam_robots", md)
     return md
 
 
