@@ -13,6 +13,7 @@ the IMU sample at ``t_{k-1}`` is its control, and compass / DVL / sonar readings
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import math
@@ -107,7 +108,11 @@ _STEP_BLOCK = 512  # simulator steps vectorized at once
 
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
-    """Simulator settings (static: hashable, one compile per distinct config)."""
+    """Simulator settings (hashable). The compiled simulator (:func:`simulate_jit`,
+    :func:`simulate_batch`) is keyed by the settings that shape the mission (path, landmark
+    field, sonar geometry, sensor rates, slots, modes); the noise levels
+    (:data:`NOISE_FIELDS`) are traced, so configs that differ only in them share one
+    program."""
 
     dt: float = 0.1  # grid step = IMU period [s]
     speed: float = 1.5  # cruise speed [m/s]
@@ -339,16 +344,16 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
     # k_bias, so that the other draws (and nominal missions) stay what they were.
     bias_steps = jax.random.normal(k_bias, (n_steps + 1,), dtype)
     if config.realistic:
-        walk = math.radians(config.compass_bias_walk_deg) * math.sqrt(dt)
-        bias = math.radians(config.compass_bias_deg) * bias_steps[0] + walk * jnp.concatenate(
+        walk = _radians(config.compass_bias_walk_deg) * math.sqrt(dt)
+        bias = _radians(config.compass_bias_deg) * bias_steps[0] + walk * jnp.concatenate(
             [jnp.zeros(1, dtype), jnp.cumsum(bias_steps[1:-1])]
         )
         scale = 1.0 + config.dvl_scale_std * jax.random.normal(k_scale, (), dtype)
         gyro = _random_walk(
             jax.random.fold_in(k_bias, 1),
             n_steps,
-            math.radians(config.gyro_bias_deg_s),
-            math.radians(config.gyro_bias_walk_deg_s) * math.sqrt(dt),
+            _radians(config.gyro_bias_deg_s),
+            _radians(config.gyro_bias_walk_deg_s) * math.sqrt(dt),
             dtype,
         )
     else:
@@ -378,7 +383,7 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
         heading = models.wrap_angle(
             truth[2]
             + bias[k]
-            + math.radians(config.sigma_compass_deg) * jax.random.normal(ks[3], (), dtype)
+            + _radians(config.sigma_compass_deg) * jax.random.normal(ks[3], (), dtype)
         )
         has_dvl = _ticks(k + 1, dt, config.dvl_rate) > _ticks(k, dt, config.dvl_rate)
         dvl = scale * truth[3:5] + config.sigma_dvl * jax.random.normal(ks[4], (2,), dtype)
@@ -398,13 +403,13 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
         )
         noise = (
             jax.random.normal(ks[6], (n_lm, 2), dtype)
-            * jnp.asarray([config.sigma_range, math.radians(config.sigma_bearing_deg)], dtype)[
+            * jnp.stack([config.sigma_range, _radians(config.sigma_bearing_deg)]).astype(dtype)[
                 None, :
             ]
         )
         z_lm = rb + noise
         z_lm = z_lm.at[:, 1].set(models.wrap_angle(z_lm[:, 1]))
-        p_clutter = min(1.0, config.clutter_rate * dt / max(n_clutter, 1))
+        p_clutter = jnp.minimum(1.0, config.clutter_rate * dt / max(n_clutter, 1))
         clutter_on = jax.random.bernoulli(ks[7], p_clutter, (n_clutter,))
         z_clutter = jnp.stack(
             [
@@ -453,7 +458,7 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
     )
 
 
-def _random_walk(key, n: int, std0: float, step: float, dtype) -> Array:
+def _random_walk(key, n: int, std0: ArrayLike, step: ArrayLike, dtype) -> Array:
     """``n`` values of a random walk: the first drawn with std ``std0``, then increments of
     std ``step``."""
     z = jax.random.normal(key, (n,), dtype)
@@ -481,15 +486,72 @@ def _fixes(key, position: Array, config: SimConfig):
     )
 
 
-simulate_jit = jax.jit(simulate, static_argnames=("scenario", "config"))
+# The noise levels of SimConfig: traced arguments of the compiled simulator (the other fields
+# shape the program and are static), so that a sweep over sensor noise compiles once.
+NOISE_FIELDS = (
+    "p_detect",
+    "clutter_rate",
+    "sigma_range",
+    "sigma_bearing_deg",
+    "sigma_acc",
+    "sigma_gyro",
+    "sigma_compass_deg",
+    "sigma_dvl",
+    "compass_bias_deg",
+    "compass_bias_walk_deg",
+    "dvl_scale_std",
+    "gyro_bias_deg_s",
+    "gyro_bias_walk_deg_s",
+    "fix_std",
+)
+_NOMINAL = SimConfig()
 
 
-_simulate_batch = jax.jit(jax.vmap(simulate, (0, None, None)), static_argnums=(1, 2))
+def _radians(degrees):
+    """``math.radians`` of a float or a traced value (the same float64 product)."""
+    return degrees * (math.pi / 180.0)
+
+
+def _split(config: SimConfig) -> tuple[SimConfig, dict]:
+    """``config`` with its noise levels at the defaults (the static key of the compiled
+    simulator), and the noise levels (its traced argument)."""
+    if not isinstance(config, SimConfig):
+        raise TypeError(f"config must be a jaxslam.sim.SimConfig, got {type(config).__name__}")
+    levels = {name: float(getattr(config, name)) for name in NOISE_FIELDS}
+    return dataclasses.replace(config, **{n: getattr(_NOMINAL, n) for n in NOISE_FIELDS}), levels
+
+
+def _with_levels(static: SimConfig, levels: dict) -> SimConfig:
+    """``static`` carrying the (traced) noise ``levels``; set past ``SimConfig``'s checks,
+    which hold for the concrete values (checked when the caller's config was made)."""
+    config = copy.copy(static)
+    for name, value in levels.items():
+        object.__setattr__(config, name, value)
+    return config
+
+
+@functools.partial(jax.jit, static_argnames=("scenario", "static"))
+def _simulate_one(key, levels, scenario, static):
+    return simulate(key, scenario, _with_levels(static, levels))
+
+
+@functools.partial(jax.jit, static_argnames=("scenario", "static"))
+def _simulate_many(keys, levels, scenario, static):
+    return jax.vmap(lambda k: simulate(k, scenario, _with_levels(static, levels)))(keys)
+
+
+def simulate_jit(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
+    """:func:`simulate`, compiled once per scenario and per config up to its noise levels
+    (:data:`NOISE_FIELDS`, traced: missions with other noise levels reuse the program)."""
+    static, levels = _split(config)
+    return _simulate_one(key, levels, scenario, static)
 
 
 def simulate_batch(keys: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
-    """``B`` missions from ``B`` keys in one compiled call (cached per scenario and config)."""
-    return _simulate_batch(keys, scenario, config)
+    """``B`` missions from ``B`` keys in one compiled call (compiled as
+    :func:`simulate_jit`)."""
+    static, levels = _split(config)
+    return _simulate_many(keys, levels, scenario, static)
 
 
 # ---------------------------------------------------------------------------------------------

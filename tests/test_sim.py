@@ -8,6 +8,7 @@ normal / binomial / Poisson bounds on the noise, and hand-built paths for the lo
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 
@@ -631,3 +632,41 @@ def test_mission_loop_truth_no_loop(batch):
         truth = sim.mission_loop_truth(m, NOMINAL)
         assert truth.is_loop_return.shape == (int(m.inputs.sonar_valid.sum()),)
         assert truth.events.shape == (0, 2) and not truth.is_loop_return.any()
+
+
+# ---------------------------------------------------------------------------------------------
+# The compiled simulator: noise levels traced, the rest static
+
+
+def test_noise_levels_are_traced_so_a_noise_sweep_compiles_once():
+    """Configs that differ only in noise levels share one compiled simulator and give the
+    missions of the simulator compiled with the whole config static (to rounding in float64,
+    the same draws); a field that shapes the mission compiles another."""
+    base = sim.SimConfig(realistic=True, fix_interval=5.0, max_duration=40.0, m_max=3)
+    plain = jax.jit(sim.simulate, static_argnames=("scenario", "config"))
+    key = jax.random.key(3)
+    before = sim._simulate_one._cache_size()
+    for scale in (0.5, 2.0):
+        levels = {name: getattr(base, name) * scale for name in sim.NOISE_FIELDS}
+        levels["p_detect"] = 0.9 * scale / 2
+        config = dataclasses.replace(base, **levels)
+        got = as_np(sim.simulate_jit(key, "one_loop", config))
+        want = as_np(plain(key, "one_loop", config))
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            assert a.dtype == b.dtype
+            if np.issubdtype(a.dtype, np.floating):  # XLA orders a product with a constant
+                np.testing.assert_allclose(a, b, rtol=1e-13, atol=1e-16)  # differently: 1 ulp
+            else:
+                np.testing.assert_array_equal(a, b)
+    assert sim._simulate_one._cache_size() == before + 1
+
+    # the noise reaches the readings: the fixes' errors follow fix_std
+    def fix_error_std(config):
+        m = as_np(sim.simulate_jit(key, "one_loop", config))
+        has = m.inputs.fix_count > 0
+        return np.std(m.inputs.fix[has] - m.true_pose[has, :2])
+
+    assert fix_error_std(dataclasses.replace(base, fix_std=4.0)) > 3 * fix_error_std(base)
+    assert sim._simulate_one._cache_size() == before + 1
+    sim.simulate_jit(key, "one_loop", dataclasses.replace(base, m_max=4))
+    assert sim._simulate_one._cache_size() == before + 2
