@@ -190,9 +190,11 @@ def _one_mission(packed, key, program: ChunkProgram, start):
     # filter in monitor mode (scored per mission), or None
     params, detector = packed
     # traced, so that one program serves with and without them
-    initial_std, compass, initial_error = start
+    initial_std, compass, initial_error, sim_levels = start
     options = program.options
-    mission = sim.simulate(key, program.scenario, program.sim_config)
+    # the simulator's noise levels are traced too: a noise sweep compiles one program
+    sim_config = sim.with_noise_levels(program.sim_config, sim_levels)
+    mission = sim.simulate(key, program.scenario, sim_config)
     inputs = mission.inputs
     inputs = inputs._replace(compass_count=jnp.where(compass, inputs.compass_count, 0))
     dtype = mission.true_pose.dtype
@@ -295,7 +297,7 @@ class ChunkProgram(NamedTuple):
     """The static settings of :func:`run_chunk`: one compiled program for each."""
 
     scenario: str
-    sim_config: sim.SimConfig
+    sim_config: sim.SimConfig  # its noise levels at the defaults (theirs are in ``start``)
     n_max: int
     options: ekf.FilterOptions
     mode: str  # "vmap" or "map" within a device, see :mod:`jaxslam.batching`
@@ -309,7 +311,8 @@ def run_chunk(params, indices, n_real, seed, start, program: ChunkProgram):
     (per-mission scalars, Series summed over the missions with index below ``n_real``; the
     others are padding; per-mission, per-step loop detections). ``params`` packs the
     :class:`jaxslam.ekf.FilterParams` and the detector thresholds (or None); ``start`` is
-    ``(initial_std, compass, initial_error)`` (traced: one program serves either setting);
+    ``(initial_std, compass, initial_error, sim_levels)`` (traced: one program serves either
+    setting; ``sim_levels``: the simulator's noise levels, :func:`jaxslam.sim.split_noise_levels`);
     ``program.options``: the filter's :class:`jaxslam.ekf.FilterOptions`.
 
     The mission axis is split over ``program.mesh`` with ``shard_map``; each device maps its
@@ -489,9 +492,10 @@ def run_montecarlo(
     steps = sim.path_of(scenario, sim_config).control.shape[0]
     inside = progress is not None and chunk * steps >= PROGRESS_MIN_STEPS
     every = max(1, -(-steps // PROGRESS_TICKS)) if inside else 0
+    static_sim, sim_levels = sim.split_noise_levels(sim_config)
     program = ChunkProgram(
         scenario,
-        sim_config,
+        static_sim,
         n_max,
         options,
         batching.resolve(batch, n_max),
@@ -499,7 +503,8 @@ def run_montecarlo(
         every,
     )
     std = jnp.asarray(initial_std, dtype)
-    start_of = (std, np.bool_(compass), np.bool_(initial_error))  # traced: one program for all
+    # traced: one program for all
+    start_of = (std, np.bool_(compass), np.bool_(initial_error), sim_levels)
     thresholds = None
     if options.loop_gate or score_loops:
         thresholds = loop_closure.cast_params(
@@ -511,7 +516,7 @@ def run_montecarlo(
     start = time.perf_counter()
     compile_s = 0.0
     done = 0
-    static = _static_settings(program, compass, initial_error, score_loops, tol)
+    static = _static_settings(program, sim_config, compass, initial_error, score_loops, tol)
     fingerprint = _fingerprint((params, gate, monitor), std, missions, seed, chunk, static)
     local = len(mesh.local_devices)
     if checkpoint is not None and Path(checkpoint).exists():
@@ -638,11 +643,15 @@ def _chunk_listener(progress, done, n, missions, expected, start, every_s=2.0):
     return listener
 
 
-def _static_settings(program: ChunkProgram, compass, initial_error, score_loops, tol) -> dict:
-    """The settings of a run, besides its arrays, that its checkpoint's fingerprint covers."""
+def _static_settings(
+    program: ChunkProgram, sim_config, compass, initial_error, score_loops, tol
+) -> dict:
+    """The settings of a run, besides its arrays, that its checkpoint's fingerprint covers
+    (``sim_config`` whole, its noise levels included)."""
     # the settings as named before FilterOptions, so that older checkpoints still resume
     options = program.options
     static = {k: getattr(program, k) for k in ("scenario", "sim_config", "n_max", "mode")}
+    static["sim_config"] = sim_config
     static["compass"] = compass
     static.update({k: getattr(options, k) for k in ("association", "anchor", "jacobians")})
     static.update({k: getattr(options, k) for k in ("max_nodes", "nav_gate_streak", "buffer")})

@@ -512,7 +512,7 @@ def _radians(degrees):
     return degrees * (math.pi / 180.0)
 
 
-def _split(config: SimConfig) -> tuple[SimConfig, dict]:
+def split_noise_levels(config: SimConfig) -> tuple[SimConfig, dict]:
     """``config`` with its noise levels at the defaults (the static key of the compiled
     simulator), and the noise levels (its traced argument)."""
     if not isinstance(config, SimConfig):
@@ -521,7 +521,7 @@ def _split(config: SimConfig) -> tuple[SimConfig, dict]:
     return dataclasses.replace(config, **{n: getattr(_NOMINAL, n) for n in NOISE_FIELDS}), levels
 
 
-def _with_levels(static: SimConfig, levels: dict) -> SimConfig:
+def with_noise_levels(static: SimConfig, levels: dict) -> SimConfig:
     """``static`` carrying the (traced) noise ``levels``; set past ``SimConfig``'s checks,
     which hold for the concrete values (checked when the caller's config was made)."""
     config = copy.copy(static)
@@ -532,25 +532,25 @@ def _with_levels(static: SimConfig, levels: dict) -> SimConfig:
 
 @functools.partial(jax.jit, static_argnames=("scenario", "static"))
 def _simulate_one(key, levels, scenario, static):
-    return simulate(key, scenario, _with_levels(static, levels))
+    return simulate(key, scenario, with_noise_levels(static, levels))
 
 
 @functools.partial(jax.jit, static_argnames=("scenario", "static"))
 def _simulate_many(keys, levels, scenario, static):
-    return jax.vmap(lambda k: simulate(k, scenario, _with_levels(static, levels)))(keys)
+    return jax.vmap(lambda k: simulate(k, scenario, with_noise_levels(static, levels)))(keys)
 
 
 def simulate_jit(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
     """:func:`simulate`, compiled once per scenario and per config up to its noise levels
     (:data:`NOISE_FIELDS`, traced: missions with other noise levels reuse the program)."""
-    static, levels = _split(config)
+    static, levels = split_noise_levels(config)
     return _simulate_one(key, levels, scenario, static)
 
 
 def simulate_batch(keys: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
     """``B`` missions from ``B`` keys in one compiled call (compiled as
     :func:`simulate_jit`)."""
-    static, levels = _split(config)
+    static, levels = split_noise_levels(config)
     return _simulate_many(keys, levels, scenario, static)
 
 

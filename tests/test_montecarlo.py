@@ -1,6 +1,7 @@
 """Monte-Carlo harness: per-mission scores against an independent recomputation, chunking,
 chi-square bounds and sharding over host devices."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -144,6 +145,27 @@ def test_without_compass_and_with_fej(result):
     assert montecarlo.run_chunk._cache_size() == programs  # traced flags: the same program
     assert np.all(np.isfinite(drawn.missions["ate"]))
     assert not np.allclose(drawn.missions["dr_ate"], result.missions["dr_ate"])
+
+
+def test_simulator_noise_levels_are_traced_in_the_monte_carlo_program(result):
+    """Missions with other sensor noise (the simulator's traced levels) reuse the compiled
+    chunk and score the missions simulate_jit draws with that noise: the dead-reckoning ATE
+    of each equals a separate run_filter on the separately simulated mission."""
+    programs = montecarlo.run_chunk._cache_size()
+    noisy_cfg = dataclasses.replace(CFG, sigma_gyro=0.02, sigma_dvl=0.1)
+    noisy = montecarlo.run_montecarlo(
+        default_params(), "one_loop", 3, seed=5, sim_config=noisy_cfg, n_max=N_MAX,
+        initial_std=STD, chunk=2,
+    )  # fmt: skip
+    assert montecarlo.run_chunk._cache_size() == programs
+    for i in range(3):
+        m = sim.simulate_jit(jax.random.fold_in(jax.random.key(5), i), "one_loop", noisy_cfg)
+        b0 = init_belief(m.initial_pose, jnp.asarray(STD), 1)
+        _, dr = run_filter(default_params(), b0, no_sonar(m.inputs))
+        want = metrics.ate(dr.pose[:, :2], np.asarray(m.true_pose)[:, :2])
+        assert noisy.missions["dr_ate"][i] == pytest.approx(want, rel=1e-9)
+    # ten times the gyro noise: dead reckoning drifts further than with the nominal noise
+    assert np.median(noisy.missions["dr_ate"]) > np.median(result.missions["dr_ate"])
     fej = sweep(chunk=3, options=FilterOptions(jacobians="fej"))
     assert np.all(np.isfinite(fej.missions["ate"])) and np.all(fej.missions["status"] == 0)
     assert not np.allclose(fej.series.nees, result.series.nees)
