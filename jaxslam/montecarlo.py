@@ -650,8 +650,9 @@ def _static_settings(
     (``sim_config`` whole, its noise levels included)."""
     # the settings as named before FilterOptions, so that older checkpoints still resume
     options = program.options
-    static = {k: getattr(program, k) for k in ("scenario", "sim_config", "n_max", "mode")}
-    static["sim_config"] = sim_config
+    static = dict(
+        scenario=program.scenario, sim_config=sim_config, n_max=program.n_max, mode=program.mode
+    )
     static["compass"] = compass
     static.update({k: getattr(options, k) for k in ("association", "anchor", "jacobians")})
     static.update({k: getattr(options, k) for k in ("max_nodes", "nav_gate_streak", "buffer")})
