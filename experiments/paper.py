@@ -360,7 +360,8 @@ def monte_carlo(
         t0 = time.perf_counter()
         _, out = runner.run_batch(params, b0, batch.inputs, icnn, mode)
         dr0 = jax.vmap(lambda p: ekf.init_belief(p, std, 1))(batch.initial_pose)
-        _, dr = runner.run_batch(params, dr0, ekf.no_sonar(batch.inputs), icnn, "vmap")
+        dr_inputs = ekf.no_sonar(batch.inputs, keep_slots=False)
+        _, dr = runner.run_batch(params, dr0, dr_inputs, icnn.dead_reckoning(), "vmap")
         _, ign = ignore_old_batch(b0, batch.inputs)
         state["seconds"] += time.perf_counter() - t0
         truth = np.asarray(batch.true_pose)[..., :2]

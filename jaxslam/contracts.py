@@ -26,6 +26,11 @@ from jaxslam.defaults import SONAR_ITERATIONS as _SONAR_ITERATIONS
 # Status codes
 
 
+# `jaxslam run`'s exit status when sonar returns were lost because the map was full (all
+# filter.n_max landmark slots used): the outputs are written, but the result is incomplete.
+EXIT_MAP_FULL = 3
+
+
 class Assoc(IntEnum):
     """What happened to a sonar return slot in one step."""
 
@@ -226,6 +231,20 @@ class FilterOptions:
     def replace(self, **changes) -> FilterOptions:
         """A copy with ``changes`` (checked like the constructor)."""
         return dataclasses.replace(self, **changes)
+
+    def dead_reckoning(self) -> FilterOptions:
+        """The options of this filter's dead-reckoning twin (the same filter without sonar,
+        :func:`jaxslam.ekf.no_sonar`): only what a run without returns depends on is kept
+        (the navigation model, the Jacobians, the navigation gate, checkpointing), so that
+        configs which differ in their sonar, association or loop settings share one
+        dead-reckoning program."""
+        return FilterOptions(
+            association="nn",
+            jacobians=self.jacobians,
+            nav_gate_streak=self.nav_gate_streak,
+            checkpoint=self.checkpoint,
+            model=self.model,
+        )
 
 
 # ---------------------------------------------------------------------------------------------

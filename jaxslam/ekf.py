@@ -1501,6 +1501,16 @@ def run_filter(
     return final, out
 
 
-def no_sonar(inputs: StepInputs) -> StepInputs:
-    """The same inputs with every sonar return removed: the filter then dead-reckons."""
-    return inputs._replace(sonar_valid=jnp.zeros_like(inputs.sonar_valid))
+def no_sonar(inputs: StepInputs, keep_slots: bool = True) -> StepInputs:
+    """The same inputs with every sonar return removed: the filter then dead-reckons.
+
+    ``keep_slots=False`` also drops the (empty) sonar slots: the same track from a smaller
+    program that compiles faster and that inputs with any number of slots share (the
+    outputs' per-return fields then have no columns). Works with any leading axes."""
+    if keep_slots:
+        return inputs._replace(sonar_valid=jnp.zeros_like(inputs.sonar_valid))
+    return inputs._replace(
+        sonar=jnp.asarray(inputs.sonar)[..., :0, :],
+        sonar_valid=jnp.asarray(inputs.sonar_valid)[..., :0],
+        sonar_id=jnp.asarray(inputs.sonar_id)[..., :0],
+    )

@@ -208,10 +208,11 @@ def _one_mission(packed, key, program: ChunkProgram, start):
         params, belief0, inputs, mission.true_pose, options, detector, program.progress_every
     )
     nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
-    # Dead reckoning: no sonar; one landmark slot gives exactly the same pose track.
+    # Dead reckoning: no sonar; one landmark slot and no sonar slots give exactly the same
+    # pose track from a program a third the size of the filter's.
     dr0 = ekf.init_belief(pose0, std, 1, dtype, **model)
-    dr_options = options.replace(loop_gate=False)
-    _, dr = _scored_run(params, dr0, ekf.no_sonar(inputs), mission.true_pose, dr_options)
+    dr_inputs = ekf.no_sonar(inputs, keep_slots=False)
+    _, dr = _scored_run(params, dr0, dr_inputs, mission.true_pose, options.dead_reckoning())
     dr_sq = dr[5]
     c = final.counts
     scalars = {

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxslam import batching, grid, runner, sim, smoother
+from jaxslam import grid, runner, sim, smoother
 from jaxslam.config import Config
 from jaxslam.contracts import Assoc, StepOutputs
 from jaxslam.ekf import Belief, init_belief, is_tentative, no_sonar
@@ -260,10 +260,17 @@ def run_logs(
     if progress is not None:
         progress.phase("dead reckoning")
     # Dead reckoning: the same filter without sonar. Landmark slots never open then, so one
-    # slot gives exactly the same pose track at a fraction of the cost.
-    dr_options = options.replace(association="nn")
-    _, dr = runner.run_batch(
-        params, beliefs(1), no_sonar(inputs), dr_options, batching.resolve(batch, 1)
+    # slot and no sonar slots give exactly the same pose track at a fraction of the cost; in
+    # the same segments as the SLAM run, so that logs of any length and any number of sonar
+    # slots share one compiled program.
+    _, dr = runner.run_segments(
+        params,
+        beliefs(1),
+        no_sonar(inputs, keep_slots=False),
+        options.dead_reckoning(),
+        batch,
+        segment,
+        grow=False,
     )
     smoothed = None
     if smooth:

@@ -35,17 +35,19 @@ def run_batch(
 
 # Steps per segment of the time axis: the filter runs segment by segment (one compiled
 # function, the belief carried across) so that progress can be reported between segments.
-# At least SEGMENTS segments per run (at most twice as many), at least MIN_SEGMENT steps each;
-# a power of two, so that logs of different lengths share one compiled segment.
-SEGMENTS = 50
-MIN_SEGMENT = 64
+# One length for every log of up to SEGMENT * MAX_SEGMENTS steps (a 109-minute log at the
+# default 0.1 s), so that logs of different lengths share one compiled segment (and the
+# programs in JAX's persistent cache: a second log, or the next command, compiles nothing);
+# a longer log takes the smallest power of two that cuts it into at most MAX_SEGMENTS.
+SEGMENT = 256
+MAX_SEGMENTS = 256
 
 
 def segment_length(steps: int) -> int:
-    """Steps per segment of :func:`run_segments` (a progress report per segment): the smallest
-    power of two of at least :data:`MIN_SEGMENT` steps that cuts ``steps`` into at most
-    ``2 * SEGMENTS`` segments."""
-    need = max(MIN_SEGMENT, -(-steps // (2 * SEGMENTS)))
+    """Steps per segment of :func:`run_segments` (a progress report per segment):
+    :data:`SEGMENT`, or for a log of more than ``SEGMENT * MAX_SEGMENTS`` steps the smallest
+    power of two that cuts it into at most :data:`MAX_SEGMENTS` segments."""
+    need = max(SEGMENT, -(-steps // MAX_SEGMENTS))
     return 1 << (need - 1).bit_length()
 
 
@@ -70,8 +72,8 @@ def run_segments(
     With ``grow`` (the default) the landmark capacity follows the map: the batch runs at the
     smallest rung of :func:`jaxslam.capacity.ladder` (up to ``belief0.n_max``, the ceiling)
     that holds it; a segment in which a map filled its rung is run again from its start at
-    the next rung (a segment is 1-2 % of a run, so a rerun costs less than growing
-    early would). The result equals the run at full capacity (a padded belief filters
+    the next rung (a segment is a small part of a run, so a rerun costs less than
+    growing early would). The result equals the run at full capacity (a padded belief filters
     exactly as the smaller one), the final belief is returned at ``belief0.n_max`` slots, and
     each rung compiles once.
     ``mode`` (``"auto"``, ``"vmap"`` or ``"map"``, see :mod:`jaxslam.batching`) is resolved

@@ -9,7 +9,8 @@ a lazy import cannot hide an edge. The layers, lowest first:
 3. the simulator, the gridder, the converters: never the filter or the detector;
 4. association, loop detector, the filter (``ekf``);
 5. drivers and the pipeline (``montecarlo``, ``runner``, ``pipeline``, ``writers``, ...);
-6. the command line (``cli``, ``__main__``), which nothing of the library imports.
+6. the command line (``cli``, its argument parsers ``parsers``, ``__main__``), which nothing
+   of the library imports.
 
 ``tuning`` depends on ``jaxslam``, never the reverse; nothing in either loads ``experiments``.
 """
@@ -27,6 +28,7 @@ PACKAGES = ("jaxslam", "tuning")
 ABOVE_FILTER = {
     "jaxslam.capacity",
     "jaxslam.cli",
+    "jaxslam.parsers",
     "jaxslam.__main__",
     "jaxslam.commands",
     "jaxslam.config",
@@ -166,13 +168,13 @@ def test_tuning_never_imports_experiments_or_the_command_line_module():
         for m in modules()
         if m.startswith("tuning")
         for t in imports_of(m)
-        if t == "experiments" or t in ("jaxslam.cli", "jaxslam.__main__")
+        if t == "experiments" or t in ("jaxslam.cli", "jaxslam.parsers", "jaxslam.__main__")
     }
     assert not bad, sorted(bad)
 
 
 def test_the_library_never_imports_the_command_line():
-    cli = {"jaxslam.cli", "jaxslam.__main__"}
+    cli = {"jaxslam.cli", "jaxslam.parsers", "jaxslam.__main__"}
     bad = {
         (m, t)
         for m in modules()
@@ -230,3 +232,30 @@ def test_no_module_shadows_a_builtin_or_a_standard_module():
                 continue
             own = pkg_dir.name if pkg_dir.name != "experiments" else None
             assert stem not in names or stem == own, f"{f.relative_to(ROOT)} shadows {stem!r}"
+
+
+def test_the_command_line_module_only_parses_and_prints():
+    """Issue 19: ``jaxslam/cli.py`` stays under 350 lines, and holds no work: it reaches the
+    library through ``commands`` (the work), ``parsers`` (the arguments) and ``outputs``
+    (streams and signals), never the filter, the drivers or the writers directly."""
+    path = ROOT / "jaxslam" / "cli.py"
+    lines = path.read_text().count("\n")
+    assert lines < 350, f"jaxslam/cli.py has {lines} lines"
+    work = {"jaxslam.ekf", "jaxslam.writers", "jaxslam.runner", "jaxslam.association"}
+    work |= {"jaxslam.montecarlo", "jaxslam.sim", "jaxslam.loop_closure"}
+    assert not imports_of("jaxslam.cli") & work, sorted(imports_of("jaxslam.cli") & work)
+
+
+def test_the_code_layout_in_the_docs_names_every_module_and_only_existing_ones():
+    """docs/README.md's "Code layout" names each module of ``jaxslam`` and ``tuning`` (a new
+    module is placed in its layer there), and every ``name.py`` it names exists."""
+    import re
+
+    text = (ROOT / "docs" / "README.md").read_text()
+    layout = text[text.index("## Code layout") :]
+    layout = layout[: layout.find("\n## ", 3)] if "\n## " in layout[3:] else layout
+    named = set(re.findall(r"`(?:jaxslam/|tuning/)?([\w]+\.py)`", layout))
+    files = {f.name for pkg in PACKAGES for f in (ROOT / pkg).glob("*.py")} - {"__init__.py"}
+    assert files - named == set(), f"modules missing from the docs' code layout: {files - named}"
+    assert named - files == set(), f"the docs' code layout names no such module: {named - files}"
+    assert "`convert/`" in layout

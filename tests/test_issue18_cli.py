@@ -16,21 +16,21 @@ from tests.test_hostile import tiny_log
 SMALL = {"filter": {"n_max": 32, "m_max": 2}}
 
 
-def test_segment_length_is_a_power_of_two_giving_50_to_100_segments():
-    """Logs of different lengths share one compiled segment: a power of two, at least
-    MIN_SEGMENT steps, and a long log cut into 50-100 segments (a progress report each)."""
+def test_segment_length_is_one_length_for_every_log_up_to_the_limit():
+    """Logs of different lengths share one compiled segment: SEGMENT steps for every log of
+    up to SEGMENT * MAX_SEGMENTS steps; a longer one a power of two giving MAX_SEGMENTS / 2
+    to MAX_SEGMENTS segments (a progress report each)."""
     from jaxslam import runner
 
-    for steps in (1, 63, 600, 6400, 6401, 6937, 8070, 16408, 60_000, 10**6 + 1):
+    limit = runner.SEGMENT * runner.MAX_SEGMENTS
+    for steps in (1, 63, 600, 6400, 6937, 8070, 16408, 55085, limit):
+        assert runner.segment_length(steps) == runner.SEGMENT, steps
+    for steps in (limit + 1, 3 * limit, 10**7 + 1):
         seg = runner.segment_length(steps)
-        assert seg >= runner.MIN_SEGMENT and seg & (seg - 1) == 0, (steps, seg)
+        assert seg > runner.SEGMENT and seg & (seg - 1) == 0, (steps, seg)
         pieces = -(-steps // seg)
-        if seg > runner.MIN_SEGMENT:
-            assert 50 <= pieces <= 100, (steps, seg, pieces)
-            assert -(-steps // (seg // 2)) > 100
-        else:
-            assert pieces <= 100
-    assert runner.segment_length(6937) == runner.segment_length(8070)  # Figs. 2 and 3
+        assert runner.MAX_SEGMENTS // 2 <= pieces <= runner.MAX_SEGMENTS, (steps, seg, pieces)
+        assert -(-steps // (seg // 2)) > runner.MAX_SEGMENTS
 
 
 @pytest.fixture(scope="module")
@@ -162,9 +162,10 @@ def test_issue18_version_option_prints_the_version(capsys):
 
 # issue 18 item 7
 def test_issue18_run_reports_progress_on_stderr(first_run, log_dir, capsys, monkeypatch):
-    from jaxslam import progress
+    from jaxslam import progress, runner
 
     monkeypatch.setattr(progress, "PLAIN_EVERY", 0.0)  # a line at every update / tick
+    monkeypatch.setattr(runner, "SEGMENT", 64)  # five segments of the 30 s log, not two
     base, _ = first_run
     capsys.readouterr()
     args = ["run", str(log_dir), "--out", str(base / "p"), "--config", str(base / "a.json")]

@@ -178,6 +178,29 @@ def test_item30_no_sonar_slots_runs_as_dead_reckoning(small):
     np.testing.assert_array_equal(np.asarray(out.pose), np.asarray(dr.pose))
     np.testing.assert_array_equal(np.asarray(final.cov), np.asarray(dr_final.cov))
     assert int(final.counts.new) == 0 and int(final.status) == 0
+    # no_sonar(keep_slots=False) is that zero-slot run, with or without a leading axis
+    final0, out0 = F.run_filter(params, b0, F.no_sonar(inputs, keep_slots=False))
+    _assert_trees_equal((final0, out0), (final, out))
+    batched = F.no_sonar(jax.tree.map(lambda a: jnp.stack([a, a]), inputs), keep_slots=False)
+    assert batched.sonar.shape == (2, t, 0, 2) and batched.sonar_id.shape == (2, t, 0)
+
+    # the dead-reckoning options keep only what a run without returns depends on: the same
+    # track as the full options (sonar model, association, loop gate, exclusivity) give
+    full = F.FilterOptions(
+        association="jcbb",
+        sonar_model="student_t",
+        exclusive_returns=True,
+        loop_gate=True,
+        anchor="first",
+        buffer=3,
+        nav_gate_streak=2,
+    )
+    dr_opts = full.dead_reckoning()
+    kept = (dr_opts.association, dr_opts.loop_gate, dr_opts.sonar_model, dr_opts.anchor)
+    assert kept == ("nn", False, "gaussian", "nearest")
+    assert dr_opts.nav_gate_streak == 2 and dr_opts.model == full.model
+    twin = F.run_filter(params, b0, F.no_sonar(inputs, keep_slots=False), dr_opts)
+    _assert_trees_equal(twin[1].pose, F.run_filter(params, b0, F.no_sonar(inputs), full)[1].pose)
 
 
 # issue 18 item 30

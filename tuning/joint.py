@@ -87,12 +87,12 @@ def mission_ate(pose_xy, true_xy) -> np.ndarray:
 
 def _dead_reckoning_ate(inputs, pose0, std0, true_xy, cfg: Config) -> np.ndarray:
     dtype = cfg.dtype
-    params, options = cfg.filter_params(dtype), cfg.options(loop_gate=False)
+    params, options = cfg.filter_params(dtype), cfg.options().dead_reckoning()
     model = dict(model=options.model, noise=params.noise)
     dr0 = jax.vmap(lambda p, s: init_belief(p, s, 1, dtype=dtype, **model))(
         jnp.asarray(pose0, dtype), jnp.asarray(std0, dtype)
     )
-    _, dr = runner.run_batch(params, dr0, no_sonar(inputs), options, "vmap")
+    _, dr = runner.run_batch(params, dr0, no_sonar(inputs, keep_slots=False), options, "vmap")
     return mission_ate(np.asarray(dr.pose)[..., :2], true_xy)
 
 
