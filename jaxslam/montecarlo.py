@@ -209,7 +209,7 @@ def _one_mission(packed, key, program: ChunkProgram, start):
     )
     nees, nis_s, dof_s, nis_n, dof_n, sq, pairing, nodes, loops, nis_cv, dof_cv = ys
     # Dead reckoning: no sonar; one landmark slot and no sonar slots give exactly the same
-    # pose track from a program a third the size of the filter's.
+    # pose track from a smaller program (about half the compile time of the filter's).
     dr0 = ekf.init_belief(pose0, std, 1, dtype, **model)
     dr_inputs = ekf.no_sonar(inputs, keep_slots=False)
     _, dr = _scored_run(params, dr0, dr_inputs, mission.true_pose, options.dead_reckoning())
