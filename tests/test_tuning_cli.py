@@ -322,11 +322,13 @@ def test_bias_noise_gradient_matches_central_differences():
 
 def test_fit_noise_moves_the_compass_bias_walk_toward_the_truth():
     """A known compass bias walk (0.2 deg/sqrt(s)); the fit starts a factor 5 below it and ends
-    closer to the truth; with the model off the fit has only the seven paper parameters."""
+    closer to the truth; with the model off the fit has only the seven paper parameters. A
+    noise that starts at exactly 0 (the DVL scale's walk: the simulated scale is constant) is
+    held at 0 while the others are fitted (its log is -inf: the search must not see it)."""
     true_walk = math.radians(0.2)
     log = _biased_log(7, 200.0, 0.2)
     start = {
-        "noise": {**START["noise"], "compass_bias_walk": true_walk / 5},
+        "noise": {**START["noise"], "compass_bias_walk": true_walk / 5, "dvl_scale_walk": 0.0},
         "model": BIAS_MODEL,
         "filter": {"n_max": 8},
     }
@@ -334,3 +336,8 @@ def test_fit_noise_moves_the_compass_bias_walk_toward_the_truth():
     assert set(fit.estimate) == set(noise_mod.names_for(config_mod.merge(start).options().model))
     assert abs(math.log(fit.estimate["compass_bias_walk"] / true_walk)) < math.log(5) / 2
     assert fit.negloglik < fit.start_negloglik
+    assert fit.estimate["dvl_scale_walk"] == 0.0 and float(fit.noise.dvl_scale_walk) == 0.0
+    assert not fit.identifiable["dvl_scale_walk"] and fit.std_error["dvl_scale_walk"] is None
+    assert fit.bfgs[-1]["result"] != "nonfinite"
+    others = [v for k, v in fit.estimate.items() if k != "dvl_scale_walk"]
+    assert all(math.isfinite(v) and v > 0 for v in others)

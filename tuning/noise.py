@@ -314,8 +314,12 @@ def _fit_round(
     to minus infinity. Far above the floor the map is the identity. ``args``: ``(params, inputs,
     pose0, std0)`` of :func:`_nll`."""
 
+    # the held coordinates may be -inf (a noise that starts at exactly 0 stays 0): the
+    # optimiser's own variables are finite there, and unused
+    floor_u = jnp.where(free, floor, 0.0)
+
     def theta_of_u(u):
-        return floor + jax.nn.softplus(u - floor)
+        return floor_u + jax.nn.softplus(u - floor_u)
 
     def nll_theta(theta):
         return _nll(jnp.where(free, theta, theta0), *args, n_max, options)
@@ -323,7 +327,8 @@ def _fit_round(
     def objective(u):
         return nll_theta(theta_of_u(u))
 
-    u0 = floor + jnp.log(jnp.expm1(jnp.maximum(theta0 - floor, 1e-6)))
+    start = jnp.where(free, theta0, 1.0)
+    u0 = floor_u + jnp.log(jnp.expm1(jnp.maximum(start - floor_u, 1e-6)))
     sol = optx.minimise(
         lambda u, args: scale * objective(u),
         optx.BFGS(rtol=rtol, atol=1e-9, verbose=verbose),
@@ -454,8 +459,10 @@ def fit_noise(
         value, grad = _value_and_grad(theta, *args, n_max, known)
         if start_nll is None:
             start_nll = float(value)
-            # exactly zero at the start: no reading depends on the parameter
+            # exactly zero at the start: no reading depends on the parameter; a noise that
+            # starts at exactly 0 (e.g. the walk of a constant bias) is held at 0
             free = np.abs(np.asarray(grad)) > 1e-12 * (1.0 + abs(float(value)))
+            free &= np.isfinite(np.asarray(theta))
         scale = jnp.asarray(1.0 / max(abs(float(value)), 1.0), dtype)  # well-scaled for BFGS
         theta, final, n_steps, code = _fit_round(
             theta, jnp.asarray(free), floor, scale, args, n_max, max_steps, rtol, verbose, known
