@@ -3,7 +3,9 @@
 it has one?
 
     python experiments/bias_fit.py                     # 2 training logs, 10 test missions
+                                                       # (about 20 min a sensor set)
     python experiments/bias_fit.py --missions 4        # a quicker look
+    python experiments/bias_fit.py --sensors nominal   # one sensor set (the others kept)
 
 For each sensor set (nominal: no bias; realistic: compass bias with a random walk, DVL scale
 error, gyro bias) one one_loop training log is simulated (seed ``--seed + 500``, not a test
@@ -56,7 +58,7 @@ def _sim_config(sensors: str) -> sim.SimConfig:
     return sim.SimConfig(realistic=sensors == "realistic")
 
 
-def fit_bias_noise(sensors: str, seed: int, max_steps: int, say) -> dict:
+def fit_bias_noise(sensors: str, seed: int, max_steps: int, max_rounds: int, say) -> dict:
     """The bias model fitted to one training log of ``sensors``: the fitted bias noise (the
     config's keys) and the fit's report."""
     sc = _sim_config(sensors)
@@ -65,7 +67,7 @@ def fit_bias_noise(sensors: str, seed: int, max_steps: int, say) -> dict:
     spec = bias_states.bias_noise(sc)
     cfg = config_mod.merge(bias_states.bias_config(sc), "bias_fit start")  # starts at the spec
     t0 = time.perf_counter()
-    fit = fit_noise([log], cfg, max_steps=max_steps, progress=say)
+    fit = fit_noise([log], cfg, max_rounds=max_rounds, max_steps=max_steps, progress=say)
     fitted = {k: float(getattr(fit.noise, k)) for k in BIAS_NOISE}
     return {
         "training_seed": seed,
@@ -150,7 +152,11 @@ def table(res: dict) -> str:
 def main(argv=None) -> None:
     ap = common.parser(__doc__)
     ap.add_argument("--missions", type=count(1), default=10, help="test missions a sensor set")
-    ap.add_argument("--max-steps", type=count(1), default=100, help="BFGS steps per round")
+    ap.add_argument("--max-steps", type=count(1), default=30, help="BFGS steps per round")
+    ap.add_argument("--max-rounds", type=count(1), default=2, help="association rounds")
+    ap.add_argument(
+        "--sensors", nargs="+", choices=SENSORS, default=list(SENSORS), help="sensor sets to run"
+    )
     ap.add_argument("--out", default=str(common.RESULTS), help="results folder")
     common.add_seed(ap)
     args = ap.parse_args(argv)
@@ -158,17 +164,18 @@ def main(argv=None) -> None:
     common.enable_x64()
     path = common.Path(args.out) / f"{SCRIPT}.json"
     settings = {"missions": args.missions, "seed": args.seed, "max_steps": args.max_steps}
+    settings["max_rounds"] = args.max_rounds
     res = json.loads(path.read_text()) if path.is_file() else {}
     if res.get("settings") != settings:
         res = {"settings": settings}
-    with common.progress(SCRIPT, "bias fit", 2 * len(SENSORS), unit="step") as bar:
+    with common.progress(SCRIPT, "bias fit", 2 * len(args.sensors), unit="step") as bar:
         done = 0
-        for sensors in SENSORS:
+        for sensors in args.sensors:
             job = res.setdefault(sensors, {})
             if "fit" not in job:
                 bar.phase(f"{sensors}: fit-noise on the training log")
                 job["fit"] = fit_bias_noise(
-                    sensors, args.seed + 500, args.max_steps, lambda s: bar.phase(s)
+                    sensors, args.seed + 500, args.max_steps, args.max_rounds, bar.phase
                 )
                 common.write_json(path, res, indent=1)
             done += 1
@@ -182,7 +189,7 @@ def main(argv=None) -> None:
     (common.Path(args.out) / f"{SCRIPT}.md").write_text(text + "\n")
     if common.Path(args.out).resolve() == common.RESULTS.resolve():
         doc = common.ROOT / "docs" / "bias-states.md"
-        doc.write_text(replace_marked_block(doc.read_text(), SCRIPT, text))
+        replace_marked_block(doc, SCRIPT, text)
     print(text)
 
 

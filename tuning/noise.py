@@ -125,8 +125,11 @@ def noise_of(theta: jnp.ndarray, template: NoiseParams, names=NAMES) -> NoisePar
 
 
 def theta_of(noise: NoiseParams, names=NAMES) -> np.ndarray:
-    """Log standard deviations (vector fields: the geometric mean of their components)."""
-    return np.array([np.mean(np.log(np.asarray(getattr(noise, _field(n)), float))) for n in names])
+    """Log standard deviations (vector fields: the geometric mean of their components); a
+    noise of exactly 0 is -inf (:func:`fit_noise` holds it at 0)."""
+    with np.errstate(divide="ignore"):
+        values = [np.mean(np.log(np.asarray(getattr(noise, _field(n)), float))) for n in names]
+    return np.array(values)
 
 
 class Prepared(NamedTuple):
