@@ -106,10 +106,13 @@ def evaluate(sensors: str, fitted: dict, missions: int, seed: int, bar) -> dict:
             initial_error=True,
         )
         ate = np.asarray(res.missions["ate"])
+        nees = montecarlo.summarize(res)["nees"]
         out[name] = {
             "ate_median": float(np.median(ate)),
             "ate_mean": float(np.mean(ate)),
-            "anees_inside": float(montecarlo.summarize(res)["nees"]["fraction_inside"]),
+            "anees_inside": float(nees["fraction_inside"]),
+            "anees_average": float(nees["average_over_time"]),
+            "anees_bounds_95": [float(b) for b in nees["bounds_95"]],
         }
     for name in FILTERS:
         out[name]["ratio_to_paper"] = out[name]["ate_median"] / out["paper"]["ate_median"]

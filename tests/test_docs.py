@@ -253,3 +253,12 @@ def test_readme_example_is_the_readmes_code():
     assert [line for line in code.split("\n") if line] == [
         line for line in body.split("\n") if line
     ]
+
+
+def test_experiments_readme_names_every_script():
+    """experiments/README.md names each script of experiments/ (a new script gets its row, or
+    for a helper a mention), so a reader finds what measured each number."""
+    text = (ROOT / "experiments" / "README.md").read_text()
+    scripts = sorted(p.name for p in (ROOT / "experiments").glob("*.py"))
+    missing = [name for name in scripts if f"`{name}`" not in text]
+    assert not missing, f"experiments/README.md does not name {missing}"
