@@ -20,6 +20,10 @@ SHARED = ROOT.parent / "shared" / "data"
 
 sys.path.insert(0, str(ROOT))
 
+from jaxslam import xla_setup  # noqa: E402  (this checkout's; imports no JAX)
+
+xla_setup.configure()  # the jaxslam command's XLA settings, before JAX starts its backend
+
 
 def parser(doc: str | None, **kw):
     """An argument parser whose errors are one line (exit status 2) and whose help shows every

@@ -18,7 +18,7 @@ from functools import partial
 
 import jax
 
-from jaxslam import argtypes, commands, compile_cache, outputs, parsers
+from jaxslam import argtypes, commands, compile_cache, outputs, parsers, xla_setup
 from jaxslam import config as config_mod
 from jaxslam.argtypes import CliError, Parser
 from jaxslam.contracts import EXIT_MAP_FULL
@@ -176,6 +176,7 @@ def _main(argv=None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # --help (0), or a one-line usage error (2)
         return e.code if isinstance(e.code, int) else int(e.code is not None)
+    xla_setup.configure()  # XLA's settings for this process, before its backend starts
     compile_cache.enable()  # compiled programs kept on disk for the next command
     try:
         with warnings.catch_warnings():

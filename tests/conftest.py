@@ -26,9 +26,16 @@ if os.environ.get("PYTEST_XDIST_WORKER") and "xla_cpu_multi_thread_eigen" not in
         + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
     ).strip()
 
+# The compiler settings of the jaxslam command and the experiments (jaxslam.xla_setup: XLA's
+# elemental emitters, about half the compile time of a filter program), for this process and
+# the jaxslam processes the tests start.
+from jaxslam import xla_setup  # noqa: E402  (imports neither JAX nor the typed modules)
+
+xla_setup.configure()
+
 import jax  # noqa: E402  (after XLA_FLAGS)
-import pytest
-from jaxtyping import install_import_hook
+import pytest  # noqa: E402
+from jaxtyping import install_import_hook  # noqa: E402
 
 # Shapes checked at runtime: every annotated function of these modules (``Float[Array, "n n"]``
 # and kin) is wrapped by jaxtyping + beartype when the tests import it, so a call with an

@@ -47,6 +47,7 @@ ONLY = {
     "jaxslam.outputs": set(),
     "jaxslam.progress": set(),
     "jaxslam.small_linalg": set(),
+    "jaxslam.xla_setup": set(),
 }
 RULES = {
     "jaxslam.logs": FILTER | ABOVE_FILTER | {"jaxslam.sim", "jaxslam.grid"},

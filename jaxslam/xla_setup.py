@@ -1,0 +1,79 @@
+"""XLA compiler settings of the processes jaxslam owns: the ``jaxslam`` command, the experiments
+and the test suite (a library import never changes them).
+
+On a CPU the filter is compile-bound for short runs and costs tens of microseconds a step
+for long ones; XLA's newer fusion emitters cost it on both counts. With
+``--xla_cpu_use_fusion_emitters=false`` (XLA's established elemental emitters; same
+operations, same float semantics) a filter step compiled in about half the time and ran
+faster (measured on this project's 2-core machine with JAX 0.10.2, one XLA thread, a
+3000-step mission of 24 landmark slots: known association 58 -> 48 us a step, JCBB 147 -> 94
+us; the forward program's compile 4.3 -> 1.8 s, its gradient's 18 -> 11.5 s; docs/speed.md).
+
+:func:`configure` adds the flag to ``XLA_FLAGS`` before JAX starts its CPU backend (XLA reads
+the variable then, and aborts on a flag it does not know, so the flag is added only when the
+installed XLA names it). It never overrides the user: a ``XLA_FLAGS`` that already sets the
+flag is left as it is, and ``JAXSLAM_XLA_FLAGS=off`` leaves ``XLA_FLAGS`` untouched. Does not
+import JAX.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import mmap
+import os
+from pathlib import Path
+
+ENV = "JAXSLAM_XLA_FLAGS"
+FLAGS = {"xla_cpu_use_fusion_emitters": "false"}
+_LIBRARY_NAMES = ("libjax_common.so", "xla_extension.so", "libjax_common.dylib")
+
+
+def _xla_libraries() -> list[Path]:
+    spec = importlib.util.find_spec("jaxlib")
+    if spec is None or not spec.origin:
+        return []
+    folder = Path(spec.origin).parent
+    found = [folder / name for name in _LIBRARY_NAMES if (folder / name).is_file()]
+    return found or sorted(p for p in folder.glob("*.so") if p.stat().st_size > 10_000_000)
+
+
+def xla_knows(flag: str) -> bool:
+    """Whether the installed XLA names ``flag`` (its name appears in jaxlib's compiled library:
+    an unknown flag in ``XLA_FLAGS`` would abort the process)."""
+    needle = flag.encode()
+    for path in _xla_libraries():
+        try:
+            with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
+                if m.find(needle) >= 0:
+                    return True
+        except (OSError, ValueError):
+            continue
+    return False
+
+
+def _backend_started() -> bool:
+    import sys
+
+    bridge = sys.modules.get("jax._src.xla_bridge")
+    return bool(getattr(bridge, "_backends", None))
+
+
+def configure(environ=None) -> list[str]:
+    """Add :data:`FLAGS` to ``XLA_FLAGS`` in ``environ`` (default ``os.environ``) where the user
+    has not set them and the installed XLA knows them; returns the flags added. Does nothing
+    with ``JAXSLAM_XLA_FLAGS=off``, or once JAX's backend has started in this process (too
+    late to take effect)."""
+    env = os.environ if environ is None else environ
+    if env.get(ENV, "").strip().lower() in ("off", "0", "none", "false"):
+        return []
+    if environ is None and _backend_started():
+        return []
+    current = env.get("XLA_FLAGS", "")
+    added = [
+        f"--{name}={value}"
+        for name, value in FLAGS.items()
+        if f"--{name}" not in current and xla_knows(name)
+    ]
+    if added:
+        env["XLA_FLAGS"] = " ".join([current.strip(), *added]).strip()
+    return added
