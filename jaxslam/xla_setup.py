@@ -1,13 +1,12 @@
 """XLA compiler settings of the processes jaxslam owns: the ``jaxslam`` command, the experiments
 and the test suite (a library import never changes them).
 
-On a CPU the filter is compile-bound for short runs and costs tens of microseconds a step
-for long ones; XLA's newer fusion emitters cost it on both counts. With
-``--xla_cpu_use_fusion_emitters=false`` (XLA's established elemental emitters; same
-operations, same float semantics) a filter step compiled in about half the time and ran
-faster (measured on this project's 2-core machine with JAX 0.10.2, one XLA thread, a
-3000-step mission of 24 landmark slots: known association 58 -> 48 us a step, JCBB 147 -> 94
-us; the forward program's compile 4.3 -> 1.8 s, its gradient's 18 -> 11.5 s; docs/speed.md).
+On a CPU the filter is compile-bound for short runs and the test suite is almost all XLA
+compiling. With ``--xla_cpu_use_fusion_emitters=false`` (XLA's established elemental emitters
+instead of its newer fusion emitters: same operations and arithmetic) a filter program
+compiled in about half the time (the forward program 3.7 -> 1.7 s, its gradient 15.8 -> 9.0 s)
+while a step ran slower with XLA's threads (35 -> 57 us at 24 slots; faster with one thread):
+``paper.py --size demo`` went from 255 to 203 s (docs/speed.md, experiments/xla_flags.py).
 
 :func:`configure` adds the flag to ``XLA_FLAGS`` before JAX starts its CPU backend (XLA reads
 the variable then, and aborts on a flag it does not know, so the flag is added only when the

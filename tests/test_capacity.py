@@ -149,7 +149,9 @@ def test_growing_run_equals_the_full_capacity_run(monkeypatch, segment):
 
 def test_growing_run_under_grad(monkeypatch):
     """Two rungs (8, then the ceiling 12): each rung's forward and reverse programs compile
-    for the segments, and the gradient through the growth equals the full-capacity one."""
+    for the segments, and the gradient through the growth equals the full-capacity one (the
+    segmented run at the ceiling: its values equal one scan's, tested above, and so do its
+    gradients, tests/test_driver.py), and central differences."""
     steps, ceiling = 40, 12
     inputs = _batch((3, 4), steps, 14)
     b0 = jax.tree.map(
@@ -163,8 +165,8 @@ def test_growing_run_under_grad(monkeypatch):
         final, out = run(params)
         return jnp.sum(out.pose[..., :2] ** 2) + jnp.sum(final.mean[..., :3])
 
-    def full(params):
-        return runner.run_batch(params, b0, inputs, options, "vmap")
+    def full(params):  # at the ceiling throughout, in the same segments (the same programs)
+        return runner.run_segments(params, b0, inputs, options, "vmap", 10, grow=False)
 
     calls, real = [], runner.run_batch
 

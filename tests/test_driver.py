@@ -86,8 +86,10 @@ def test_checkpointed_driver_equals_the_plain_scan_in_values_and_gradient():
         p = PARAMS._replace(noise=noise)
         return jnp.sum(F.run_filter(p, b0, inputs, known, observe=F.LOGLIK, checkpoint=k)[1])
 
-    g_plain = jax.grad(loglik)(PARAMS.noise, 0)
-    g_seg = jax.grad(loglik)(PARAMS.noise, 5)
+    # one program each (a gradient taken outside jit compiles two: primal and transpose)
+    grad = jax.jit(jax.grad(loglik), static_argnums=1)
+    g_plain = grad(PARAMS.noise, 0)
+    g_seg = grad(PARAMS.noise, 5)
     for a, b in zip(jax.tree.leaves(g_plain), jax.tree.leaves(g_seg), strict=True):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-12)
     for name in ("r_range", "r_bearing", "r_heading", "q_phi"):
