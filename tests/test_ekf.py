@@ -621,8 +621,11 @@ def test_padding_steps_leave_belief_unchanged():
         for a, b in zip(now.counts, before.counts, strict=True):
             assert int(a) == int(b)
         # dt = 0 predict re-symmetrises the pose block, which can move entries by a few ulps
-        # (the Joseph update leaves P symmetric only up to rounding); nothing more
-        np.testing.assert_allclose(np.asarray(now.cov), np.asarray(before.cov), rtol=1e-14, atol=0)
+        # of P's scale (the Joseph update leaves P symmetric only up to rounding); no more
+        scale = float(np.abs(np.asarray(before.cov)).max())
+        np.testing.assert_allclose(
+            np.asarray(now.cov), np.asarray(before.cov), rtol=1e-14, atol=1e-14 * scale
+        )
         assert float(out_p.loglik[i]) == 0.0
         assert int(out_p.dof_nav[i]) == 0 and int(out_p.dof_sonar[i]) == 0
         assert np.all(np.asarray(out_p.assoc_kind[i]) == Assoc.NONE)

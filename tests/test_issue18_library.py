@@ -200,7 +200,14 @@ def test_item30_no_sonar_slots_runs_as_dead_reckoning(small):
     assert kept == ("nn", False, "gaussian", "nearest")
     assert dr_opts.nav_gate_streak == 2 and dr_opts.model == full.model
     twin = F.run_filter(params, b0, F.no_sonar(inputs, keep_slots=False), dr_opts)
-    _assert_trees_equal(twin[1].pose, F.run_filter(params, b0, F.no_sonar(inputs), full)[1].pose)
+    # two programs compiled from different options: equal to rounding (XLA may fuse the same
+    # arithmetic differently; an option the run depended on would move the track by far more)
+    np.testing.assert_allclose(
+        np.asarray(twin[1].pose),
+        np.asarray(F.run_filter(params, b0, F.no_sonar(inputs), full)[1].pose),
+        rtol=1e-14,
+        atol=1e-15,
+    )
 
 
 # issue 18 item 30
