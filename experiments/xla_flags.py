@@ -10,7 +10,8 @@ with XLA's default threads; the settings alternate ``--rounds`` times and the me
 kept. Per process: the compile of ``run_filter`` (known association and JCBB) and of the
 gradient of its log-likelihood (known association) on a 23-step mission of 10 slots, then the
 time a step of a 3000-step mission with 24 slots (the tests' random mission generator, 20
-landmarks), median of ``--repeats`` runs after a warm-up. Writes
+landmarks), forward (known, JCBB) and the gradient of the log-likelihood (the pass fit-noise
+repeats), medians of ``--repeats`` runs after a warm-up. Writes
 experiments/results/xla_flags.json.
 """
 
@@ -77,6 +78,16 @@ def worker(repeats: int) -> dict:
             jax.block_until_ready(run(params, b0, inputs))
             times.append(time.perf_counter() - t0)
         out[f"run_{assoc}_us_per_step"] = 1e6 * statistics.median(times) / 3000
+    # the reverse-mode pass of fit-noise: the gradient of the log-likelihood over the mission
+    opt = FilterOptions(association="known")
+    grad = jax.jit(jax.grad(lambda p, b, i: ekf.run_filter(p, b, i, opt)[1].loglik.sum()))
+    jax.block_until_ready(grad(params, b0, inputs))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(grad(params, b0, inputs))
+        times.append(time.perf_counter() - t0)
+    out["run_grad_known_us_per_step"] = 1e6 * statistics.median(times) / 3000
     return out
 
 
@@ -91,7 +102,7 @@ def main(argv=None) -> int:
         print(json.dumps(worker(args.repeats)))
         return 0
     out = common.prepare(os.path.join(args.out, "xla_flags.json"), SCRIPT)
-    rows = {label: [] for label in SETTINGS}
+    rows, done_runs = {label: [] for label in SETTINGS}, 0
     with common.progress(SCRIPT, "processes", args.rounds * len(SETTINGS), "runs") as bar:
         for _ in range(args.rounds):
             for label, mode in SETTINGS.items():
@@ -110,7 +121,8 @@ def main(argv=None) -> int:
                 if done.returncode:
                     sys.exit(f"{SCRIPT}: the {label} process failed: {done.stderr[-500:]}")
                 rows[label].append(json.loads(done.stdout.strip().splitlines()[-1]))
-                bar.update(1)
+                done_runs += 1
+                bar.update(done_runs)
     result = {"repeats": args.repeats, "rounds": args.rounds, "settings": {}}
     for label, runs in rows.items():
         keys = [k for k in runs[0] if k != "xla_flags"]
@@ -123,7 +135,8 @@ def main(argv=None) -> int:
         print(
             f"{label:32s} compile known {r['compile_known_s']:.2f} s, jcbb "
             f"{r['compile_jcbb_s']:.2f} s, grad {r['compile_grad_known_s']:.2f} s; run known "
-            f"{r['run_known_us_per_step']:.1f} us/step, jcbb {r['run_jcbb_us_per_step']:.1f}"
+            f"{r['run_known_us_per_step']:.1f} us/step, jcbb {r['run_jcbb_us_per_step']:.1f}, "
+            f"gradient (known) {r['run_grad_known_us_per_step']:.1f}"
         )
     print(f"wrote {out}")
     return 0

@@ -11,8 +11,10 @@ while a step ran slower with XLA's threads (35 -> 57 us at 24 slots; faster with
 :func:`configure` adds the flag to ``XLA_FLAGS`` before JAX starts its CPU backend (XLA reads
 the variable then, and aborts on a flag it does not know, so the flag is added only when the
 installed XLA names it). It never overrides the user: a ``XLA_FLAGS`` that already sets the
-flag is left as it is, and ``JAXSLAM_XLA_FLAGS=off`` leaves ``XLA_FLAGS`` untouched. Does not
-import JAX.
+flag is left as it is, and ``JAXSLAM_XLA_FLAGS=off`` leaves ``XLA_FLAGS`` untouched. The
+flags go first: XLA ignores every flag after a word that is not one (the folk recipe
+``--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1`` ends with such a word).
+Does not import JAX.
 """
 
 from __future__ import annotations
@@ -73,6 +75,6 @@ def configure(environ=None) -> list[str]:
         for name, value in FLAGS.items()
         if f"--{name}" not in current and xla_knows(name)
     ]
-    if added:
-        env["XLA_FLAGS"] = " ".join([current.strip(), *added]).strip()
+    if added:  # first: XLA stops reading at a word that is not a flag (``threads=1``)
+        env["XLA_FLAGS"] = " ".join([*added, current.strip()]).strip()
     return added

@@ -21,9 +21,10 @@ from pathlib import Path
 if os.environ.get("PYTEST_XDIST_WORKER") and "xla_cpu_multi_thread_eigen" not in os.environ.get(
     "XLA_FLAGS", ""
 ):
+    # (one flag: the often-quoted "intra_op_parallelism_threads=1" after it is not an XLA flag,
+    # and XLA reads no flag after such a word)
     os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "")
-        + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
     ).strip()
 
 # The compiler settings of the jaxslam command and the experiments (jaxslam.xla_setup: XLA's

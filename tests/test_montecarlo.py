@@ -282,9 +282,12 @@ def test_sharded_over_two_devices_and_two_processes_equal_one_device(tmp_path):
     processes joined by jax.distributed (one device each) both see that same sweep."""
     import socket
 
+    # the test process's XLA settings (one thread, the jaxslam emitters: tests/conftest.py)
+    # and two host devices
+    flags = os.environ.get("XLA_FLAGS", "")
     env = {
         **os.environ,
-        "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+        "XLA_FLAGS": f"--xla_force_host_platform_device_count=2 {flags}".strip(),
         "PYTHONPATH": str(ROOT),
     }
     proc = subprocess.run(
@@ -298,8 +301,7 @@ def test_sharded_over_two_devices_and_two_processes_equal_one_device(tmp_path):
         port = str(sock.getsockname()[1])
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    env.pop("XLA_FLAGS", None)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}  # one device each, the same XLA settings
     procs = [
         subprocess.Popen(
             [sys.executable, str(script), str(i), port],

@@ -25,7 +25,7 @@ def test_configure_adds_known_flags_and_keeps_the_users():
     env = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false"}
     added = xla_setup.configure(env)
     assert added == [f"--{k}={v}" for k, v in xla_setup.FLAGS.items() if xla_setup.xla_knows(k)]
-    assert env["XLA_FLAGS"].split() == ["--xla_cpu_multi_thread_eigen=false", *added]
+    assert env["XLA_FLAGS"].split() == [*added, "--xla_cpu_multi_thread_eigen=false"]
     # the user's own value of the flag wins, and nothing is added twice
     mine = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
     assert xla_setup.configure(mine) == []
@@ -33,6 +33,34 @@ def test_configure_adds_known_flags_and_keeps_the_users():
     assert xla_setup.configure(env) == [] and env["XLA_FLAGS"].count("fusion_emitters") <= 1
     off = {"JAXSLAM_XLA_FLAGS": "off"}
     assert xla_setup.configure(off) == [] and "XLA_FLAGS" not in off
+
+
+_DEVICES = """
+import sys
+sys.path.insert(0, {root!r})
+from jaxslam import xla_setup
+xla_setup.configure()
+import jax
+print(len(jax.devices()))
+"""
+
+
+def test_the_flags_go_before_a_word_that_would_hide_them():
+    """XLA reads no flag after a word that is not one: the added flags come first, and a flag
+    of the user's before that word still works beside them."""
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=3 intra_op_parallelism_threads=1"}
+    added = xla_setup.configure(env)
+    assert env["XLA_FLAGS"].split()[: len(added)] == added
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXSLAM_XLA_FLAGS")}
+    done = subprocess.run(
+        [sys.executable, "-c", _DEVICES.format(root=str(ROOT))],
+        env={**base, "XLA_FLAGS": "--xla_force_host_platform_device_count=3 threads=1"},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split()[-1] == "3"
 
 
 def test_a_flag_the_installed_xla_does_not_know_is_never_added(monkeypatch):
