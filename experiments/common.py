@@ -22,7 +22,8 @@ sys.path.insert(0, str(ROOT))
 
 from jaxslam import xla_setup  # noqa: E402  (this checkout's; imports no JAX)
 
-xla_setup.configure()  # the jaxslam command's XLA settings, before JAX starts its backend
+# the jaxslam command's XLA settings (none for a run-bound script), before JAX's backend starts
+xla_setup.configure(job=Path(sys.argv[0]).stem)
 
 
 def parser(doc: str | None, **kw):

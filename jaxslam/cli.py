@@ -176,7 +176,7 @@ def _main(argv=None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # --help (0), or a one-line usage error (2)
         return e.code if isinstance(e.code, int) else int(e.code is not None)
-    xla_setup.configure()  # XLA's settings for this process, before its backend starts
+    xla_setup.configure(job=args.command)  # XLA's settings, before its backend starts
     compile_cache.enable()  # compiled programs kept on disk for the next command
     try:
         with warnings.catch_warnings():

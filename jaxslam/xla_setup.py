@@ -5,8 +5,10 @@ On a CPU the filter is compile-bound for short runs and the test suite is almost
 compiling. With ``--xla_cpu_use_fusion_emitters=false`` (XLA's established elemental emitters
 instead of its newer fusion emitters: same operations and arithmetic) a filter program
 compiled in about half the time (the forward program 3.7 -> 1.7 s, its gradient 15.8 -> 9.0 s)
-while a step ran slower with XLA's threads (35 -> 57 us at 24 slots; faster with one thread):
-``paper.py --size demo`` went from 255 to 203 s (docs/speed.md, experiments/xla_flags.py).
+while a step ran slower with XLA's threads (35 -> 57 us at 24 slots, its gradient 307 -> 445
+us; faster with one thread): ``paper.py --size demo`` went from 255 to 203 s, and the
+run-bound jobs (:data:`RUNTIME_BOUND`: fit-noise) keep XLA's default (docs/speed.md,
+experiments/xla_flags.py).
 
 :func:`configure` adds the flag to ``XLA_FLAGS`` before JAX starts its CPU backend (XLA reads
 the variable then, and aborts on a flag it does not know, so the flag is added only when the
@@ -26,6 +28,9 @@ from pathlib import Path
 
 ENV = "JAXSLAM_XLA_FLAGS"
 FLAGS = {"xla_cpu_use_fusion_emitters": "false"}
+# Jobs whose time is the run, not the compile: the reverse-mode passes of fit-noise ran 45 %
+# slower a step with the flag and XLA's threads (docs/speed.md); they keep XLA's default.
+RUNTIME_BOUND = frozenset({"fit-noise", "fit_noise", "bias_fit"})
 _LIBRARY_NAMES = ("libjax_common.so", "xla_extension.so", "libjax_common.dylib")
 
 
@@ -59,13 +64,14 @@ def _backend_started() -> bool:
     return bool(getattr(bridge, "_backends", None))
 
 
-def configure(environ=None) -> list[str]:
+def configure(environ=None, job: str | None = None) -> list[str]:
     """Add :data:`FLAGS` to ``XLA_FLAGS`` in ``environ`` (default ``os.environ``) where the user
     has not set them and the installed XLA knows them; returns the flags added. Does nothing
-    with ``JAXSLAM_XLA_FLAGS=off``, or once JAX's backend has started in this process (too
-    late to take effect)."""
+    for a ``job`` (a command or experiment name) in :data:`RUNTIME_BOUND`, with
+    ``JAXSLAM_XLA_FLAGS=off``, or once JAX's backend has started in this process (too late to
+    take effect)."""
     env = os.environ if environ is None else environ
-    if env.get(ENV, "").strip().lower() in ("off", "0", "none", "false"):
+    if job in RUNTIME_BOUND or env.get(ENV, "").strip().lower() in ("off", "0", "none", "false"):
         return []
     if environ is None and _backend_started():
         return []

@@ -31,6 +31,9 @@ def test_configure_adds_known_flags_and_keeps_the_users():
     assert xla_setup.configure(mine) == []
     assert mine["XLA_FLAGS"] == "--xla_cpu_use_fusion_emitters=true"
     assert xla_setup.configure(env) == [] and env["XLA_FLAGS"].count("fusion_emitters") <= 1
+    for job in sorted(xla_setup.RUNTIME_BOUND):  # run-bound jobs keep XLA's defaults
+        assert xla_setup.configure({}, job=job) == []
+    assert xla_setup.configure({}, job="run") == added
     off = {"JAXSLAM_XLA_FLAGS": "off"}
     assert xla_setup.configure(off) == [] and "XLA_FLAGS" not in off
 
