@@ -21,23 +21,12 @@ Writes experiments/results/capacity.json and capacity.md (the table of docs/spee
 from __future__ import annotations
 
 import json
-import statistics
 import time
 from pathlib import Path
 
 import common
 
 SCRIPT = "capacity"
-
-
-def timed(fn, repeats: int) -> tuple[float, list[float], object]:
-    """The median wall time of ``fn()`` over ``repeats`` calls, every time, the last result."""
-    times, result = [], None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        result = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times, result
 
 
 def log_inputs(scenario: str, seed: int, cfg):
@@ -91,7 +80,7 @@ def capacity_runs(cfg, repeats: int, quick: bool, report) -> list[dict]:
             # growth one segment is enough to compile (the whole run takes a minute)
             full = grow or n_max < 1024
             run() if full else run(jax.tree.map(lambda a: a[:, :segment], inputs))
-            med, times, final = timed(run, repeats if full else 1)
+            med, times, final = common.timed(run, repeats if full else 1)
             landmarks = int(final.active.sum())
             rungs = [r for r in capacity.ladder(n_max) if r < capacity.slots_in_use(final)]
             rows.append(
@@ -122,7 +111,7 @@ def run_logs_workload(cfg, repeats: int, report) -> dict:
     t0 = time.perf_counter()
     first = pipeline.run_logs([log], cfg)[0]
     cold = time.perf_counter() - t0
-    med, times, _ = timed(lambda: pipeline.run_logs([log], cfg), repeats)
+    med, times, _ = common.timed(lambda: pipeline.run_logs([log], cfg), repeats)
     report(f"lawnmower run_logs: {med:.2f} s after compile")
     duration = float(log.imu["t"][-1] - log.imu["t"][0])
     return dict(
@@ -151,7 +140,7 @@ def montecarlo_workload(repeats: int, report) -> list[dict]:
 
         report(f"montecarlo grow {grow}: warm-up (compiles)")
         first = run()
-        med, times, _ = timed(run, repeats)
+        med, times, _ = common.timed(run, repeats)
         rows.append(
             dict(
                 grow=grow,

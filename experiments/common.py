@@ -57,6 +57,19 @@ def enable_x64() -> None:
     compile_cache.enable()
 
 
+def timed(fn, repeats: int) -> tuple[float, list[float], object]:
+    """The median wall time of ``fn()`` over ``repeats`` calls, every time, the last result."""
+    import statistics
+    import time
+
+    times, result = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        result = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times, result
+
+
 def write_json(path: Path | str, obj, indent: int | None = None) -> Path:
     """``obj`` as JSON into ``path`` (atomically: a reader never sees half a file; the parent
     folders are created)."""

@@ -17,6 +17,7 @@ experiments/results/xla_flags.json.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import statistics
@@ -27,6 +28,7 @@ import time
 import common
 
 SCRIPT = "xla_flags"
+STEPS = 3000  # of the mission the run times are measured on
 SETTINGS = {"elemental emitters (jaxslam)": "on", "fusion emitters (XLA default)": "off"}
 
 
@@ -67,27 +69,23 @@ def worker(repeats: int) -> dict:
         t0 = time.perf_counter()
         lowered.compile()
         out[name] = time.perf_counter() - t0
-    b0, inputs = case(3000, 24, 20)
-    for assoc in ("known", "jcbb"):
-        opt = FilterOptions(association=assoc)
-        run = jax.jit(lambda p, b, i, opt=opt: ekf.run_filter(p, b, i, opt))
-        jax.block_until_ready(run(params, b0, inputs))
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(run(params, b0, inputs))
-            times.append(time.perf_counter() - t0)
-        out[f"run_{assoc}_us_per_step"] = 1e6 * statistics.median(times) / 3000
-    # the reverse-mode pass of fit-noise: the gradient of the log-likelihood over the mission
-    opt = FilterOptions(association="known")
-    grad = jax.jit(jax.grad(lambda p, b, i: ekf.run_filter(p, b, i, opt)[1].loglik.sum()))
-    jax.block_until_ready(grad(params, b0, inputs))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(grad(params, b0, inputs))
-        times.append(time.perf_counter() - t0)
-    out["run_grad_known_us_per_step"] = 1e6 * statistics.median(times) / 3000
+    b0, inputs = case(STEPS, 24, 20)
+    known, jcbb = FilterOptions(association="known"), FilterOptions(association="jcbb")
+    runs = {
+        "run_known_us_per_step": lambda p, b, i: ekf.run_filter(p, b, i, known),
+        "run_jcbb_us_per_step": lambda p, b, i: ekf.run_filter(p, b, i, jcbb),
+        # the reverse-mode pass of fit-noise: the gradient of the log-likelihood
+        "run_grad_known_us_per_step": jax.grad(
+            lambda p, b, i: ekf.run_filter(p, b, i, known)[1].loglik.sum()
+        ),
+    }
+    for name, fn in runs.items():
+        run = jax.jit(fn)
+        jax.block_until_ready(run(params, b0, inputs))  # the warm-up compiles
+        median, _, _ = common.timed(
+            lambda run=run: jax.block_until_ready(run(params, b0, inputs)), repeats
+        )
+        out[name] = 1e6 * median / STEPS
     return out
 
 
@@ -95,7 +93,7 @@ def main(argv=None) -> int:
     ap = common.parser(__doc__)
     ap.add_argument("--repeats", type=int, default=5, help="timed runs per process")
     ap.add_argument("--rounds", type=int, default=2, help="processes per setting")
-    ap.add_argument("--worker", choices=["on", "off"], help=argparse_hidden())
+    ap.add_argument("--worker", choices=["on", "off"], help=argparse.SUPPRESS)
     common.add_out(ap)
     args = ap.parse_args(argv)
     if args.worker:
@@ -140,12 +138,6 @@ def main(argv=None) -> int:
         )
     print(f"wrote {out}")
     return 0
-
-
-def argparse_hidden():
-    import argparse
-
-    return argparse.SUPPRESS
 
 
 if __name__ == "__main__":

@@ -4,9 +4,9 @@ and the test suite (a library import never changes them).
 On a CPU the filter is compile-bound for short runs and the test suite is almost all XLA
 compiling. With ``--xla_cpu_use_fusion_emitters=false`` (XLA's established elemental emitters
 instead of its newer fusion emitters: same operations and arithmetic) a filter program
-compiled in about half the time (the forward program 3.7 -> 1.7 s, its gradient 15.8 -> 9.0 s)
-while a step ran slower with XLA's threads (35 -> 57 us at 24 slots, its gradient 307 -> 445
-us; faster with one thread): ``paper.py --size demo`` went from 255 to 203 s, and the
+compiled in about half the time (the forward program 3.45 -> 1.53 s, its gradient 13.9 -> 8.7
+s) while a step ran slower with XLA's threads (34 -> 70 us at 24 slots, its gradient 307 ->
+445 us; faster with one thread): ``paper.py --size demo`` went from 255 to 203 s, and the
 run-bound jobs (:data:`RUNTIME_BOUND`: fit-noise) keep XLA's default (docs/speed.md,
 experiments/xla_flags.py).
 
@@ -24,6 +24,7 @@ from __future__ import annotations
 import importlib.util
 import mmap
 import os
+import sys
 from pathlib import Path
 
 ENV = "JAXSLAM_XLA_FLAGS"
@@ -58,8 +59,6 @@ def xla_knows(flag: str) -> bool:
 
 
 def _backend_started() -> bool:
-    import sys
-
     bridge = sys.modules.get("jax._src.xla_bridge")
     return bool(getattr(bridge, "_backends", None))
 

@@ -42,6 +42,7 @@ _DEVICES = """
 import sys
 sys.path.insert(0, {root!r})
 from jaxslam import xla_setup
+xla_setup.FLAGS = {{"xla_force_host_platform_device_count": "3"}}  # a flag one can observe
 xla_setup.configure()
 import jax
 print(len(jax.devices()))
@@ -49,15 +50,16 @@ print(len(jax.devices()))
 
 
 def test_the_flags_go_before_a_word_that_would_hide_them():
-    """XLA reads no flag after a word that is not one: the added flags come first, and a flag
-    of the user's before that word still works beside them."""
-    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=3 intra_op_parallelism_threads=1"}
+    """XLA reads no flag after a word that is not one: the added flags come first, so they take
+    effect (here a device-count flag in their place: 3 devices, not 1) even when the user's
+    XLA_FLAGS ends with such a word."""
+    env = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"}
     added = xla_setup.configure(env)
     assert env["XLA_FLAGS"].split()[: len(added)] == added
     base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXSLAM_XLA_FLAGS")}
     done = subprocess.run(
         [sys.executable, "-c", _DEVICES.format(root=str(ROOT))],
-        env={**base, "XLA_FLAGS": "--xla_force_host_platform_device_count=3 threads=1"},
+        env={**base, "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false threads=1"},
         capture_output=True,
         text=True,
         timeout=120,
