@@ -6,9 +6,11 @@ DEMO ?= demo
 
 .PHONY: demo paper test test-suite test-mc-tuning test-fast lint format clean
 
+# --no-compile: pip's byte-compiling every installed module (most of them never imported)
+# took half of the install; Python compiles the ones a run imports, once, when it imports them.
 $(BIN)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --no-compile -e '.[dev]'
 	touch $@
 
 # The main job: the paper's figures and claims at a laptop size, in $(DEMO)/report.md.

@@ -440,10 +440,14 @@ def simulate(key: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> 
 
     keys = jax.random.split(k_steps, n_steps)
     # Steps in blocks: vectorized within a block, bounded memory (a block holds step x landmark
-    # intermediates) so that thousands of missions fit in one vmapped call.
-    inputs = jax.lax.map(
-        lambda a: one_step(*a), (jnp.arange(n_steps), keys), batch_size=_STEP_BLOCK
-    )
+    # intermediates) so that thousands of missions fit in one vmapped call. Whole blocks only:
+    # the last one is filled with copies of the last step (cut off below), because a partial
+    # block would be a second copy of the step's program (twice the compile time).
+    block = min(_STEP_BLOCK, n_steps)
+    padded = block * -(-n_steps // block)
+    last = jnp.minimum(jnp.arange(padded), n_steps - 1)
+    inputs = jax.lax.map(lambda a: one_step(*a), (last, keys[last]), batch_size=block)
+    inputs = jax.tree.map(lambda a: a[:n_steps], inputs)
     if fixes is not None:
         inputs = inputs._replace(fix=fixes[0], fix_std=fixes[1], fix_count=fixes[2])
     return SimMission(
@@ -548,10 +552,16 @@ def simulate_jit(key: ArrayLike, scenario: str, config: SimConfig = SimConfig())
 
 
 def simulate_batch(keys: ArrayLike, scenario: str, config: SimConfig = SimConfig()) -> SimMission:
-    """``B`` missions from ``B`` keys in one compiled call (compiled as
-    :func:`simulate_jit`)."""
+    """``B`` missions from ``B`` keys, stacked on a leading axis: the one-mission program of
+    :func:`simulate_jit` run for each key (one compile for any ``B``, shared with
+    :func:`simulate_jit`; a vmapped program took twice as long to compile and ran no faster,
+    the steps being vectorized already). Traced keys (inside ``jit`` or ``vmap``) get one
+    vmapped program instead."""
     static, levels = split_noise_levels(config)
-    return _simulate_many(keys, levels, scenario, static)
+    if isinstance(keys, jax.core.Tracer):
+        return _simulate_many(keys, levels, scenario, static)
+    missions = [_simulate_one(keys[i], levels, scenario, static) for i in range(len(keys))]
+    return jax.tree.map(lambda *a: jnp.stack(a), *missions)
 
 
 # ---------------------------------------------------------------------------------------------
