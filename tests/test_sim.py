@@ -670,3 +670,32 @@ def test_noise_levels_are_traced_so_a_noise_sweep_compiles_once():
     assert sim._simulate_one._cache_size() == before + 1
     sim.simulate_jit(key, "one_loop", dataclasses.replace(base, m_max=4))
     assert sim._simulate_one._cache_size() == before + 2
+
+
+def test_steps_in_whole_blocks_and_one_program_for_any_batch(monkeypatch):
+    """The steps run in whole blocks of ``_STEP_BLOCK`` (the last one padded and cut off): the
+    readings equal those of one block holding every step, no padding (to an ulp: another
+    vector width); ``simulate_batch`` compiles one program for any batch size, and its
+    missions are those of ``simulate_jit``, key by key."""
+    config = sim.SimConfig(realistic=True, max_duration=60.0, m_max=3, fix_interval=5.0)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(5), i))(np.arange(3))
+    before = sim._simulate_one._cache_size()
+    three = as_np(sim.simulate_batch(keys, "one_loop", config))
+    two = as_np(sim.simulate_batch(keys[:2], "one_loop", config))
+    one = as_np(sim.simulate_jit(keys[2], "one_loop", config))
+    assert sim._simulate_one._cache_size() == before + 1
+    steps = three.t.shape[1]
+    assert steps == 600 and steps % sim._STEP_BLOCK  # one whole block and one padded
+    leaves = (jax.tree.leaves(three), jax.tree.leaves(two), jax.tree.leaves(one))
+    for a, b, c in zip(*leaves, strict=True):
+        np.testing.assert_array_equal(a[:2], b)
+        np.testing.assert_array_equal(a[2], c)
+
+    monkeypatch.setattr(sim, "_STEP_BLOCK", 4096)  # every step in one block, none padded
+    whole = as_np(jax.jit(lambda k: sim.simulate(k, "one_loop", config))(keys[2]))
+    for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(whole), strict=True):
+        assert a.shape == b.shape
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-14, atol=1e-13)
+        else:
+            np.testing.assert_array_equal(a, b)
