@@ -15,11 +15,14 @@ fitted to it with :func:`tuning.noise.fit_noise` (what ``jaxslam fit-noise`` run
 fitted bias noise (the bias states' initial std and random walk) is kept; every other noise
 stays as in ``bias_states.py``, so that the three filters differ in their bias noise alone.
 Then ``--missions`` fresh test missions of the same sensors (seeds ``--seed``..., the missions
-of ``bias_states.py``) are filtered three ways, every filter started from a draw of its prior:
+of ``bias_states.py``) are filtered four ways, every filter started from a draw of its prior:
 
 - the paper's model (no bias state);
 - the bias model at the realistic spec (``bias_states.py``'s bias model);
-- the bias model with the fitted bias noise.
+- the bias model with the fitted bias noise;
+- the bias states the training log supports, with the fitted noise: ``jaxslam fit-noise``'s
+  likelihood-ratio test of each state (:func:`tuning.noise.bias_state_tests`) on the training
+  log keeps a state or switches it off (none kept: the paper's model).
 
 Reported: the fitted values against the spec; each filter's ATE (median, mean), the ratio to
 the paper model, the fraction of steps with the ANEES inside its 95 % bounds. Results go to
@@ -41,9 +44,9 @@ import numpy as np
 from jaxslam import config as config_mod
 from jaxslam import montecarlo, pipeline, sim
 from jaxslam.argtypes import count
-from jaxslam.ekf import FilterOptions
+from jaxslam.ekf import FilterOptions, NavModel
 from jaxslam.logs import replace_marked_block
-from tuning.noise import fit_noise
+from tuning.noise import bias_state_tests, fit_noise
 from tuning.problem import auto_n_max
 
 SCRIPT = "bias_fit"
@@ -51,7 +54,7 @@ SCENARIO = "one_loop"
 SENSORS = ("nominal", "realistic")
 # the bias states' noise fields (the config's noise keys and NoiseParams fields)
 BIAS_NOISE = tuple(bias_states.bias_noise(sim.SimConfig()))
-FILTERS = ("paper", "bias_spec", "bias_fitted")
+FILTERS = ("paper", "bias_spec", "bias_fitted", "bias_selected")
 
 
 def _sim_config(sensors: str) -> sim.SimConfig:
@@ -79,21 +82,52 @@ def fit_bias_noise(sensors: str, seed: int, max_steps: int, max_rounds: int, say
     }
 
 
-def evaluate(sensors: str, fitted: dict, missions: int, seed: int, bar) -> dict:
-    """The three filters on the same ``missions`` test missions of ``sensors``."""
+def _fitted_params(sc: sim.SimConfig, fitted: dict):
+    """The test filters' parameters (``bias_states.bias_params``) with the fitted bias noise."""
+    spec = bias_states.bias_params(sc)
+    return spec._replace(
+        noise=spec.noise._replace(**{k: jnp.asarray(v, jnp.float64) for k, v in fitted.items()})
+    )
+
+
+def select_states(sensors: str, seed: int, fitted: dict) -> dict:
+    """Which bias states the training log supports (:func:`tuning.noise.bias_state_tests`,
+    what ``jaxslam fit-noise`` reports: the likelihood ratio against the model without each,
+    95 %), at the noise of the ``bias_fitted`` filter; ``model``: the states kept."""
+    sc = _sim_config(sensors)
+    mission = sim.simulate_jit(jax.random.key(seed), SCENARIO, sc)
+    log = pipeline.mission_to_log(mission, SCENARIO, seed, sc)
+    cfg = config_mod.merge(bias_states.bias_config(sc), "bias_fit start")
+    tests = bias_state_tests([log], cfg, _fitted_params(sc, fitted).noise)
+    return {"tests": tests, "model": {s: t["supported"] for s, t in tests.items()}}
+
+
+def evaluate(
+    sensors: str,
+    fitted: dict,
+    missions: int,
+    seed: int,
+    bar,
+    selected: dict | None = None,
+    only: tuple[str, ...] = FILTERS,
+) -> dict:
+    """The filters ``only`` (default all of :data:`FILTERS`; ``bias_selected`` needs the
+    ``selected`` states) on the same ``missions`` test missions of ``sensors``."""
     sc = _sim_config(sensors)
     n_max = auto_n_max(SCENARIO, sc)
     spec = bias_states.bias_params(sc)
-    fitted_params = spec._replace(
-        noise=spec.noise._replace(**{k: jnp.asarray(v, jnp.float64) for k, v in fitted.items()})
-    )
+    fitted_params = _fitted_params(sc, fitted)
     runs = {
         "paper": (spec, FilterOptions()),
         "bias_spec": (spec, FilterOptions(model=bias_states.BIAS_MODEL)),
         "bias_fitted": (fitted_params, FilterOptions(model=bias_states.BIAS_MODEL)),
     }
+    if selected is not None:
+        runs["bias_selected"] = (fitted_params, FilterOptions(model=NavModel(**selected)))
     out = {}
     for name, (params, options) in runs.items():
+        if name not in only:
+            continue
         bar.phase(f"{sensors}: {name}")
         res = montecarlo.run_montecarlo(
             params,
@@ -114,9 +148,14 @@ def evaluate(sensors: str, fitted: dict, missions: int, seed: int, bar) -> dict:
             "anees_average": float(nees["average_over_time"]),
             "anees_bounds_95": [float(b) for b in nees["bounds_95"]],
         }
-    for name in FILTERS:
-        out[name]["ratio_to_paper"] = out[name]["ate_median"] / out["paper"]["ate_median"]
     return out
+
+
+def with_ratios(evals: dict) -> dict:
+    """Each filter's median ATE over the paper model's (``ratio_to_paper``)."""
+    for e in evals.values():
+        e["ratio_to_paper"] = e["ate_median"] / evals["paper"]["ate_median"]
+    return evals
 
 
 def table(res: dict) -> str:
@@ -134,7 +173,9 @@ def table(res: dict) -> str:
         if not job or "eval" not in job:
             continue
         for name in FILTERS:
-            e = job["eval"][name]
+            e = job["eval"].get(name)
+            if e is None:
+                continue
             lines.append(
                 f"| {sensors} | {name.replace('_', ' ')} | {e['ate_median']:.2f} / "
                 f"{e['ate_mean']:.2f} | {e['ratio_to_paper']:.2f} | "
@@ -148,6 +189,26 @@ def table(res: dict) -> str:
             continue
         f, s = job["fit"]["fitted"], job["fit"]["spec"]
         cells = [f"{f[k]:.3g} ({s[k]:.3g})" for k in BIAS_NOISE]
+        lines.append(f"| {sensors} | " + " | ".join(cells) + " |")
+    states = ("gyro_bias", "compass_bias", "dvl_scale")
+    lines += [
+        "",
+        "The states the training log supports (`jaxslam fit-noise`'s likelihood-ratio test at "
+        "the fitted noise: LR against the 95 % chi-square threshold; the `bias selected` "
+        "filter keeps the supported ones):",
+        "",
+        "| sensors | " + " | ".join(states) + " |",
+        "|---|" + "---|" * len(states),
+    ]
+    for sensors in SENSORS:
+        tests = res.get(sensors, {}).get("select", {}).get("tests")
+        if tests is None:
+            continue
+        cells = []
+        for st in states:
+            t = tests.get(st)
+            word = "kept" if t and t["supported"] else "off"
+            cells.append(f"{t['lr']:.1f} / {t['threshold']:.1f}: {word}" if t else "-")
         lines.append(f"| {sensors} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -171,7 +232,7 @@ def main(argv=None) -> None:
     res = json.loads(path.read_text()) if path.is_file() else {}
     if res.get("settings") != settings:
         res = {"settings": settings}
-    with common.progress(SCRIPT, "bias fit", 2 * len(args.sensors), unit="step") as bar:
+    with common.progress(SCRIPT, "bias fit", 3 * len(args.sensors), unit="step") as bar:
         done = 0
         for sensors in args.sensors:
             job = res.setdefault(sensors, {})
@@ -183,9 +244,27 @@ def main(argv=None) -> None:
                 common.write_json(path, res, indent=1)
             done += 1
             bar.update(done)
+            fitted = job["fit"]["fitted"]
             if "eval" not in job:
-                job["eval"] = evaluate(sensors, job["fit"]["fitted"], args.missions, args.seed, bar)
+                job["eval"] = evaluate(
+                    sensors, fitted, args.missions, args.seed, bar, only=FILTERS[:3]
+                )
                 common.write_json(path, res, indent=1)
+            done += 1
+            bar.update(done)
+            if "select" not in job:
+                bar.phase(f"{sensors}: likelihood-ratio tests of the bias states")
+                job["select"] = select_states(sensors, args.seed + 500, fitted)
+                common.write_json(path, res, indent=1)
+            if "bias_selected" not in job["eval"]:
+                selected = job["select"]["model"]
+                job["eval"].update(
+                    evaluate(
+                        sensors, fitted, args.missions, args.seed, bar, selected, ("bias_selected",)
+                    )
+                )
+                common.write_json(path, res, indent=1)
+            with_ratios(job["eval"])
             done += 1
             bar.update(done)
     text = table(res)

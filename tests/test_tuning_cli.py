@@ -341,3 +341,47 @@ def test_fit_noise_moves_the_compass_bias_walk_toward_the_truth():
     assert fit.bfgs[-1]["result"] != "nonfinite"
     others = [v for k, v in fit.estimate.items() if k != "dvl_scale_walk"]
     assert all(math.isfinite(v) and v > 0 for v in others)
+
+
+def test_bias_state_tests_are_nested_likelihood_ratios():
+    """The likelihood-ratio tests of the bias states. The likelihood without a state equals
+    the likelihood with it at zero initial std and zero walk (nested models, to rounding);
+    ``lr`` is twice their difference from the full model's, its threshold and p-value those of
+    scipy's chi-square. A log whose compass reads 3 degrees off (fixes every 5 s) supports the
+    compass bias by far; the same mission without any bias does not, at a prior expecting one."""
+    from scipy import stats
+
+    model = {"compass_bias": True, "dvl_scale": True}
+    noise = {"range_std": 1.0, "bearing_std": math.radians(2.0), "dvl_std": 0.04}
+    noise |= {"compass_std": math.radians(1.0), "compass_bias_std": 0.05}
+    cfg = config_mod.merge({"noise": noise, "model": model, "filter": {"n_max": 8}})
+    biased = _biased_log(4, 120.0, 0.0)
+    heading = dataclasses.replace(
+        biased, compass={**biased.compass, "heading": biased.compass["heading"] + 0.05}
+    )
+    fitted = config_mod.filter_params(cfg).noise
+    tests = noise_mod.bias_state_tests([heading], cfg, fitted)
+    assert set(tests) == {"compass_bias", "dvl_scale"}
+    for state, t in tests.items():
+        assert t["threshold"] == pytest.approx(stats.chi2.ppf(0.95, t["dof"]), rel=1e-6), state
+        assert t["p_value"] == pytest.approx(stats.chi2.sf(max(t["lr"], 0), t["dof"]), abs=1e-9)
+        assert t["supported"] == (t["lr"] > t["threshold"])
+    assert tests["compass_bias"]["dof"] == 2 and tests["compass_bias"]["lr"] > 100
+    assert tests["compass_bias"]["supported"]
+
+    # nested: the state at zero noise is the model without it
+    prep = noise_mod.prepare([heading], cfg)
+    labels = np.full(np.shape(prep.inputs.sonar_valid), -1)
+    zero = fitted._replace(compass_bias_std=fitted.compass_bias_std * 0.0)
+    zero = zero._replace(compass_bias_walk=zero.compass_bias_walk * 0.0)
+    off = cfg.updated({"model": {"compass_bias": False}})
+    at_zero = noise_mod._model_nll(prep, labels, cfg, zero)
+    without = noise_mod._model_nll(prep, labels, off, fitted)
+    assert at_zero == pytest.approx(without, rel=1e-10, abs=1e-8)
+    full = noise_mod._model_nll(prep, labels, cfg, fitted)
+    assert tests["compass_bias"]["lr"] == pytest.approx(2 * (without - full), rel=1e-9)
+
+    unbiased = _log(4, 120.0, sonar=False)  # nominal sensors: no bias at all
+    unbiased = dataclasses.replace(unbiased, fixes=biased.fixes)
+    quiet = noise_mod.bias_state_tests([unbiased], cfg, fitted)
+    assert not quiet["compass_bias"]["supported"], quiet

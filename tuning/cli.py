@@ -784,6 +784,9 @@ def cmd_fit_noise(args) -> None:
             verbose=args.verbose,
             phase=phase,
         )
+        # does each bias state of the model earn its place? (no state: nothing to run)
+        bar.phase("likelihood-ratio tests of the bias states")
+        tests = noise_mod.bias_state_tests(logs, cfg, fit.noise, labels=fit.labels)
         bar.update(args.max_rounds + 1)
     seconds = time.perf_counter() - t0
     written = cfg.to_dict()
@@ -815,6 +818,7 @@ def cmd_fit_noise(args) -> None:
         # the last round's BFGS (its estimate is the one written): converged within --max-steps?
         "bfgs": {**fit.bfgs[-1], "rounds": fit.bfgs},
         "nis": fit.nis,
+        "bias_states": tests,
         "seconds": seconds,
     }
     outputs.mark_file(out, "jaxslam fit-noise")  # first: the files below are this command's
@@ -844,6 +848,19 @@ def cmd_fit_noise(args) -> None:
             f"  warning: BFGS did not converge in the last round ({last['steps']} of "
             f"--max-steps {last['max_steps']}: {last['result']}); the estimate may be off, "
             "rerun with a larger --max-steps",
+            file=sys.stderr,
+        )
+    unsupported = [
+        f"{s} (LR {t['lr']:.1f} < {t['threshold']:.1f})"
+        for s, t in tests.items()
+        if not t["supported"]
+    ]
+    if unsupported:
+        print(
+            "  bias states these logs do not support (likelihood ratio against the model "
+            f"without each, 95 %): {', '.join(unsupported)}; switch them off in the config's "
+            "model section: a state kept costs accuracy where there is no bias "
+            "(docs/bias-states.md)",
             file=sys.stderr,
         )
     nav = fit.nis.get("navigation", {})

@@ -269,11 +269,14 @@ def _nll(theta, params, inputs, pose0, std0, n_max, options=KNOWN):
     compass/DVL outlier gate: a gate would truncate the likelihood it maximizes). ``theta``:
     the log standard deviations of :func:`fitted_names` (its length says whether the heading
     noise from turns is among them)."""
-    p = params._replace(
-        noise=noise_of(theta, params.noise, fitted_names(options, theta.shape[0])),
-        tentative_window=jnp.zeros((), theta.dtype),
-        nav_gate_prob=jnp.ones((), theta.dtype),
-    )
+    noise = noise_of(theta, params.noise, fitted_names(options, theta.shape[0]))
+    return _nll_at(params._replace(noise=noise), inputs, pose0, std0, n_max, options)
+
+
+def _nll_at(params, inputs, pose0, std0, n_max, options=KNOWN):
+    """:func:`_nll` at the noise of ``params`` as it is."""
+    dtype = pose0.dtype
+    p = params._replace(tentative_window=jnp.zeros((), dtype), nav_gate_prob=jnp.ones((), dtype))
     return -jnp.sum(_loglik_checkpointed(p, inputs, pose0, std0, n_max, options))
 
 
@@ -375,6 +378,7 @@ class NoiseFit(NamedTuple):
     steps: int  # BFGS steps of the last round
     bfgs: list[dict]  # per association round: bfgs_outcome (the last is the estimate's)
     nis: dict  # NIS check of the refitted filter per sensor group
+    labels: np.ndarray | None = None  # (L, T, M) the return labels of the last round
 
 
 def _nis_pass(params, inputs, pose0, std0, n_max, options=KNOWN):
@@ -526,4 +530,80 @@ def fit_noise(
         steps=steps,
         bfgs=outcomes,
         nis=nis_check(prep, labels, cfg, noise),
+        labels=labels,
     )
+
+
+_nll_at_jit = jax.jit(_nll_at, static_argnames=("n_max", "options"))
+
+
+def _model_nll(prep: Prepared, labels, cfg: Config, noise: NoiseParams) -> float:
+    """The negative log-likelihood of the fit (:func:`_nll`) of ``cfg``'s model at ``noise``
+    (a :class:`NoiseParams`, used as it is) with the return ``labels``."""
+    dtype = _dtype(cfg)
+    params = cfg.filter_params(dtype)._replace(
+        noise=jax.tree.map(partial(jnp.asarray, dtype=dtype), noise)
+    )
+    args = (params, labelled_inputs(prep, labels), jnp.asarray(prep.pose0, dtype))
+    std0 = jnp.asarray(prep.std0, dtype)
+    return float(_nll_at_jit(*args, std0, labelled_slots(labels), known_options(cfg)))
+
+
+def bias_state_tests(
+    logs: list[MissionLog],
+    cfg: Config,
+    noise: NoiseParams,
+    *,
+    labels: np.ndarray | None = None,
+    level: float = 0.05,
+    progress: Callable[[str], None] | None = None,
+) -> dict[str, dict]:
+    """Whether ``logs`` support each bias state that ``cfg``'s model enables, at the fitted
+    ``noise`` (e.g. :attr:`NoiseFit.noise`): per state the likelihood-ratio statistic
+    ``lr = 2 (nll without it - nll with it)`` against ``threshold``, the chi-square quantile
+    at ``1 - level`` with ``dof`` = the state's noise parameters not held at zero; ``supported``
+    when ``lr`` exceeds it (and ``p_value``). A state switched off is the state with zero
+    initial std and zero walk, so the models are nested. Both likelihoods use the same return
+    labels (``labels``, e.g. :attr:`NoiseFit.labels`; default: one association pass with
+    ``noise`` and the full model) and every other noise as fitted: the state's absence is not
+    refitted, so ``lr`` is an upper bound on the profile likelihood ratio and a state found
+    unsupported is unsupported. (Under the null the zero variance lies on the boundary, where
+    the statistic is a mixture of chi-squares with fewer dof: the quantile of ``dof`` asks for
+    more than that mixture would.) A filter whose bias noise was fitted keeps its prior on an
+    unsupported state and pays for it in accuracy (docs/bias-states.md): switch it off."""
+    import jax.scipy.special as jsp
+
+    from jaxslam.stats import chi2_ppf
+
+    say = progress or (lambda s: None)
+    known = known_options(cfg)
+    states = [
+        s
+        for s in ("gyro_bias", "compass_bias", "dvl_scale", "dvl_misalignment")
+        if getattr(known.model, s, False)
+    ]
+    if not states:
+        return {}
+    prep = prepare(logs, cfg)
+    if labels is None:
+        labels = canonical(associate(prep, cfg, noise))
+    full = _model_nll(prep, labels, cfg, noise)
+    out = {}
+    for state in states:
+        names = [n for n, (_, _, s) in BIAS_PARAMETERS.items() if s == state]
+        dof = sum(np.isfinite(theta_of(noise, tuple(names))).tolist())
+        if dof == 0:  # held at zero: the state is the paper model's already
+            continue
+        say(f"likelihood without {state}")
+        without = cfg.updated({"model": {state: False}}, f"{state} off")
+        lr = 2.0 * (_model_nll(prep, labels, without, noise) - full)
+        threshold = chi2_ppf(1.0 - level, dof)
+        p_value = float(jsp.gammaincc(dof / 2.0, max(lr, 0.0) / 2.0))
+        out[state] = {
+            "lr": float(lr),
+            "dof": int(dof),
+            "threshold": float(threshold),
+            "p_value": p_value,
+            "supported": bool(lr > threshold),
+        }
+    return out
