@@ -105,6 +105,8 @@ def main(argv=None) -> None:
         "nis": fit.nis,
         "rounds": fit.rounds,
         "labels_converged": fit.labels_converged,
+        "bfgs_steps": [b["steps"] for b in fit.bfgs],
+        "gradients": fit.gradients,
         "negloglik": {"start": fit.start_negloglik, "fitted": fit.negloglik},
         "seconds": seconds,
     }

@@ -385,3 +385,59 @@ def test_bias_state_tests_are_nested_likelihood_ratios():
     unbiased = dataclasses.replace(unbiased, fixes=biased.fixes)
     quiet = noise_mod.bias_state_tests([unbiased], cfg, fitted)
     assert not quiet["compass_bias"]["supported"], quiet
+
+
+def test_whitening_makes_the_free_block_of_the_hessian_the_identity():
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(5, 5))
+    hess = a @ a.T + 0.1 * np.eye(5)
+    hess[1, 2] = hess[2, 1] = 3.0  # not positive definite any more
+    free = np.array([True, True, True, False, True])
+    w = noise_mod.whitening(hess, free)
+    idx = np.flatnonzero(free)
+    sub = hess[np.ix_(idx, idx)]
+    lam, vec = np.linalg.eigh(sub)
+    assert lam.min() < 0  # the case the absolute eigenvalues are for
+    modulus = vec @ np.diag(np.abs(lam)) @ vec.T  # the positive definite |H|
+    ws = w[np.ix_(idx, idx)]
+    np.testing.assert_allclose(ws.T @ modulus @ ws, np.eye(idx.size), atol=1e-12)
+    np.testing.assert_array_equal(w[3], np.eye(5)[3])  # held coordinates stay put
+    np.testing.assert_array_equal(w[:, 3], np.eye(5)[:, 3])
+    # a flat direction is scaled at most by 1/sqrt(floor * largest eigenvalue)
+    flat = noise_mod.whitening(np.diag([4.0, 0.0]), np.array([True, True]), floor=1e-6)
+    # (W W' is the inverse of the floored |H|, whatever the order of the eigenvectors)
+    np.testing.assert_allclose(flat @ flat.T, np.diag([0.25, 1 / 4e-6]), rtol=1e-12)
+    np.testing.assert_array_equal(noise_mod.whitening(hess, np.zeros(5, bool)), np.eye(5))
+
+
+def test_fit_noise_stops_where_the_gradient_is_zero_to_its_standard_errors():
+    """The preconditioned BFGS stops at a stationary point: at the fit the Newton decrement
+    g' H^-1 g (central-difference Hessian of the exact gradient, the squared distance to the
+    optimum in standard errors) is below 1e-4, from a start every sigma a factor of 2 off."""
+    cfg = config_mod.merge(START)
+    log = _log(5, 40.0)
+    fit = noise_mod.fit_noise([log], cfg, max_rounds=1)
+    assert fit.bfgs[0]["converged"], fit.bfgs
+    prep = noise_mod.prepare([log], cfg)
+    params = config_mod.filter_params(cfg)
+    labels = noise_mod.canonical(noise_mod.associate(prep, cfg, params.noise))  # round 1's
+    args = (
+        params,
+        noise_mod.labelled_inputs(prep, labels),
+        jax.numpy.asarray(prep.pose0),
+        jax.numpy.asarray(prep.std0),
+    )
+    slots = noise_mod.labelled_slots(labels)
+    theta = jax.numpy.asarray(noise_mod.theta_of(fit.noise))
+    free = np.array([fit.identifiable[n] for n in noise_mod.NAMES])
+    _, grad = noise_mod._value_and_grad(theta, *args, slots)
+    hess = noise_mod._fd_hessian(theta, args, slots, free)
+    g = np.asarray(grad)[free]
+    decrement = float(g @ np.linalg.solve(hess[np.ix_(free, free)], g))
+    assert 0 <= decrement < 1e-4, (decrement, g)
+    # and the decrement at the start is large: the test can tell a fit from no fit
+    _, grad0 = noise_mod._value_and_grad(
+        jax.numpy.asarray(noise_mod.theta_of(params.noise)), *args, slots
+    )
+    g0 = np.asarray(grad0)[free]
+    assert float(g0 @ np.linalg.solve(hess[np.ix_(free, free)], g0)) > 100

@@ -817,6 +817,7 @@ def cmd_fit_noise(args) -> None:
         "bfgs_steps_last_round": fit.steps,
         # the last round's BFGS (its estimate is the one written): converged within --max-steps?
         "bfgs": {**fit.bfgs[-1], "rounds": fit.bfgs},
+        "gradients": fit.gradients,  # reverse-mode passes through the filter, all told
         "nis": fit.nis,
         "bias_states": tests,
         "seconds": seconds,

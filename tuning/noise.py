@@ -2,7 +2,10 @@
 
 The negative log-likelihood of the innovations (prediction-error decomposition, summed over
 the compass/DVL and sonar updates of every step of every log) is minimised over the log of
-seven standard deviations with optimistix's BFGS. Associations are held fixed while fitting:
+seven standard deviations with optimistix's BFGS, in coordinates whitened by a
+forward-difference Hessian at the start (:func:`whitening`: the search starts with the
+curvature instead of learning it over dozens of steps, each a gradient through the whole
+filter). Associations are held fixed while fitting:
 a first pass with the configured method (e.g. ICNN) labels each sonar return with its
 landmark, the fit runs with those labels (``known`` association), then the logs are
 re-associated with the fitted noise and the fit repeated until the labels stop changing.
@@ -285,31 +288,59 @@ def _value_and_grad(theta, params, inputs, pose0, std0, n_max, options=KNOWN):
     return jax.value_and_grad(_nll)(theta, params, inputs, pose0, std0, n_max, options)
 
 
-def _fd_hessian(theta, args, n_max, free, options=KNOWN, step: float = 1e-4) -> np.ndarray:
+def _fd_hessian(
+    theta, args, n_max, free, options=KNOWN, step: float = 1e-4, grad0=None
+) -> np.ndarray:
     """Hessian of the negative log-likelihood by central differences of its exact
-    (reverse-mode) gradient, in the free coordinates. It reuses the compiled gradient: compiling a
-    second-order program through the filter took minutes and aborted XLA under memory
-    pressure on a 2-core CI machine."""
+    (reverse-mode) gradient, in the free coordinates; with ``grad0`` (the gradient at
+    ``theta``), forward differences from it instead: one gradient per free coordinate, not two
+    (for the optimiser's preconditioner, where an O(step) error is of no account). It reuses
+    the compiled gradient: compiling a second-order program through the filter took minutes
+    and aborted XLA under memory pressure on a 2-core CI machine."""
     n = theta.shape[0]
     hess = np.zeros((n, n))
     for j in np.flatnonzero(free):
         e = jnp.zeros(n, theta.dtype).at[j].set(step)
         g_plus = np.asarray(_value_and_grad(theta + e, *args, n_max, options)[1])
-        g_minus = np.asarray(_value_and_grad(theta - e, *args, n_max, options)[1])
-        hess[:, j] = (g_plus - g_minus) / (2 * step)
+        if grad0 is None:
+            g_minus = np.asarray(_value_and_grad(theta - e, *args, n_max, options)[1])
+            hess[:, j] = (g_plus - g_minus) / (2 * step)
+        else:
+            hess[:, j] = (g_plus - np.asarray(grad0)) / step
     return 0.5 * (hess + hess.T)
 
 
-@partial(jax.jit, static_argnames=("n_max", "max_steps", "rtol", "verbose", "options"))
+def whitening(hess: np.ndarray, free: np.ndarray, floor: float = 1e-9) -> np.ndarray:
+    """``W`` with ``W' H W = I`` on the free coordinates of the Hessian ``H`` (the identity on
+    the others): the coordinates ``y`` of ``theta = theta0 + W y`` are in standard errors,
+    and BFGS started there with the identity starts with the true curvature. ``H`` is made
+    positive definite first (absolute eigenvalues, at least ``floor`` times the largest): far
+    from the optimum the likelihood need not be convex."""
+    n = hess.shape[0]
+    w = np.eye(n)
+    idx = np.flatnonzero(free)
+    if idx.size == 0:
+        return w
+    sub = hess[np.ix_(idx, idx)]
+    if not np.all(np.isfinite(sub)):
+        return w
+    lam, vec = np.linalg.eigh(0.5 * (sub + sub.T))
+    lam = np.abs(lam)
+    lam = np.maximum(lam, floor * max(float(lam.max()), 1e-300))
+    w[np.ix_(idx, idx)] = vec / np.sqrt(lam)
+    return w
+
+
+@partial(jax.jit, static_argnames=("n_max", "max_steps", "tol", "verbose", "options"))
 def _fit_round(
     theta0,
     free,
     floor,
-    scale,
+    whiten,
     args,
     n_max,
     max_steps,
-    rtol,
+    tol,
     verbose=False,
     options=KNOWN,
 ):
@@ -317,8 +348,11 @@ def _fit_round(
     above its ``floor`` by ``theta = floor + softplus(u - floor)``: where the likelihood keeps
     rising as a sigma goes to zero (a reading smoother than the model says, e.g. an AHRS
     heading that is itself a filter output), the search stops there instead of running off
-    to minus infinity. Far above the floor the map is the identity. ``args``: ``(params, inputs,
-    pose0, std0)`` of :func:`_nll`."""
+    to minus infinity. Far above the floor the map is the identity. The search runs in the
+    coordinates ``y`` of ``u = u0 + whiten @ y`` (:func:`whitening` of a Hessian: standard
+    errors) and stops when a step moves ``y`` by less than ``tol`` (standard errors) and the
+    negative log-likelihood by less than ``tol`` (nats). ``args``: ``(params, inputs, pose0,
+    std0)`` of :func:`_nll`."""
 
     # the held coordinates may be -inf (a noise that starts at exactly 0 stays 0): the
     # optimiser's own variables are finite there, and unused
@@ -330,19 +364,21 @@ def _fit_round(
     def nll_theta(theta):
         return _nll(jnp.where(free, theta, theta0), *args, n_max, options)
 
-    def objective(u):
-        return nll_theta(theta_of_u(u))
-
     start = jnp.where(free, theta0, 1.0)
     u0 = floor_u + jnp.log(jnp.expm1(jnp.maximum(start - floor_u, 1e-6)))
+
+    def u_of_y(y):
+        return u0 + whiten @ y
+
     sol = optx.minimise(
-        lambda u, args: scale * objective(u),
-        optx.BFGS(rtol=rtol, atol=1e-9, verbose=verbose),
-        u0,
+        lambda y, args: nll_theta(theta_of_u(u_of_y(y))),
+        # rtol: a few ulps of the -loglik (float32 resolves it to about 1e-3 nats only)
+        optx.BFGS(rtol=10 * float(jnp.finfo(u0.dtype).eps), atol=tol, verbose=verbose),
+        jnp.zeros_like(u0),
         max_steps=max_steps,
         throw=False,
     )
-    theta = jnp.where(free, theta_of_u(sol.value), theta0)
+    theta = jnp.where(free, theta_of_u(u_of_y(sol.value)), theta0)
     return theta, nll_theta(theta), sol.stats["num_steps"], sol.result._value
 
 
@@ -379,6 +415,9 @@ class NoiseFit(NamedTuple):
     bfgs: list[dict]  # per association round: bfgs_outcome (the last is the estimate's)
     nis: dict  # NIS check of the refitted filter per sensor group
     labels: np.ndarray | None = None  # (L, T, M) the return labels of the last round
+    # gradients of the -loglik the fit computed (reverse-mode passes through the filter, each
+    # about the cost of a few filter passes): BFGS steps, round starts, the two Hessians
+    gradients: int = 0
 
 
 def _nis_pass(params, inputs, pose0, std0, n_max, options=KNOWN):
@@ -426,7 +465,7 @@ def fit_noise(
     *,
     max_rounds: int = 4,
     max_steps: int = 100,
-    rtol: float = 1e-6,
+    tol: float = 1e-3,
     progress: Callable[[str], None] | None = None,
     verbose: bool = False,
     phase: Callable[[str, int], None] | None = None,
@@ -436,7 +475,13 @@ def fit_noise(
     prints every BFGS step (optimistix). ``progress`` gets a line after each round; ``phase``
     what runs next (association, a BFGS round, the standard errors) and the stages done so far
     (``max_rounds + 1`` in all: the rounds, then the standard errors), for a progress report
-    that keeps printing while a round (minutes, compilation included) runs."""
+    that keeps printing while a round (minutes, compilation included) runs.
+
+    BFGS runs in coordinates whitened by a forward-difference Hessian at the start (one
+    gradient per fitted parameter, :func:`whitening`): it starts with the curvature instead of
+    learning it, and a round ends when a step moves the estimate by less than ``tol`` standard
+    errors and the negative log-likelihood by less than ``tol`` nats. The later rounds reuse
+    that preconditioner."""
     say = progress or (lambda s: None)
     doing = phase or (lambda s, done: None)
     dtype = _dtype(cfg)
@@ -459,22 +504,31 @@ def fit_noise(
     outcomes = []
     free = np.ones(len(names), bool)
     args = None
+    whiten = None
+    gradients = 0
     for rounds in range(1, max_rounds + 1):
         args = (params, labelled_inputs(prep, labels), pose0, std0)
         n_max = labelled_slots(labels)
         doing(f"round {rounds}: BFGS, at most {max_steps} steps", rounds - 1)
         value, grad = _value_and_grad(theta, *args, n_max, known)
+        gradients += 1
         if start_nll is None:
             start_nll = float(value)
             # exactly zero at the start: no reading depends on the parameter; a noise that
             # starts at exactly 0 (e.g. the walk of a constant bias) is held at 0
             free = np.abs(np.asarray(grad)) > 1e-12 * (1.0 + abs(float(value)))
             free &= np.isfinite(np.asarray(theta))
-        scale = jnp.asarray(1.0 / max(abs(float(value)), 1.0), dtype)  # well-scaled for BFGS
+        if whiten is None:
+            doing("preconditioner (forward-difference Hessian at the start)", rounds - 1)
+            hess0 = _fd_hessian(theta, args, n_max, free, known, grad0=grad)
+            gradients += int(free.sum())
+            whiten = jnp.asarray(whitening(hess0, free), dtype)
+            doing(f"round {rounds}: BFGS, at most {max_steps} steps", rounds - 1)
         theta, final, n_steps, code = _fit_round(
-            theta, jnp.asarray(free), floor, scale, args, n_max, max_steps, rtol, verbose, known
+            theta, jnp.asarray(free), floor, whiten, args, n_max, max_steps, tol, verbose, known
         )
         steps = int(n_steps)
+        gradients += steps
         outcomes.append(bfgs_outcome(code, steps, max_steps))
         stopped = "" if outcomes[-1]["converged"] else f" (not converged: {outcomes[-1]['result']})"
         say(
@@ -503,6 +557,7 @@ def fit_noise(
         )
     free = free & ~at_floor  # the Hessian there says nothing about a standard error
     hess = _fd_hessian(theta, args, n_max, free, known)
+    gradients += 1 + 2 * int(free.sum())
     se_theta = np.full(len(names), np.nan)
     sub = hess[np.ix_(free, free)]
     try:
@@ -531,6 +586,7 @@ def fit_noise(
         bfgs=outcomes,
         nis=nis_check(prep, labels, cfg, noise),
         labels=labels,
+        gradients=gradients,
     )
 
 
