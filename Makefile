@@ -32,24 +32,25 @@ paper: $(BIN)/.installed
 # one thread, tests/conftest.py), the tests of one file on one worker (--dist loadfile: a
 # file's module fixtures and compiled programs are made once).
 WORKERS ?= 2
+# the Monte-Carlo and noise-fit lane's files
+MC_LANE := tests/test_montecarlo.py tests/test_montecarlo_modes.py tests/test_tuning_cli.py \
+	tests/test_joint_tuning.py
 PYTEST := $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
 test: $(BIN)/.installed lint
 	@$(MAKE) --no-print-directory test-suite test-mc-tuning
 
 test-suite: $(BIN)/.installed
-	$(PYTEST) --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py \
-		--ignore=tests/test_joint_tuning.py
+	$(PYTEST) $(addprefix --ignore=,$(MC_LANE))
 
 test-mc-tuning: export JAX_COMPILATION_CACHE_DIR = $(CURDIR)/.pytest_cache/jax-compilation-cache-mc
 test-mc-tuning: $(BIN)/.installed
-	$(PYTEST) tests/test_montecarlo.py tests/test_tuning_cli.py tests/test_joint_tuning.py
+	$(PYTEST) $(MC_LANE)
 
 # The inner loop for development (under 3 minutes): lint and the tests not marked slow
 # (tests/conftest.py names the slow ones).
 test-fast: $(BIN)/.installed lint
-	$(PYTEST) -m "not slow" --ignore=tests/test_tuning_cli.py --ignore=tests/test_montecarlo.py \
-		--ignore=tests/test_joint_tuning.py
+	$(PYTEST) -m "not slow" $(addprefix --ignore=,$(MC_LANE))
 
 lint: $(BIN)/.installed
 	$(BIN)/ruff check .

@@ -25,6 +25,7 @@ import jax
 from jaxslam import config as config_mod
 from jaxslam import pipeline, sim
 from jaxslam.argtypes import count, finite_float
+from jaxslam.progress import Progress
 from tuning import noise as noise_mod
 from tuning.problem import auto_n_max
 
@@ -78,9 +79,19 @@ def main(argv=None) -> None:
     n_max = args.n_max or auto_n_max(args.scenario, sc)
     cfg = config_mod.merge({"noise": start, "filter": {"n_max": n_max}})
     t0 = time.perf_counter()
-    fit = noise_mod.fit_noise(
-        logs, cfg, progress=lambda s: print(s, flush=True), verbose=args.verbose
-    )
+    # a line every few seconds while a round (minutes) runs; the stages: at most four
+    # association rounds, then the standard errors
+    with Progress(5, label="fit-noise", unit="stages") as bar:
+        bar.time_left = False
+
+        def phase(text: str, done: int) -> None:
+            bar.phase(text)
+            bar.update(done)
+
+        fit = noise_mod.fit_noise(
+            logs, cfg, max_rounds=4, progress=bar.note, verbose=args.verbose, phase=phase
+        )
+        bar.update(5)
     seconds = time.perf_counter() - t0
     rows = []
     for name in noise_mod.NAMES:

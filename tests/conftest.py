@@ -102,6 +102,7 @@ SLOW_MODULES = frozenset(
         "test_issue18_outputs.py",
         "test_joint_tuning.py",
         "test_montecarlo.py",
+        "test_montecarlo_modes.py",
         "test_nav_gate_default.py",
         "test_odometry_bias.py",
         "test_reliability.py",

@@ -410,6 +410,28 @@ def test_whitening_makes_the_free_block_of_the_hessian_the_identity():
     np.testing.assert_array_equal(noise_mod.whitening(hess, np.zeros(5, bool)), np.eye(5))
 
 
+def test_rewhitening_makes_the_learnt_hessian_the_identity_in_the_new_coordinates():
+    """The next round's whitening turns the Hessian BFGS learnt in this round's coordinates y
+    (u = u0 + W y) into the identity: W' with W'^T H_u W' = I, H_u that Hessian in u."""
+    rng = np.random.default_rng(3)
+    free = np.array([True, False, True, True])
+    idx = np.flatnonzero(free)
+    w = np.eye(4)
+    w[np.ix_(idx, idx)] = rng.normal(size=(3, 3)) + 3 * np.eye(3)
+    a = rng.normal(size=(4, 4))
+    h_y = a @ a.T + 0.2 * np.eye(4)  # the held coordinate's row is not used
+    w_sub = w[np.ix_(idx, idx)]
+    w_inv = np.linalg.solve(w_sub, np.eye(3))
+    h_u = w_inv.T @ h_y[np.ix_(idx, idx)] @ w_inv  # y = W^-1 (u - u0)
+    new = noise_mod.rewhitening(w, h_y, free)
+    ns = new[np.ix_(idx, idx)]
+    np.testing.assert_allclose(ns.T @ h_u @ ns, np.eye(3), atol=1e-10)
+    np.testing.assert_array_equal(new[1], np.eye(4)[1])
+    np.testing.assert_array_equal(new[:, 1], np.eye(4)[:, 1])
+    # a non-finite Hessian (a failed round) keeps the whitening it had
+    np.testing.assert_array_equal(noise_mod.rewhitening(w, np.full((4, 4), np.nan), free), w)
+
+
 def test_fit_noise_stops_where_the_gradient_is_zero_to_its_standard_errors():
     """The preconditioned BFGS stops at a stationary point: at the fit the Newton decrement
     g' H^-1 g (central-difference Hessian of the exact gradient, the squared distance to the

@@ -5,18 +5,20 @@ the compass/DVL and sonar updates of every step of every log) is minimised over 
 seven standard deviations with optimistix's BFGS, in coordinates whitened by a
 forward-difference Hessian at the start (:func:`whitening`: the search starts with the
 curvature instead of learning it over dozens of steps, each a gradient through the whole
-filter). Associations are held fixed while fitting:
+filter); each later round starts with the curvature the one before learnt
+(:func:`rewhitening`). Associations are held fixed while fitting:
 a first pass with the configured method (e.g. ICNN) labels each sonar return with its
 landmark, the fit runs with those labels (``known`` association), then the logs are
-re-associated with the fitted noise and the fit repeated until the labels stop changing.
+re-associated with the fitted noise and the fit repeated until the labels stop changing (the
+rounds before that stop at :data:`COARSE_TOL` standard errors, the last at ``tol``).
 
 The gradient is reverse mode through a scan of checkpointed segments (``jax.checkpoint``
 over :data:`CHUNK` filter steps): a few filter passes per gradient whatever the number of
 parameters, with memory of the segment boundaries plus one segment, where plain reverse mode
 would store the covariance of every step (measured 3x faster than forward mode with seven
 tangents, the same gradient to 15 digits). Standard errors come from the Hessian of the negative
-log-likelihood in the log parameters (central differences of the exact gradient; delta method
-for the standard deviations). A parameter
+log-likelihood in the log parameters (forward differences of the exact gradient at the
+estimate; delta method for the standard deviations). A parameter
 no reading depends on (the sonar noise of a navigation-only log, or the position random walk
 without sonar) has an exactly zero gradient: it is held at its starting value and reported as
 not identifiable. No standard deviation is fitted below 1/``FLOOR_RATIO`` of its start: one
@@ -36,6 +38,7 @@ from collections.abc import Callable
 from functools import partial
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -253,6 +256,10 @@ def labelled_inputs(prep: Prepared, labels: np.ndarray) -> StepInputs:
 # T / CHUNK + CHUNK beliefs instead of T.
 CHUNK = 64
 
+# The tolerance (standard errors) of the association rounds before the labels settle; the
+# round after they do refits them to fit_noise's ``tol``.
+COARSE_TOL = 0.05
+
 
 def _loglik_checkpointed(params, inputs, pose0, std0, n_max, options=KNOWN, chunk=CHUNK):
     """Per-log total innovation log-likelihood (``options``: known association), by
@@ -331,6 +338,31 @@ def whitening(hess: np.ndarray, free: np.ndarray, floor: float = 1e-9) -> np.nda
     return w
 
 
+def rewhitening(whiten: np.ndarray, hessian: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """The whitening for the next round from this one's ``whiten`` and the Hessian BFGS learnt
+    in its coordinates ``y`` (``u = u0 + whiten @ y``): ``whiten @ whitening(hessian)``, so
+    that in the new coordinates that Hessian is the identity: the next round (the same
+    likelihood with a few labels changed) starts with the curvature the last one ended with.
+    A non-finite Hessian (a failed round) keeps ``whiten``."""
+    return np.asarray(whiten, float) @ whitening(np.asarray(hessian, float), free, floor=1e-12)
+
+
+def _solver(tol: float, verbose: bool, dtype) -> optx.AbstractMinimiser:
+    """BFGS with a trust region (classical radius updates, dogleg steps) instead of
+    optimistix's default backtracking line search: near the optimum of a round that starts
+    from the last round's curvature it stops in a few steps where the line search kept halving
+    (on a 200 s log: 4 steps a round against 8-20). ``rtol``: a few ulps of the -loglik
+    (float32 resolves it to about 1e-3 nats only); ``atol``: ``tol``."""
+    bfgs = optx.BFGS(
+        rtol=10 * float(jnp.finfo(dtype).eps), atol=tol, use_inverse=False, verbose=verbose
+    )
+    return eqx.tree_at(
+        lambda b: (b.descent, b.search),
+        bfgs,
+        (optx.DoglegDescent(), optx.ClassicalTrustRegion()),
+    )
+
+
 @partial(jax.jit, static_argnames=("n_max", "max_steps", "tol", "verbose", "options"))
 def _fit_round(
     theta0,
@@ -352,7 +384,8 @@ def _fit_round(
     coordinates ``y`` of ``u = u0 + whiten @ y`` (:func:`whitening` of a Hessian: standard
     errors) and stops when a step moves ``y`` by less than ``tol`` (standard errors) and the
     negative log-likelihood by less than ``tol`` (nats). ``args``: ``(params, inputs, pose0,
-    std0)`` of :func:`_nll`."""
+    std0)`` of :func:`_nll`. Returns ``theta``, the -loglik there, the steps, optimistix's
+    result code and the Hessian BFGS learnt in ``y`` (for :func:`rewhitening`)."""
 
     # the held coordinates may be -inf (a noise that starts at exactly 0 stays 0): the
     # optimiser's own variables are finite there, and unused
@@ -372,14 +405,14 @@ def _fit_round(
 
     sol = optx.minimise(
         lambda y, args: nll_theta(theta_of_u(u_of_y(y))),
-        # rtol: a few ulps of the -loglik (float32 resolves it to about 1e-3 nats only)
-        optx.BFGS(rtol=10 * float(jnp.finfo(u0.dtype).eps), atol=tol, verbose=verbose),
+        _solver(tol, verbose, u0.dtype),
         jnp.zeros_like(u0),
         max_steps=max_steps,
         throw=False,
     )
     theta = jnp.where(free, theta_of_u(u_of_y(sol.value)), theta0)
-    return theta, nll_theta(theta), sol.stats["num_steps"], sol.result._value
+    hessian = sol.state.f_info.hessian.as_matrix()
+    return theta, nll_theta(theta), sol.stats["num_steps"], sol.result._value, hessian
 
 
 _RESULT_NAMES = {int(item._value): name for name, item in optx.RESULTS._name_to_item.items()}
@@ -480,8 +513,11 @@ def fit_noise(
     BFGS runs in coordinates whitened by a forward-difference Hessian at the start (one
     gradient per fitted parameter, :func:`whitening`): it starts with the curvature instead of
     learning it, and a round ends when a step moves the estimate by less than ``tol`` standard
-    errors and the negative log-likelihood by less than ``tol`` nats. The later rounds reuse
-    that preconditioner."""
+    errors and the negative log-likelihood by less than ``tol`` nats. The rounds whose labels
+    are about to change stop at :data:`COARSE_TOL` instead; when a round's labels hold, the
+    next refits them to ``tol`` (a round too). Each round starts with the curvature BFGS
+    learnt in the one before (:func:`rewhitening`). The standard errors come from a
+    forward-difference Hessian of the gradient at the estimate."""
     say = progress or (lambda s: None)
     doing = phase or (lambda s, done: None)
     dtype = _dtype(cfg)
@@ -506,12 +542,17 @@ def fit_noise(
     args = None
     whiten = None
     gradients = 0
+    polish = False  # True: the labels held last round; this one refits them to ``tol``
     for rounds in range(1, max_rounds + 1):
+        # the rounds before the labels settle stop at the coarse tolerance (their labels are
+        # about to change, and with them the optimum); the last one at ``tol``
+        round_tol = tol if (polish or rounds == max_rounds) else max(tol, COARSE_TOL)
         args = (params, labelled_inputs(prep, labels), pose0, std0)
         n_max = labelled_slots(labels)
         doing(f"round {rounds}: BFGS, at most {max_steps} steps", rounds - 1)
-        value, grad = _value_and_grad(theta, *args, n_max, known)
-        gradients += 1
+        if not polish:
+            value, grad = _value_and_grad(theta, *args, n_max, known)
+            gradients += 1
         if start_nll is None:
             start_nll = float(value)
             # exactly zero at the start: no reading depends on the parameter; a noise that
@@ -522,24 +563,40 @@ def fit_noise(
             doing("preconditioner (forward-difference Hessian at the start)", rounds - 1)
             hess0 = _fd_hessian(theta, args, n_max, free, known, grad0=grad)
             gradients += int(free.sum())
-            whiten = jnp.asarray(whitening(hess0, free), dtype)
+            whiten = whitening(hess0, free)
             doing(f"round {rounds}: BFGS, at most {max_steps} steps", rounds - 1)
-        theta, final, n_steps, code = _fit_round(
-            theta, jnp.asarray(free), floor, whiten, args, n_max, max_steps, tol, verbose, known
+        theta, final, n_steps, code, hessian = _fit_round(
+            theta,
+            jnp.asarray(free),
+            floor,
+            jnp.asarray(whiten, dtype),
+            args,
+            n_max,
+            max_steps,
+            round_tol,
+            verbose,
+            known,
         )
         steps = int(n_steps)
         gradients += steps
+        whiten = rewhitening(whiten, np.asarray(hessian), free)
         outcomes.append(bfgs_outcome(code, steps, max_steps))
         stopped = "" if outcomes[-1]["converged"] else f" (not converged: {outcomes[-1]['result']})"
         say(
             f"round {rounds}: -loglik {float(value):.3f} -> {float(final):.3f} in {steps} BFGS "
             f"steps{stopped}"
         )
+        value = final
         doing(f"round {rounds}: association with the fitted noise", rounds - 1)
         new_labels = canonical(associate(prep, cfg, noise_of(theta, params.noise, names)))
         if np.array_equal(new_labels, labels):
-            converged = True
-            break
+            if round_tol == tol:
+                converged = True
+                break
+            polish = True
+            say(f"round {rounds}: the labels held; refitting to {tol:g} standard errors")
+            continue
+        polish = False
         changed = int(np.sum(new_labels != labels))
         say(f"round {rounds}: {changed} return labels changed; refitting")
         labels = new_labels
@@ -548,7 +605,9 @@ def fit_noise(
     if args is None:  # the labels changed in the last round: score them
         args = (params, labelled_inputs(prep, labels), pose0, std0)
         n_max = labelled_slots(labels)
-    final = float(_value_and_grad(theta, *args, n_max, known)[0])
+    final, grad = _value_and_grad(theta, *args, n_max, known)
+    final = float(final)
+    gradients += 1
     at_floor = free & (np.asarray(theta) < np.asarray(floor) + math.log(2.0))
     if at_floor.any():
         say(
@@ -556,8 +615,10 @@ def fit_noise(
             + ", ".join(n for n, f in zip(names, at_floor, strict=True) if f)
         )
     free = free & ~at_floor  # the Hessian there says nothing about a standard error
-    hess = _fd_hessian(theta, args, n_max, free, known)
-    gradients += 1 + 2 * int(free.sum())
+    # forward differences from the gradient at the estimate: one gradient per parameter; the
+    # O(step) = 1e-4 relative error is far below what a standard error is quoted to
+    hess = _fd_hessian(theta, args, n_max, free, known, grad0=grad)
+    gradients += int(free.sum())
     se_theta = np.full(len(names), np.nan)
     sub = hess[np.ix_(free, free)]
     try:
