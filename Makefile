@@ -34,7 +34,7 @@ paper: $(BIN)/.installed
 WORKERS ?= 2
 # the Monte-Carlo and noise-fit lane's files
 MC_LANE := tests/test_montecarlo.py tests/test_montecarlo_modes.py tests/test_tuning_cli.py \
-	tests/test_joint_tuning.py
+	tests/test_fit_noise_search.py tests/test_joint_tuning.py
 PYTEST := $(BIN)/python -m pytest -q -n $(WORKERS) --dist loadfile
 
 test: $(BIN)/.installed lint

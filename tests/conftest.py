@@ -107,6 +107,7 @@ SLOW_MODULES = frozenset(
         "test_odometry_bias.py",
         "test_reliability.py",
         "test_tuning_cli.py",
+        "test_fit_noise_search.py",
     }
 )
 SLOW_TESTS = frozenset(

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from jaxslam import grid, runner
+from jaxslam import capacity, grid, runner
 from jaxslam.config import MAX_SONAR_DOF, MIN_SONAR_DOF, Config
 from jaxslam.contracts import Assoc
 from jaxslam.ekf import LOGLIK, FilterOptions, NoiseParams, StepInputs, init_belief, run_filter
@@ -245,6 +245,39 @@ def labelled_slots(labels: np.ndarray) -> int:
     return max(8, -(-top // 8) * 8)
 
 
+def slot_plan(
+    labels: np.ndarray, first_rung: int | None = None, block: int | None = None
+) -> tuple[tuple[int, int], ...]:
+    """The landmark capacity of the known-association passes along the time axis: pieces
+    ``(stop, slots)``, each running from the stop of the one before, at the smallest rung of
+    :func:`jaxslam.capacity.ladder` (up to :func:`labelled_slots`; ``first_rung``: its
+    smallest) that holds every label seen by the end of the piece, in any log (canonical
+    labels: the slots in use at a step are one more than the highest label seen so far).
+    A piece ends at a multiple of ``block`` steps (default 8 :data:`CHUNK`) at or before the
+    first step that needs the next rung, so that a few changed labels rarely change the plan
+    (a new plan compiles the gradient again). The cost of a step is quadratic in its slots: a
+    map that grows along the mission pays for what it has, not for what it will have."""
+    block = block or 8 * CHUNK
+    steps = labels.shape[1]
+    top = labelled_slots(labels)
+    seen = labels.reshape(labels.shape[0], steps, -1).max(axis=(0, 2)) if labels.size else None
+    used = (
+        np.maximum.accumulate(np.maximum(seen, -1)) + 1
+        if seen is not None and steps
+        else np.zeros(steps, int)
+    )
+    plan, start = [], 0
+    for slots in capacity.ladder(top, first_rung):
+        over = np.flatnonzero(used > slots)
+        stop = steps if over.size == 0 else int(over[0]) // block * block
+        if stop > start:
+            plan.append((stop, int(slots)))
+            start = stop
+        if start >= steps:
+            break
+    return tuple(plan) or ((steps, top),)
+
+
 def labelled_inputs(prep: Prepared, labels: np.ndarray) -> StepInputs:
     """The inputs with each return's landmark label as its identity (-1: left out)."""
     valid = np.asarray(prep.inputs.sonar_valid) & (labels >= 0)
@@ -265,11 +298,27 @@ def _loglik_checkpointed(params, inputs, pose0, std0, n_max, options=KNOWN, chun
     """Per-log total innovation log-likelihood (``options``: known association), by
     :func:`jaxslam.ekf.run_filter` in ``jax.checkpoint`` segments of ``chunk`` steps keeping
     each step's log-likelihood only: reverse mode through it costs a few filter passes
-    whatever the number of parameters (forward mode cost one per parameter)."""
+    whatever the number of parameters (forward mode cost one per parameter). ``n_max``: the
+    landmark slots, or a :func:`slot_plan` (the belief padded to the next piece's slots
+    between pieces: the same likelihood, each piece at the cost of its own capacity)."""
+    steps = inputs.dt.shape[1]
+    plan = ((steps, n_max),) if isinstance(n_max, int) else tuple(n_max)
+    if plan[-1][0] != steps:
+        raise ValueError(f"the slot plan ends at step {plan[-1][0]}, the inputs at {steps}")
 
     def one(inp, p0, s0):
-        b0 = init_belief(p0, s0, n_max, dtype=p0.dtype, model=options.model, noise=params.noise)
-        return jnp.sum(run_filter(params, b0, inp, options, observe=LOGLIK, checkpoint=chunk)[1])
+        belief = init_belief(
+            p0, s0, plan[0][1], dtype=p0.dtype, model=options.model, noise=params.noise
+        )
+        total, start = jnp.zeros((), p0.dtype), 0
+        for stop, slots in plan:  # a few capacity rungs (static), not a loop over time
+            belief = capacity.resize(belief, slots)
+            piece = jax.tree.map(lambda a, start=start, stop=stop: a[start:stop], inp)
+            belief, ll = run_filter(
+                params, belief, piece, options, observe=LOGLIK, checkpoint=chunk
+            )
+            total, start = total + jnp.sum(ll), stop
+        return total
 
     return jax.vmap(one)(inputs, pose0, std0)
 
@@ -347,13 +396,28 @@ def rewhitening(whiten: np.ndarray, hessian: np.ndarray, free: np.ndarray) -> np
     return np.asarray(whiten, float) @ whitening(np.asarray(hessian, float), free, floor=1e-12)
 
 
+class _WhitenedBFGS(optx.BFGS):
+    """optimistix's BFGS that also stops where the gradient in the whitened coordinates is
+    below ``atol`` (there a gradient is the distance to the optimum in standard errors, to
+    the accuracy of the whitening). At the optimum to rounding every trial step changes the
+    -loglik by rounding noise only; a trust region rejects it, and the solver's own test,
+    made on accepted steps, never came (a 40 s log ran to 100 steps there)."""
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = super().terminate(fn, y, args, options, state, tags)
+        small = jnp.logical_not(state.first_step) & (
+            jnp.max(jnp.abs(state.f_info.grad)) < self.atol
+        )
+        return done | small, result
+
+
 def _solver(tol: float, verbose: bool, dtype) -> optx.AbstractMinimiser:
-    """BFGS with a trust region (classical radius updates, dogleg steps) instead of
-    optimistix's default backtracking line search: near the optimum of a round that starts
-    from the last round's curvature it stops in a few steps where the line search kept halving
-    (on a 200 s log: 4 steps a round against 8-20). ``rtol``: a few ulps of the -loglik
-    (float32 resolves it to about 1e-3 nats only); ``atol``: ``tol``."""
-    bfgs = optx.BFGS(
+    """BFGS (:class:`_WhitenedBFGS`) with a trust region (classical radius updates, dogleg
+    steps) instead of optimistix's default backtracking line search: near the optimum of a
+    round that starts from the last round's curvature it stops in a few steps where the line
+    search kept halving (on a 200 s log: 4 steps a round against 8-20). ``rtol``: a few ulps
+    of the -loglik (float32 resolves it to about 1e-3 nats only); ``atol``: ``tol``."""
+    bfgs = _WhitenedBFGS(
         rtol=10 * float(jnp.finfo(dtype).eps), atol=tol, use_inverse=False, verbose=verbose
     )
     return eqx.tree_at(
@@ -548,7 +612,7 @@ def fit_noise(
         # about to change, and with them the optimum); the last one at ``tol``
         round_tol = tol if (polish or rounds == max_rounds) else max(tol, COARSE_TOL)
         args = (params, labelled_inputs(prep, labels), pose0, std0)
-        n_max = labelled_slots(labels)
+        n_max = slot_plan(labels)
         doing(f"round {rounds}: BFGS, at most {max_steps} steps", rounds - 1)
         if not polish:
             value, grad = _value_and_grad(theta, *args, n_max, known)
@@ -604,7 +668,7 @@ def fit_noise(
     doing("standard errors (finite-difference Hessian)", max_rounds)
     if args is None:  # the labels changed in the last round: score them
         args = (params, labelled_inputs(prep, labels), pose0, std0)
-        n_max = labelled_slots(labels)
+        n_max = slot_plan(labels)
     final, grad = _value_and_grad(theta, *args, n_max, known)
     final = float(final)
     gradients += 1
