@@ -83,13 +83,8 @@ def main(argv=None) -> None:
     # association rounds, then the standard errors
     with Progress(5, label="fit-noise", unit="stages") as bar:
         bar.time_left = False
-
-        def phase(text: str, done: int) -> None:
-            bar.phase(text)
-            bar.update(done)
-
         fit = noise_mod.fit_noise(
-            logs, cfg, max_rounds=4, progress=bar.note, verbose=args.verbose, phase=phase
+            logs, cfg, max_rounds=4, progress=bar.note, verbose=args.verbose, phase=bar.stage
         )
         bar.update(5)
     seconds = time.perf_counter() - t0

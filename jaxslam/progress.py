@@ -122,6 +122,12 @@ class Progress:
         with self._lock:
             self._phase = text
 
+    def stage(self, text: str, done: float) -> None:
+        """:meth:`phase` then :meth:`update`: what runs next and the stages done so far (the
+        ``phase`` callback of :func:`tuning.noise.fit_noise`)."""
+        self.phase(text)
+        self.update(done)
+
     def start(self) -> None:
         """Start (or restart) the clock of the time-left estimate at the current ``done``."""
         with self._lock:

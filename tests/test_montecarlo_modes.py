@@ -17,10 +17,9 @@ import pytest
 from jaxslam import cli, metrics, montecarlo, sim
 from jaxslam.contracts import NavModel
 from jaxslam.ekf import FilterOptions, default_params, init_belief, run_filter
+from tests.test_montecarlo import CFG, STD
 
 ROOT = Path(__file__).resolve().parents[1]
-CFG = sim.SimConfig(max_duration=60.0)
-STD = (0.1, 0.1, 0.02, 0.05, 0.05)
 
 
 SHARDED = """

@@ -46,8 +46,7 @@ def test_progress_without_time_left_still_shows_phase_done_and_elapsed():
         3, label="fit", unit="stages", stream=out, tty=False, every=5.0, ticker=False, clock=clock
     )
     p.time_left = False
-    p.phase("round 1: BFGS")
-    p.update(0)
+    p.stage("round 1: BFGS", 0)  # phase, then update
     clock.t = 6.0
     p.update(1)
     clock.t = 12.0

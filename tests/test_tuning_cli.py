@@ -186,15 +186,45 @@ def test_noise_fit_likelihood_does_not_depend_on_the_slots_it_runs_with():
     assert noise_mod.labelled_slots(np.full((1, 3, 2), -1)) == 8
 
 
-def test_slot_plan_holds_the_map_and_gives_the_likelihood_and_gradient_at_full_capacity():
-    """The fit's passes at capacity rungs along the mission (slot_plan: the belief padded
-    between pieces) against the plain run_filter scan at the full labelled capacity: the
-    same value, and the reverse-mode gradient equals forward mode through the plain scan;
-    every piece holds every label seen by its end (brute force over the steps, two logs)."""
+@pytest.fixture(scope="module")
+def two_logs():
+    """Two labelled logs of unequal length and the independent reference the fit's passes
+    are checked against: the value of the plain ``run_filter`` scan at the full labelled
+    capacity, and its gradient by forward mode (one jvp per parameter), at ``theta``."""
     cfg = config_mod.merge(START)
     prep = noise_mod.prepare([_log(4, 50.0), _log(5, 37.0)], cfg)
     params = config_mod.filter_params(cfg)._replace(nav_gate_prob=jax.numpy.asarray(1.0))
     labels = noise_mod.canonical(noise_mod.associate(prep, cfg, params.noise))
+    inputs = noise_mod.labelled_inputs(prep, labels)
+    pose0, std0 = jax.numpy.asarray(prep.pose0), jax.numpy.asarray(prep.std0)
+    n_max = noise_mod.labelled_slots(labels)
+    theta = jax.numpy.asarray(noise_mod.theta_of(params.noise)) + 0.1
+
+    def plain(th):
+        p = params._replace(noise=noise_mod.noise_of(th, params.noise))
+        out = noise_mod._filter_logs(p, inputs, pose0, std0, n_max, noise_mod.KNOWN)
+        return -jax.numpy.sum(out.loglik)
+
+    basis = np.eye(theta.shape[0])
+    forward = np.array([float(jax.jvp(plain, (theta,), (jax.numpy.asarray(e),))[1]) for e in basis])
+    return dict(
+        labels=labels,
+        args=(params, inputs, pose0, std0),
+        n_max=n_max,
+        theta=theta,
+        value=float(plain(theta)),
+        forward=forward,
+    )
+
+
+def test_slot_plan_holds_the_map_and_gives_the_likelihood_and_gradient_at_full_capacity(
+    two_logs,
+):
+    """The fit's passes at capacity rungs along the mission (slot_plan: the belief padded
+    between pieces) against the plain run_filter scan at the full labelled capacity: the
+    same value, and the reverse-mode gradient equals forward mode through the plain scan;
+    every piece holds every label seen by its end (brute force over the steps, two logs)."""
+    labels = two_logs["labels"]
     steps = labels.shape[1]
     plan = noise_mod.slot_plan(labels, first_rung=1, block=8)
     assert len(plan) >= 3 and plan[-1][0] == steps
@@ -209,48 +239,23 @@ def test_slot_plan_holds_the_map_and_gives_the_likelihood_and_gradient_at_full_c
     assert plan[0][1] < noise_mod.labelled_slots(labels)
     # the default plan of a short log: one piece (the map stays under the first rung, 64)
     assert noise_mod.slot_plan(labels) == ((steps, noise_mod.labelled_slots(labels)),)
-    inputs = noise_mod.labelled_inputs(prep, labels)
-    pose0, std0 = jax.numpy.asarray(prep.pose0), jax.numpy.asarray(prep.std0)
-    n_max = noise_mod.labelled_slots(labels)
-    theta = jax.numpy.asarray(noise_mod.theta_of(params.noise)) + 0.1
-
-    def plain(th):
-        p = params._replace(noise=noise_mod.noise_of(th, params.noise))
-        out = noise_mod._filter_logs(p, inputs, pose0, std0, n_max, noise_mod.KNOWN)
-        return -jax.numpy.sum(out.loglik)
-
-    value, grad = noise_mod._value_and_grad(theta, params, inputs, pose0, std0, plan)
-    assert float(value) == pytest.approx(float(plain(theta)), rel=1e-12)
-    basis = np.eye(theta.shape[0])
-    forward = np.array([float(jax.jvp(plain, (theta,), (jax.numpy.asarray(e),))[1]) for e in basis])
-    np.testing.assert_allclose(np.asarray(grad), forward, rtol=1e-8, atol=1e-8)
+    theta, args = two_logs["theta"], two_logs["args"]
+    value, grad = noise_mod._value_and_grad(theta, *args, plan)
+    assert float(value) == pytest.approx(two_logs["value"], rel=1e-12)
+    np.testing.assert_allclose(np.asarray(grad), two_logs["forward"], rtol=1e-8, atol=1e-8)
     with pytest.raises(ValueError, match="slot plan ends"):
-        noise_mod._value_and_grad(theta, params, inputs, pose0, std0, ((steps - 1, n_max),))
+        noise_mod._value_and_grad(theta, *args, ((steps - 1, two_logs["n_max"]),))
 
 
-def test_checkpointed_reverse_gradient_equals_forward_mode_through_run_filter():
+def test_checkpointed_reverse_gradient_equals_forward_mode_through_run_filter(two_logs):
     """The fit's gradient (reverse mode over checkpointed, zero-padded segments) against an
     independent path: forward mode (one jvp per parameter) through the plain ``run_filter``
     scan, and the value against run_filter's summed log-likelihood."""
-    cfg = config_mod.merge(START)
-    prep = noise_mod.prepare([_log(4, 50.0), _log(5, 37.0)], cfg)
-    params = config_mod.filter_params(cfg)._replace(nav_gate_prob=jax.numpy.asarray(1.0))
-    labels = noise_mod.canonical(noise_mod.associate(prep, cfg, params.noise))
-    inputs = noise_mod.labelled_inputs(prep, labels)
-    pose0, std0 = jax.numpy.asarray(prep.pose0), jax.numpy.asarray(prep.std0)
-    n_max = noise_mod.labelled_slots(labels)
-    assert inputs.dt.shape[1] % noise_mod.CHUNK != 0  # the padding is exercised
-    theta = jax.numpy.asarray(noise_mod.theta_of(params.noise)) + 0.1
-
-    def plain(th):
-        p = params._replace(noise=noise_mod.noise_of(th, params.noise))
-        out = noise_mod._filter_logs(p, inputs, pose0, std0, n_max, noise_mod.KNOWN)
-        return -jax.numpy.sum(out.loglik)
-
-    value, grad = noise_mod._value_and_grad(theta, params, inputs, pose0, std0, n_max)
-    assert float(value) == pytest.approx(float(plain(theta)), rel=1e-12)
-    basis = np.eye(theta.shape[0])
-    forward = np.array([float(jax.jvp(plain, (theta,), (jax.numpy.asarray(e),))[1]) for e in basis])
+    theta, args = two_logs["theta"], two_logs["args"]
+    assert args[1].dt.shape[1] % noise_mod.CHUNK != 0  # the padding is exercised
+    value, grad = noise_mod._value_and_grad(theta, *args, two_logs["n_max"])
+    assert float(value) == pytest.approx(two_logs["value"], rel=1e-12)
+    forward = two_logs["forward"]
     np.testing.assert_allclose(np.asarray(grad), forward, rtol=1e-8, atol=1e-8)
     assert np.count_nonzero(forward) >= 5
 

@@ -770,11 +770,6 @@ def cmd_fit_noise(args) -> None:
     # so no time-left guess.
     with Progress(args.max_rounds + 1, label="fit-noise", unit="stages") as bar:
         bar.time_left = False
-
-        def phase(text: str, done: int) -> None:
-            bar.phase(text)
-            bar.update(done)
-
         fit = noise_mod.fit_noise(
             logs,
             cfg,
@@ -782,7 +777,7 @@ def cmd_fit_noise(args) -> None:
             max_steps=args.max_steps,
             progress=bar.note,
             verbose=args.verbose,
-            phase=phase,
+            phase=bar.stage,
         )
         # does each bias state of the model earn its place? (no state: nothing to run)
         bar.phase("likelihood-ratio tests of the bias states")

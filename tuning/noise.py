@@ -260,12 +260,11 @@ def slot_plan(
     block = block or 8 * CHUNK
     steps = labels.shape[1]
     top = labelled_slots(labels)
-    seen = labels.reshape(labels.shape[0], steps, -1).max(axis=(0, 2)) if labels.size else None
-    used = (
-        np.maximum.accumulate(np.maximum(seen, -1)) + 1
-        if seen is not None and steps
-        else np.zeros(steps, int)
-    )
+    if labels.size:  # the highest label seen by each step, in any log, plus one
+        used = np.maximum.accumulate(labels.reshape(labels.shape[0], steps, -1).max(axis=(0, 2)))
+        used = used + 1
+    else:
+        used = np.zeros(steps, int)
     plan, start = [], 0
     for slots in capacity.ladder(top, first_rung):
         over = np.flatnonzero(used > slots)
@@ -349,8 +348,8 @@ def _fd_hessian(
 ) -> np.ndarray:
     """Hessian of the negative log-likelihood by central differences of its exact
     (reverse-mode) gradient, in the free coordinates; with ``grad0`` (the gradient at
-    ``theta``), forward differences from it instead: one gradient per free coordinate, not two
-    (for the optimiser's preconditioner, where an O(step) error is of no account). It reuses
+    ``theta``), forward differences from it instead: one gradient per free coordinate, not two,
+    with an O(step) relative error (1e-4: far below what a standard error is quoted to). It reuses
     the compiled gradient: compiling a second-order program through the filter took minutes
     and aborted XLA under memory pressure on a 2-core CI machine."""
     n = theta.shape[0]
@@ -447,7 +446,8 @@ def _fit_round(
     to minus infinity. Far above the floor the map is the identity. The search runs in the
     coordinates ``y`` of ``u = u0 + whiten @ y`` (:func:`whitening` of a Hessian: standard
     errors) and stops when a step moves ``y`` by less than ``tol`` (standard errors) and the
-    negative log-likelihood by less than ``tol`` (nats). ``args``: ``(params, inputs, pose0,
+    negative log-likelihood by less than ``tol`` (nats), or where the gradient in ``y`` is
+    below ``tol`` (:class:`_WhitenedBFGS`). ``args``: ``(params, inputs, pose0,
     std0)`` of :func:`_nll`. Returns ``theta``, the -loglik there, the steps, optimistix's
     result code and the Hessian BFGS learnt in ``y`` (for :func:`rewhitening`)."""
 
@@ -611,9 +611,11 @@ def fit_noise(
         # the rounds before the labels settle stop at the coarse tolerance (their labels are
         # about to change, and with them the optimum); the last one at ``tol``
         round_tol = tol if (polish or rounds == max_rounds) else max(tol, COARSE_TOL)
-        args = (params, labelled_inputs(prep, labels), pose0, std0)
-        n_max = slot_plan(labels)
-        doing(f"round {rounds}: BFGS, at most {max_steps} steps", rounds - 1)
+        if args is None:  # new labels (a polishing round keeps the last round's)
+            args = (params, labelled_inputs(prep, labels), pose0, std0)
+            n_max = slot_plan(labels)
+        bfgs_phase = f"round {rounds}: BFGS, at most {max_steps} steps"
+        doing(bfgs_phase, rounds - 1)
         if not polish:
             value, grad = _value_and_grad(theta, *args, n_max, known)
             gradients += 1
@@ -628,7 +630,7 @@ def fit_noise(
             hess0 = _fd_hessian(theta, args, n_max, free, known, grad0=grad)
             gradients += int(free.sum())
             whiten = whitening(hess0, free)
-            doing(f"round {rounds}: BFGS, at most {max_steps} steps", rounds - 1)
+            doing(bfgs_phase, rounds - 1)
         theta, final, n_steps, code, hessian = _fit_round(
             theta,
             jnp.asarray(free),
